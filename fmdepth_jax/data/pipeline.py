@@ -1,0 +1,564 @@
+"""The grain input pipeline: source samples -> resized, augmented, batched numpy -> global arrays.
+
+Chain (DESIGN principle 6), built on positions ``0..len(source)-1`` of a random-access source:
+
+    process slice [process_index::process_count] -> seed -> shuffle -> repeat
+    -> load (``source.load``, with substitution of unreadable samples) + resize with OpenCV
+    -> augmentation (``random_map``: flip, colour jitter) -> batch (drop remainder)
+    -> IterDataset (threads) -> optional multiprocessing prefetch
+
+The pipeline works on positions rather than on the records themselves because substituting an
+unreadable sample needs to know where its neighbour is in the source.
+
+Batch dict (numpy; B = per-process batch size, F = len(source.frame_ids)):
+  images          float32 [B,F,H,W,3]   in [0,1], flipped when ``flip`` but never colour-jittered
+                                        (loss targets: they must see the same geometry as inputs)
+  images_aug      float32 [B,F,H,W,3]   network inputs (flip and colour jitter)
+  pose_images_aug float32 [B,F,Hp,Wp,3] pose-network inputs, same augmentation
+  K               float32 [B,3,3]       pixel intrinsics at (H,W), mirrored when flipped
+  stereo_T        float32 [B,4,4]       target -> stereo partner (only when 's' is a frame id)
+  flip            float32 [B]           1 flipped, 0 not
+  depth_gt        float32 [B,H,W]       nearest-resized (native size with keep_gt_native=True)
+  poses_gt        float32 [B,F-1,4,4]   target -> source, conjugated by diag(-1,1,1,1) when flipped
+  textureless     bool    [B,H,W]       as depth_gt
+  index           int64   [B]           sample index reported by the source
+  num_unreadable  int32   [B]           only with skip_unreadable: how many unreadable samples this
+                                        one replaced (sum over batches = count of skipped samples)
+The optional keys appear only when the source provides them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import cv2
+import grain
+import numpy as np
+from absl import logging
+
+# Nominal stereo baseline of the reference (SPEC §1): metric depth = 36 x predicted depth.
+STEREO_BASELINE = 0.015
+
+# Colour-jitter ranges of SPEC §4.
+BRIGHTNESS_RANGE = (0.8, 1.2)
+CONTRAST_RANGE = (0.8, 1.2)
+SATURATION_RANGE = (0.8, 1.2)
+HUE_RANGE = (-0.1, 0.1)
+
+# Luma weights of the ITU-R 601 greyscale that torchvision's ColorJitter (used by the reference) uses.
+_GREY_WEIGHTS = np.array([0.2989, 0.587, 0.114], np.float32)
+
+# How many consecutive source positions are tried before an unreadable run is treated as an error.
+_MAX_SUBSTITUTIONS = 16
+
+# Mirroring the x axis of both cameras conjugates a rigid transform by this matrix.
+_MIRROR_X = np.diag(np.array([-1.0, 1.0, 1.0, 1.0], np.float32))
+
+
+# ----------------------------------------------------------------------------------------------
+# Resizing
+# ----------------------------------------------------------------------------------------------
+def interpolation_for(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
+    """OpenCV flag for resizing images: area averaging when shrinking, bilinear when enlarging.
+
+    Area averaging is the alias-free choice for downsizing; for upsizing it degenerates towards
+    nearest neighbour, so bilinear is used as soon as either side grows.
+    """
+    if dst_hw[0] <= src_hw[0] and dst_hw[1] <= src_hw[1]:
+        return cv2.INTER_AREA
+    return cv2.INTER_LINEAR
+
+
+def resize_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Resizes every frame of [F,H,W,3] to [F,height,width,3] (dtype kept, e.g. uint8).
+
+    One OpenCV call per frame: packing frames along channels is not an option because OpenCV 5
+    area-resizes at most 4 channels at non-integer scales.
+    """
+    src_h, src_w = frames.shape[1:3]
+    if (src_h, src_w) == (height, width):
+        return frames.copy()
+    flag = interpolation_for((src_h, src_w), (height, width))
+    return np.stack([cv2.resize(frame, (width, height), interpolation=flag) for frame in frames])
+
+
+def resize_nearest(array: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Nearest-neighbour resize of a [H,W] map (depth or mask) to [height,width], dtype kept.
+
+    INTER_NEAREST_EXACT samples at pixel centres (source row floor((r + 0.5) * H / height));
+    plain INTER_NEAREST is shifted by half a pixel. Booleans go through uint8 (OpenCV has no bool).
+    """
+    if array.shape == (height, width):
+        return array.copy()
+    as_bool = array.dtype == np.bool_
+    src = array.astype(np.uint8) if as_bool else array
+    out = cv2.resize(src, (width, height), interpolation=cv2.INTER_NEAREST_EXACT)
+    return out.astype(np.bool_) if as_bool else out
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry of a sample (numpy, so that grain workers never import jax)
+# ----------------------------------------------------------------------------------------------
+def pixel_intrinsics(K_norm: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Normalised [3,3] intrinsics -> pixel intrinsics at (height, width): row 0 x width, row 1 x height."""
+    K = np.array(K_norm, np.float32, copy=True)
+    K[0] *= width
+    K[1] *= height
+    return K
+
+
+def mirror_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
+    """Intrinsics [3,3] of the horizontally mirrored image of width ``width``.
+
+    Mirroring maps column u to W-1-u (pixel centres at integers), i.e. u' = fx (-X)/Z + (W-1-cx):
+    the camera of the mirrored image has the same focal length and cx' = W-1-cx.
+    """
+    K = np.array(K, np.float32, copy=True)
+    K[0, 2] = width - 1 - K[0, 2]
+    return K
+
+
+def mirror_poses(poses: np.ndarray) -> np.ndarray:
+    """[...,4,4] rigid transforms expressed in x-mirrored camera frames: M T M, M = diag(-1,1,1,1)."""
+    return (_MIRROR_X @ np.asarray(poses, np.float32) @ _MIRROR_X).astype(np.float32)
+
+
+def stereo_transform_np(side_sign: float, flip_sign: float, baseline: float = STEREO_BASELINE) -> np.ndarray:
+    """[4,4] target -> stereo-partner transform, a pure x translation (SPEC §1).
+
+    T = I with T[0,3] = side_sign * flip_sign * baseline; side_sign is -1 for a left-camera target,
+    flip_sign is -1 for a flipped sample. Numpy twin of ``fmdepth_jax.geometry.stereo_transform``.
+    """
+    T = np.eye(4, dtype=np.float32)
+    T[0, 3] = np.float32(side_sign) * np.float32(flip_sign) * np.float32(baseline)
+    return T
+
+
+# ----------------------------------------------------------------------------------------------
+# Colour jitter (numpy/OpenCV; same semantics as torchvision's ColorJitter on float images)
+# ----------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class JitterParams:
+    """One draw of colour-jitter parameters; ``order`` is a permutation of (0,1,2,3) naming the
+    sequence in which brightness (0), contrast (1), saturation (2) and hue (3) are applied, drawn
+    at random like the reference's ColorJitter."""
+
+    brightness: float = 1.0
+    contrast: float = 1.0
+    saturation: float = 1.0
+    hue: float = 0.0
+    order: tuple[int, ...] = (0, 1, 2, 3)
+
+
+def greyscale(images: np.ndarray) -> np.ndarray:
+    """[...,3] RGB -> [...] luma with the ITU-R 601 weights."""
+    return images @ _GREY_WEIGHTS
+
+
+def adjust_brightness(images: np.ndarray, factor: float) -> np.ndarray:
+    """[...,H,W,3] in [0,1]: multiply by ``factor``, clip to [0,1]."""
+    return np.clip(images * np.float32(factor), 0.0, 1.0)
+
+
+def adjust_contrast(images: np.ndarray, factor: float) -> np.ndarray:
+    """[F,H,W,3] in [0,1]: blend each frame with the mean of its own greyscale image, clip."""
+    mean = greyscale(images).mean(axis=(-2, -1), keepdims=True)[..., None]
+    f = np.float32(factor)
+    return np.clip(f * images + (1.0 - f) * mean, 0.0, 1.0)
+
+
+def adjust_saturation(images: np.ndarray, factor: float) -> np.ndarray:
+    """[...,H,W,3] in [0,1]: blend each pixel with its greyscale value, clip."""
+    grey = greyscale(images)[..., None]
+    f = np.float32(factor)
+    return np.clip(f * images + (1.0 - f) * grey, 0.0, 1.0)
+
+
+def adjust_hue(images: np.ndarray, shift: float) -> np.ndarray:
+    """[...,H,W,3] in [0,1]: rotate the HSV hue by ``shift`` turns (shift in [-0.5, 0.5]).
+
+    OpenCV converts float RGB to H in degrees [0,360), S and V in [0,1]; the pixels of every frame
+    are stacked into one tall image so that one conversion handles them all.
+    """
+    shape = images.shape
+    tall = np.ascontiguousarray(images.reshape(-1, shape[-2], 3), dtype=np.float32)
+    hsv = cv2.cvtColor(tall, cv2.COLOR_RGB2HSV)
+    hsv[..., 0] = np.mod(hsv[..., 0] + np.float32(shift * 360.0), 360.0)
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    return np.clip(rgb, 0.0, 1.0).reshape(shape)
+
+
+def color_jitter(images: np.ndarray, params: JitterParams) -> np.ndarray:
+    """Applies one parameter draw identically to every frame of [F,H,W,3] float32 in [0,1]."""
+    ops = (
+        lambda x: adjust_brightness(x, params.brightness),
+        lambda x: adjust_contrast(x, params.contrast),
+        lambda x: adjust_saturation(x, params.saturation),
+        lambda x: adjust_hue(x, params.hue),
+    )
+    out = images.astype(np.float32)
+    for i in params.order:
+        out = ops[i](out)
+    return out.astype(np.float32)
+
+
+def draw_augmentation(
+    rng: np.random.Generator, flip_prob: float = 0.5, jitter_prob: float = 0.5
+) -> tuple[bool, JitterParams | None]:
+    """One draw for a sample: (flip?, jitter parameters or None).
+
+    Every number is always drawn, in a fixed order, so that changing a probability does not shift
+    the random stream of the other decisions.
+    """
+    u_flip, u_jitter = rng.random(2)
+    params = JitterParams(
+        brightness=float(rng.uniform(*BRIGHTNESS_RANGE)),
+        contrast=float(rng.uniform(*CONTRAST_RANGE)),
+        saturation=float(rng.uniform(*SATURATION_RANGE)),
+        hue=float(rng.uniform(*HUE_RANGE)),
+        order=tuple(int(i) for i in rng.permutation(4)),
+    )
+    return bool(u_flip < flip_prob), (params if u_jitter < jitter_prob else None)
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-sample stages
+# ----------------------------------------------------------------------------------------------
+def _check_sample(sample: dict[str, Any], num_frames: int, record: Any) -> None:
+    """Raises a ValueError naming the key and shape when a source returns a malformed sample."""
+    images = np.asarray(sample.get("images"))
+    if images.ndim != 4 or images.shape[0] != num_frames or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(
+            f"source.load({record!r}) returned 'images' {images.dtype} {images.shape}; expected uint8 "
+            f"[F={num_frames},H,W,3] in the order of source.frame_ids (see CONTRACT 'Data samples')."
+        )
+    for key in ("K_norm", "side_sign"):
+        if key not in sample:
+            raise ValueError(f"source.load({record!r}) returned no '{key}' (required by CONTRACT 'Data samples').")
+    if np.shape(sample["K_norm"]) != (3, 3):
+        raise ValueError(
+            f"source.load({record!r}) returned 'K_norm' of shape {np.shape(sample['K_norm'])}; expected [3,3]."
+        )
+    if "poses_gt" in sample and np.shape(sample["poses_gt"]) != (num_frames - 1, 4, 4):
+        raise ValueError(
+            f"source.load({record!r}) returned 'poses_gt' of shape {np.shape(sample['poses_gt'])}; "
+            f"expected [F-1={num_frames - 1},4,4] (target -> source for frame_ids[1:])."
+        )
+
+
+def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[dict[str, Any], int]:
+    """Loads the sample at ``position``; returns (sample, number of unreadable samples replaced).
+
+    An unreadable sample (``load`` returns None or raises OSError) is an error unless
+    ``skip_unreadable``, in which case the next positions of the source are tried in turn, so that
+    batches keep their size and the stream stays deterministic and independent of worker count.
+    """
+    n = len(source)
+    for attempt in range(_MAX_SUBSTITUTIONS if skip_unreadable else 1):
+        pos = (position + attempt) % n
+        record = source[pos]
+        try:
+            sample = source.load(record)
+            error = None
+        except OSError as e:  # missing or truncated file
+            if not skip_unreadable:
+                raise
+            sample, error = None, e
+        if sample is not None:
+            if attempt:
+                logging.warning("pipeline: replaced %d unreadable sample(s) before position %d", attempt, pos)
+            return sample, attempt
+        if not skip_unreadable:
+            raise ValueError(
+                f"source.load({record!r}) at position {pos} returned None (unreadable sample); fix the "
+                "file or pass skip_unreadable=True to replace it by the next readable sample."
+            )
+        logging.warning(
+            "pipeline: unreadable sample at position %d (%r): %s", pos, record, error or "load returned None"
+        )
+    raise RuntimeError(
+        f"{_MAX_SUBSTITUTIONS} consecutive samples from position {position} of the source are unreadable; "
+        "the data folder is probably incomplete or the source points at the wrong place."
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class LoadAndResize(grain.transforms.Map):
+    """position -> sample with uint8 frames resized to the loss and pose resolutions."""
+
+    source: Any
+    height: int
+    width: int
+    pose_height: int
+    pose_width: int
+    keep_gt_native: bool = False
+    skip_unreadable: bool = False
+
+    def map(self, position: int) -> dict[str, Any]:
+        frame_ids = tuple(self.source.frame_ids)
+        sample, num_replaced = load_sample(self.source, int(position), skip_unreadable=self.skip_unreadable)
+        _check_sample(sample, len(frame_ids), position)
+        native = np.asarray(sample["images"])
+        out = {
+            "images": resize_frames(native, self.height, self.width),
+            "pose_images": resize_frames(native, self.pose_height, self.pose_width),
+            "K": pixel_intrinsics(sample["K_norm"], self.height, self.width),
+            "side_sign": np.float32(sample["side_sign"]),
+            "index": np.int64(sample.get("index", position)),
+        }
+        for key in ("depth_gt", "textureless"):
+            if key in sample and sample[key] is not None:
+                value = np.asarray(sample[key], np.float32 if key == "depth_gt" else np.bool_)
+                out[key] = value.copy() if self.keep_gt_native else resize_nearest(value, self.height, self.width)
+        if "poses_gt" in sample and sample["poses_gt"] is not None:
+            out["poses_gt"] = np.asarray(sample["poses_gt"], np.float32)
+        if self.skip_unreadable:
+            out["num_unreadable"] = np.int32(num_replaced)
+        if "s" in frame_ids:
+            out["has_stereo"] = True
+        return out
+
+
+def finalize_sample(element: dict[str, Any], flip: bool, jitter: JitterParams | None) -> dict[str, Any]:
+    """Applies one augmentation decision to a resized sample and builds its batch entry.
+
+    The flip mirrors every frame, the ground truth and the geometry (K, stereo sign, poses), and
+    applies to both ``images`` and the network inputs; the colour jitter only to the inputs.
+    """
+    images = element["images"].astype(np.float32) / np.float32(255.0)
+    pose_images = element["pose_images"].astype(np.float32) / np.float32(255.0)
+    K = element["K"]
+    out: dict[str, Any] = {}
+    if flip:
+        images = np.ascontiguousarray(images[:, :, ::-1])
+        pose_images = np.ascontiguousarray(pose_images[:, :, ::-1])
+        K = mirror_intrinsics(K, images.shape[2])
+    for key in ("depth_gt", "textureless"):
+        if key in element:
+            out[key] = np.ascontiguousarray(element[key][:, ::-1]) if flip else element[key]
+    if "poses_gt" in element:
+        out["poses_gt"] = mirror_poses(element["poses_gt"]) if flip else element["poses_gt"]
+    out["images"] = images
+    out["images_aug"] = color_jitter(images, jitter) if jitter is not None else images.copy()
+    out["pose_images_aug"] = color_jitter(pose_images, jitter) if jitter is not None else pose_images
+    out["K"] = K.astype(np.float32)
+    flip_sign = -1.0 if flip else 1.0
+    if element.get("has_stereo", False):
+        out["stereo_T"] = stereo_transform_np(element["side_sign"], flip_sign)
+    out["flip"] = np.float32(1.0 if flip else 0.0)
+    out["index"] = element["index"]
+    if "num_unreadable" in element:
+        out["num_unreadable"] = element["num_unreadable"]
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Augment(grain.transforms.RandomMap):
+    """Random flip and colour jitter of SPEC §4, one draw per sample from grain's per-element rng."""
+
+    flip_prob: float = 0.5
+    jitter_prob: float = 0.5
+
+    def random_map(self, element: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        flip, jitter = draw_augmentation(rng, self.flip_prob, self.jitter_prob)
+        return finalize_sample(element, flip, jitter)
+
+
+class NoAugment(grain.transforms.Map):
+    """Evaluation path: the same batch entry without flip or jitter."""
+
+    def map(self, element: dict[str, Any]) -> dict[str, Any]:
+        return finalize_sample(element, False, None)
+
+
+def stack_batch(samples: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Stacks per-sample dicts into a batch dict, naming the key whose shapes disagree."""
+    batch = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        shapes = {np.shape(v) for v in values}
+        if len(shapes) > 1:
+            raise ValueError(
+                f"batch key '{key}' has different shapes {sorted(shapes)} within one batch; native-size "
+                "ground truth (keep_gt_native=True) of a source with mixed image sizes needs batch_size=1."
+            )
+        batch[key] = np.stack(values)
+    return batch
+
+
+# ----------------------------------------------------------------------------------------------
+# Datasets
+# ----------------------------------------------------------------------------------------------
+def process_seed(seed: int, process_index: int) -> int:
+    """Seed of one process's pipeline: distinct per process so that augmentation draws of the same
+    position in different process slices are independent."""
+    return int(np.random.SeedSequence([int(seed), int(process_index)]).generate_state(1)[0])
+
+
+def make_map_dataset(
+    source: Any,
+    *,
+    height: int,
+    width: int,
+    pose_height: int,
+    pose_width: int,
+    batch_size: int,
+    seed: int,
+    shuffle: bool = True,
+    repeat: bool = True,
+    num_epochs: int | None = None,
+    augment: bool = True,
+    process_index: int = 0,
+    process_count: int = 1,
+    skip_unreadable: bool = False,
+    keep_gt_native: bool = False,
+    flip_prob: float = 0.5,
+    jitter_prob: float = 0.5,
+) -> grain.MapDataset:
+    """Random-access dataset of batches (element i = batch i of this process); see ``make_dataset``."""
+    if not 0 <= process_index < process_count:
+        raise ValueError(f"process_index={process_index} must lie in [0, process_count={process_count}).")
+    if batch_size < 1:
+        raise ValueError(f"batch_size={batch_size} must be positive (it is the per-process batch size).")
+    local = len(range(process_index, len(source), process_count))
+    if local == 0:
+        raise ValueError(
+            f"the source has {len(source)} samples, too few for process {process_index} of {process_count}."
+        )
+    if not repeat and local < batch_size:
+        raise ValueError(
+            f"process {process_index} holds {local} samples, fewer than batch_size={batch_size}; with "
+            "drop_remainder and repeat=False it would yield no batch. Lower batch_size or set repeat=True."
+        )
+    ds = grain.MapDataset.range(len(source))[process_index::process_count]
+    ds = ds.seed(process_seed(seed, process_index))
+    if shuffle:
+        ds = ds.shuffle()
+    if repeat:
+        ds = ds.repeat(num_epochs)
+    ds = ds.map(
+        LoadAndResize(
+            source=source,
+            height=height,
+            width=width,
+            pose_height=pose_height,
+            pose_width=pose_width,
+            keep_gt_native=keep_gt_native,
+            skip_unreadable=skip_unreadable,
+        )
+    )
+    ds = ds.random_map(Augment(flip_prob, jitter_prob)) if augment else ds.map(NoAugment())
+    return ds.batch(batch_size, drop_remainder=True, batch_fn=stack_batch)
+
+
+def _worker_init(worker_index: int, worker_count: int) -> None:
+    """Grain worker start-up: one OpenCV thread per worker process, so workers do not oversubscribe."""
+    del worker_index, worker_count
+    cv2.setNumThreads(1)
+
+
+def make_dataset(
+    source: Any,
+    *,
+    height: int,
+    width: int,
+    pose_height: int,
+    pose_width: int,
+    batch_size: int,
+    seed: int,
+    shuffle: bool = True,
+    repeat: bool = True,
+    num_epochs: int | None = None,
+    augment: bool = True,
+    process_index: int = 0,
+    process_count: int = 1,
+    num_workers: int = 0,
+    skip_unreadable: bool = False,
+    keep_gt_native: bool = False,
+    flip_prob: float = 0.5,
+    jitter_prob: float = 0.5,
+    read_threads: int = 2,
+    prefetch_batches: int = 4,
+) -> grain.IterDataset:
+    """Iterable dataset of batch dicts (module docstring) for one process.
+
+    Args:
+      source: random-access source (``__len__``, ``__getitem__``, ``load``, ``frame_ids``).
+      height, width: resolution of ``images``/``images_aug``/``K`` (losses and depth network).
+      pose_height, pose_width: resolution of ``pose_images_aug``.
+      batch_size: per-process batch size; incomplete batches are dropped.
+      seed: pipeline seed (shuffle and augmentation); combined with ``process_index``.
+      shuffle, repeat, num_epochs: epoch handling (``num_epochs=None`` repeats forever).
+      augment: flip and colour jitter (SPEC §4) with probabilities ``flip_prob``/``jitter_prob``.
+      process_index, process_count: this process's slice ``[process_index::process_count]``.
+      num_workers: grain worker processes (0 = threads of this process only).
+      skip_unreadable: replace unreadable samples by the next readable ones (counted in
+        ``num_unreadable``) instead of failing.
+      keep_gt_native: keep ``depth_gt``/``textureless`` at the source's size (evaluation).
+      read_threads, prefetch_batches: threads and batch buffer of each reading process.
+    Returns:
+      A ``grain.IterDataset``; ``iter(ds)`` has ``get_state()``/``set_state(state)``, and a restored
+      iterator yields exactly the batches that followed the saved state.
+    """
+    ds = make_map_dataset(
+        source,
+        height=height,
+        width=width,
+        pose_height=pose_height,
+        pose_width=pose_width,
+        batch_size=batch_size,
+        seed=seed,
+        shuffle=shuffle,
+        repeat=repeat,
+        num_epochs=num_epochs,
+        augment=augment,
+        process_index=process_index,
+        process_count=process_count,
+        skip_unreadable=skip_unreadable,
+        keep_gt_native=keep_gt_native,
+        flip_prob=flip_prob,
+        jitter_prob=jitter_prob,
+    )
+    it_ds = ds.to_iter_dataset(
+        grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=max(prefetch_batches, read_threads))
+    )
+    if num_workers > 0:
+        it_ds = it_ds.mp_prefetch(
+            grain.MultiprocessingOptions(
+                num_workers=num_workers, per_worker_buffer_size=max(1, prefetch_batches // num_workers)
+            ),
+            worker_init_fn=_worker_init,
+        )
+    return it_ds
+
+
+# ----------------------------------------------------------------------------------------------
+# Global arrays
+# ----------------------------------------------------------------------------------------------
+def to_global_batch(batch: dict[str, np.ndarray], mesh: Any, data_axis: str = "data") -> dict[str, Any]:
+    """This process's batch -> global ``jax.Array``s sharded ``P(data_axis)`` on the leading axis.
+
+    Each process passes the rows it loaded (its process slice); the global batch is their
+    concatenation in process order. The local batch must split evenly over this process's devices.
+    64-bit leaves (``index``) become 32-bit unless ``jax_enable_x64`` is set, as for any jax array.
+    """
+    # Imported here so that grain worker processes, which import this module, never load jax.
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    if data_axis not in mesh.axis_names:
+        raise ValueError(f"mesh axes {mesh.axis_names} have no '{data_axis}' axis; build the mesh with it.")
+    sharding = NamedSharding(mesh, P(data_axis))
+    out = {}
+    for key, value in batch.items():
+        local = np.asarray(value)
+        try:
+            out[key] = jax.make_array_from_process_local_data(sharding, local)
+        except ValueError as e:
+            raise ValueError(
+                f"batch key '{key}' of local shape {local.shape} cannot be sharded over mesh axis "
+                f"'{data_axis}' of size {mesh.shape[data_axis]} ({jax.process_count()} process(es)); make the "
+                "per-process batch size a multiple of this process's devices on that axis."
+            ) from e
+    return out
