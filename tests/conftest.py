@@ -7,8 +7,16 @@ can build a ('data',) mesh in-process; single-device code is unaffected (it runs
 import os
 import pathlib
 
+import tempfile
+
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Several tests compile the same programs (e.g. train() run twice for the resume test, and the
+# subprocesses of the multi-process tests): a persistent compilation cache shared by the whole
+# session (and its subprocesses, which inherit the environment) compiles each of them once.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "fmdepth_jax_test_jit_cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import pytest  # noqa: E402
 

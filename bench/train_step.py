@@ -1,0 +1,127 @@
+"""Benchmark of one training step of the paper configuration; prints one JSON line.
+
+ResNet-50 DepthNet and FeatureNet (frozen), ResNet-18 PoseNet, MS (two temporal sources + stereo),
+global batch 2, 192x640 by default (``--height 320 --width 1024`` on a GPU).
+
+    python bench/train_step.py [--height 192 --width 640 --batch 2 --steps 3 --dtype float32]
+
+Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that
+achieves, the FLOP/s of a large float32 matmul in the same process (the machine's practical peak),
+and peak RSS. Reference point for the authors' PyTorch code on the project's 2-core CPU:
+48.5 s per step at 192x640, batch 2, MS (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fmdepth_jax import config_base, geometry, parallel, training  # noqa: E402
+
+PYTORCH_REFERENCE_S_PER_STEP = 48.5  # measured on the project's 2-core CPU, 192x640, batch 2, MS
+
+
+def matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
+    a = jnp.ones((n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f(a).block_until_ready()
+        times.append(time.perf_counter() - t)
+    return 2 * n**3 / float(np.median(times))
+
+
+def random_batch(batch: int, height: int, width: int, pose_h: int, pose_w: int, frames: int) -> dict:
+    rng = np.random.default_rng(0)
+    images = rng.random((batch, frames, height, width, 3), dtype=np.float32)
+    K = np.asarray(geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, height, width), np.float32)
+    stereo = np.tile(np.eye(4, dtype=np.float32), (batch, 1, 1))
+    stereo[:, 0, 3] = -0.015
+    pose = rng.random((batch, frames, pose_h, pose_w, 3), dtype=np.float32)
+    return {"images": images, "images_aug": images, "pose_images_aug": pose,
+            "K": np.tile(K, (batch, 1, 1)), "stereo_T": stereo}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--height", type=int, default=192)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--pose_height", type=int, default=192)
+    parser.add_argument("--pose_width", type=int, default=640)
+    parser.add_argument("--batch", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    parser.add_argument("--depth_layers", type=int, default=50)
+    parser.add_argument("--feature_layers", type=int, default=50)
+    parser.add_argument("--feature_mode", default="frozen", choices=["frozen", "joint"])
+    args = parser.parse_args()
+
+    config = config_base.base_config()
+    config.data.height, config.data.width = args.height, args.width
+    config.data.pose_height, config.data.pose_width = args.pose_height, args.pose_width
+    config.model.depth_layers, config.model.feature_layers = args.depth_layers, args.feature_layers
+    config.model.dtype = args.dtype
+    config.train.feature_mode = args.feature_mode
+    nets = training.build_networks(config)
+    rng = jax.random.PRNGKey(0)
+    params, stats = jax.jit(lambda r: training.init_variables(
+        nets, r, args.height, args.width, args.pose_height, args.pose_width))(rng)
+    tx, schedule = training.make_optimizer(config, 1000, params)
+    mesh = parallel.make_data_mesh()
+    state = jax.device_put(training.create_state(params, stats, tx, rng), parallel.replicated(mesh))
+    step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+    batch = parallel.to_global(random_batch(args.batch, args.height, args.width, args.pose_height,
+                                            args.pose_width, len(config.data.frame_ids)), mesh)
+
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+
+    times = []
+    for _ in range(args.steps + 1):  # the first call includes transfers and allocation: dropped
+        t = time.perf_counter()
+        state, metrics = compiled(state, batch)
+        jax.block_until_ready(metrics)
+        times.append(time.perf_counter() - t)
+    step_s = float(np.median(times[1:]))
+    peak = matmul_flops_per_second()
+    result = {
+        "bench": "train_step",
+        "device": jax.devices()[0].device_kind,
+        "num_devices": jax.device_count(),
+        "config": {"height": args.height, "width": args.width, "batch": args.batch,
+                   "depth_layers": args.depth_layers, "feature_layers": args.feature_layers,
+                   "pose_layers": 18, "mode": "MS", "dtype": args.dtype, "feature_mode": args.feature_mode},
+        "compile_seconds": round(compile_s, 2),
+        "step_seconds": round(step_s, 3),
+        "step_seconds_all": [round(t, 3) for t in times[1:]],
+        "images_per_second": round(args.batch / step_s, 3),
+        "gflop_per_step": round(flops / 1e9, 1),
+        "achieved_gflops": round(flops / step_s / 1e9, 1),
+        "matmul_gflops": round(peak / 1e9, 1),
+        "achieved_fraction_of_matmul": round(flops / step_s / peak, 3),
+        "pytorch_reference_step_seconds": PYTORCH_REFERENCE_S_PER_STEP,
+        "speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "loss": float(metrics["total"]),
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+"""Evaluate a trained model: depth on the configured test split (plus trivial baselines).
+
+    python evaluate.py --config=configs/synthetic.py --workdir=runs/synthetic
+    python evaluate.py --config=configs/featdepth_kitti.py:ms --workdir=runs/ms --checkpoint=runs/ms/checkpoints
+
+Prints a table in the layout of SPEC §7 and writes results.json and pictures into the workdir.
+"""
+
+from absl import app, flags, logging
+from ml_collections import config_flags
+
+from fmdepth_jax.evaluation import run as eval_run
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Run folder (checkpoints are read from it; "
+                               "results.json is written into it).")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Checkpoint folder to evaluate instead of "
+                                  "<workdir>/checkpoints (its latest step).")
+_BASELINES = flags.DEFINE_bool("baselines", True, "Also print the constant-map and layout-prior rows.")
+flags.mark_flags_as_required(["config", "workdir"])
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    logging.set_verbosity(logging.WARNING)
+    eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
+                                 baselines=_BASELINES.value)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,93 @@
+"""The full set of run-config fields with their defaults; experiment files in configs/ start here.
+
+Every field a run reads exists here, so `--config.a.b=value` on a field that does not exist fails
+loudly (the config is locked by the entry points).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+
+def base_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    c.distributed = False  # True: jax.distributed.initialize() (also auto-detected from cluster env vars)
+    c.init_from = ""  # a workdir, checkpoint folder or converted .msgpack to initialise params from
+
+    c.data = d = ml_collections.ConfigDict()
+    d.name = "synthetic"  # synthetic | kitti_raw | kitti_odom
+    d.root = ""  # KITTI data root (raw: the folder holding the date folders; odometry: the one with sequences/)
+    d.split_dir = ""  # folder with train_files.txt / val_files.txt / test_files.txt
+    d.train_split = "train_files.txt"
+    d.val_split = "val_files.txt"
+    d.test_split = "test_files.txt"
+    # Split lines given inline (tuples of "date/drive frame side" strings) instead of split files.
+    d.train_lines = ()
+    d.val_lines = ()
+    d.test_lines = ()
+    d.image_ext = "auto"
+    d.height = 192
+    d.width = 640
+    d.pose_height = 192
+    d.pose_width = 640
+    d.frame_ids = (0, -1, 1, "s")
+    d.num_train = 2000  # synthetic only: number of training samples (world seeds x frames)
+    d.num_val = 32
+    d.num_test = 64
+    d.num_workers = 0
+    d.augment = True
+    d.skip_unreadable = False
+
+    c.model = m = ml_collections.ConfigDict()
+    m.depth_layers = 50
+    m.pose_layers = 18
+    m.feature_layers = 50
+    m.depth_decoder = "featdepth"  # featdepth | monodepth2
+    m.dtype = "float32"  # float32 | bfloat16 (compute dtype of DepthNet; params stay float32)
+    m.depth_kwargs = ml_collections.ConfigDict()
+    m.pose_kwargs = ml_collections.ConfigDict()
+    m.feature_kwargs = ml_collections.ConfigDict()
+    m.init_imagenet = ""  # torchvision ResNet .pth/.safetensors/.npz for the encoders ("" = random)
+
+    c.loss = l = ml_collections.ConfigDict()
+    l.automask = ml_collections.config_dict.placeholder(bool)  # None: on for M, off for MS (SPEC §3)
+    l.smoothness = "featdepth"  # featdepth | monodepth2 | none
+    l.smooth_orders = (1, 2)
+    l.smooth_weight = 1e-3
+    l.use_photometric = True
+    l.use_feature_metric = True
+    l.fm_weight = 1e-3
+    l.use_robust_l1 = True
+    l.ssim_weight = 0.85
+    l.dis_weight = 1e-3  # alpha of L_dis (FeatureNet)
+    l.cvt_weight = 1e-3  # beta of L_cvt (FeatureNet)
+
+    c.train = t = ml_collections.ConfigDict()
+    t.num_steps = 1000
+    t.batch_size = 2  # global: per-device batch x devices
+    t.lr = 1e-4
+    t.warmup_steps = 500
+    t.lr_decay_epochs = (20, 30)
+    t.lr_decay_factor = 0.5
+    t.grad_clip = 35.0
+    t.feature_mode = "frozen"  # frozen (pre-trained, BN frozen too) | joint | autoencoder (pre-training)
+    t.feature_init = ""  # pre-trained FeatureNet (a workdir or .msgpack) for feature_mode=frozen
+    t.log_every = 10
+    t.image_every = 200
+    t.checkpoint_every = 500
+    t.val_every = 500
+    t.val_batches = 4
+    t.keep_checkpoints = 3
+    t.keep_best = 1
+    t.max_consecutive_nonfinite = 20
+    t.async_checkpoints = True
+
+    c.eval = e = ml_collections.ConfigDict()
+    e.at_end = True  # train.py evaluates the final model on the test split
+    e.batch_size = 8
+    e.stereo_scale = 36.0  # metric depth = 36 x predicted with the nominal 0.015 baseline
+    e.median_scaling = True
+    e.refine_steps = 0  # online refinement steps per test sample (SPEC §5: 20); 0 = off
+    e.odometry_sequences = ()
+    return c

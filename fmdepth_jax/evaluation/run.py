@@ -1,0 +1,205 @@
+"""Depth evaluation of a trained model on a test split, with the trivial baselines beside it.
+
+Used by ``train.py`` at the end of a run and by ``evaluate.py``. Predictions are jitted and
+batched; metrics are host-side numpy (``evaluation.depth``).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from fmdepth_jax.evaluation import depth as depth_eval
+
+# Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
+MAX_EVAL_DEPTH = 80.0
+
+
+def _progress(done: int, total: int, start: float, what: str) -> None:
+    elapsed = time.time() - start
+    eta = elapsed / max(done, 1) * (total - done)
+    print(f"\r{what}: {done}/{total} images, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
+          end="" if done < total else "\n", flush=True)
+
+
+def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> dict[str, np.ndarray]:
+    """Loads the whole test split once (un-augmented): network inputs and native ground truth."""
+    from fmdepth_jax.data import make_source, pipeline
+
+    source = make_source(config.data, split)
+    d = config.data
+    dataset = pipeline.make_dataset(
+        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
+        batch_size=1, seed=0, shuffle=False, repeat=False, augment=False, keep_gt_native=True)
+    rows: dict[str, list] = {}
+    for batch in dataset:
+        for key in ("images", "depth_gt", "textureless", "K", "pose_images_aug", "images_aug",
+                    "stereo_T"):
+            if key in batch:
+                rows.setdefault(key, []).append(np.asarray(batch[key][0]))
+    if "depth_gt" not in rows:
+        raise FileNotFoundError(
+            f"the {split} split of data.name={d.name!r} has no ground-truth depth; for KITTI export "
+            f"it first (fmdepth_jax.data.kitti.export_eigen_gt) or point data.root at lidar data.")
+    return {k: np.stack(v) for k, v in rows.items()}
+
+
+def layout_prior(config: ml_collections.ConfigDict, shape: tuple[int, int], num: int = 256) -> np.ndarray:
+    """Per-pixel median of the training worlds' ground-truth depth, [H,W] (0 where never valid)."""
+    from fmdepth_jax.data import make_source
+
+    source = make_source(config.data, "train")
+    step = max(1, len(source) // num)
+    maps = []
+    for i in range(0, len(source), step)[:num]:
+        sample = source.load(source[i])
+        if sample is None or "depth_gt" not in sample:
+            continue
+        gt = sample["depth_gt"].astype(np.float32)
+        if gt.shape != shape:
+            import cv2
+
+            gt = cv2.resize(gt, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+        maps.append(np.where(gt > 0, gt, np.nan))
+    if not maps:
+        raise ValueError("the training split has no ground-truth depth for a layout prior")
+    with np.errstate(all="ignore"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            prior = np.nanmedian(np.stack(maps), axis=0)
+    return np.nan_to_num(prior, nan=0.0).astype(np.float32)
+
+
+def predict_test_depths(nets, params, batch_stats, images: np.ndarray, batch_size: int) -> np.ndarray:
+    """Depth [N,H,W] for target images [N,H,W,3], predicted in jitted batches (the last one padded)."""
+    from fmdepth_jax.training import predict_depth
+
+    predict = jax.jit(lambda p, s, x: predict_depth(nets, p, s, x))
+    out = []
+    start = time.time()
+    n = images.shape[0]
+    for i in range(0, n, batch_size):
+        chunk = images[i:i + batch_size]
+        pad = batch_size - chunk.shape[0]
+        if pad:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
+        out.append(np.asarray(predict(params, batch_stats, jnp.asarray(chunk)))[:batch_size - pad])
+        _progress(min(i + batch_size, n), n, start, "predicting")
+    return np.concatenate(out)
+
+
+def _resize_depth(depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Resizes predicted depth by its disparity (bilinear, as the benchmark does)."""
+    if depth.shape == tuple(shape):
+        return depth
+    return depth_eval.disparity_to_depth(depth_eval.resize_disparity_to_gt(1.0 / depth, shape))
+
+
+def depth_results(gts: np.ndarray, preds: np.ndarray, *, textureless: np.ndarray | None = None,
+                  stereo_scale: float | None = None, crop: str | None = None) -> dict[str, dict]:
+    """Metrics under median scaling (and a fixed stereo scale when given), overall and textureless."""
+    preds = [_resize_depth(p, g.shape) for p, g in zip(preds, gts)]
+    results = {"median": depth_eval.evaluate_depth(list(gts), preds, median_scaling=True, crop=crop,
+                                                   max_depth=MAX_EVAL_DEPTH)}
+    if stereo_scale:
+        results["stereo_scale"] = depth_eval.evaluate_depth(
+            list(gts), preds, median_scaling=False, scale=stereo_scale, crop=crop,
+            max_depth=MAX_EVAL_DEPTH)
+    if textureless is not None:
+        masked = [np.where(m, g, 0.0) for g, m in zip(gts, textureless)]
+        keep = [i for i, g in enumerate(masked) if np.count_nonzero((g > 1e-3) & (g < MAX_EVAL_DEPTH)) > 10]
+        if keep:
+            results["median_textureless"] = depth_eval.evaluate_depth(
+                [masked[i] for i in keep], [preds[i] for i in keep], median_scaling=True, crop=crop,
+                max_depth=MAX_EVAL_DEPTH)
+    return results
+
+
+def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathlib.Path, *,
+                        nets=None, state: dict | None = None, checkpoint: str | None = None,
+                        baselines: bool = True) -> dict[str, Any]:
+    """Evaluates depth on the test split, prints the table and writes ``results.json``.
+
+    ``state`` (a training state) is used when given, else the latest checkpoint of ``checkpoint``
+    or ``workdir``.
+    """
+    from fmdepth_jax import checkpointing, training
+
+    workdir = pathlib.Path(workdir)
+    nets = nets or training.build_networks(config)
+    if state is None:
+        directory = pathlib.Path(checkpoint) if checkpoint else workdir / "checkpoints"
+        raw = checkpointing.Checkpointer(directory, async_save=False).restore_raw()
+        params, batch_stats = raw["params"], raw["batch_stats"]
+    else:
+        params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
+
+    test = collect_test_set(config, "test")
+    gts = test["depth_gt"]
+    target_images = test["images"][:, 0]
+    preds = predict_test_depths(nets, params, batch_stats, target_images, config.eval.batch_size)
+    crop = "garg" if config.data.name.startswith("kitti") else None
+    stereo_scale = config.eval.stereo_scale if nets.stereo else None
+    textureless = test.get("textureless")
+
+    settings: dict[str, dict] = {}
+    model_results = depth_results(gts, preds, textureless=textureless, stereo_scale=stereo_scale,
+                                  crop=crop)
+    settings["model (median scaling)"] = model_results["median"]
+    if "stereo_scale" in model_results:
+        settings[f"model (x{stereo_scale:g} stereo scale)"] = model_results["stereo_scale"]
+    if "median_textureless" in model_results:
+        settings["model, textureless pixels"] = model_results["median_textureless"]
+    if baselines:
+        constant = np.ones_like(gts)
+        settings["constant depth (median scaling)"] = depth_results(gts, constant, crop=crop)["median"]
+        try:
+            prior = layout_prior(config, gts.shape[1:])
+            prior_maps = np.repeat(np.where(prior > 0, prior, MAX_EVAL_DEPTH)[None], len(gts), axis=0)
+            settings["layout prior (median scaling)"] = depth_results(gts, prior_maps, crop=crop)["median"]
+        except ValueError:
+            pass
+    table = depth_eval.format_depth_table(settings)
+    print("\nDepth on the test split (%d images)\n%s" % (len(gts), table), flush=True)
+    abs_model = settings["model (median scaling)"]["abs_rel"]
+    if "constant depth (median scaling)" in settings:
+        ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
+        print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
+    results = {"depth": settings, "num_test_images": int(len(gts))}
+    _write_pictures(workdir, target_images, preds, gts)
+    if jax.process_index() == 0:
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / "results.json").write_text(json.dumps(results, indent=2))
+        print(f"wrote {workdir / 'results.json'}", flush=True)
+    return results
+
+
+def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray, gts: np.ndarray,
+                    count: int = 4) -> None:
+    """A few rows of image | predicted disparity | ground-truth disparity as ``depth_examples.png``."""
+    if jax.process_index() != 0:
+        return
+    import cv2
+
+    from fmdepth_jax import viz
+
+    rows = []
+    for i in range(min(count, len(images))):
+        gt_disp = np.where(gts[i] > 0, 1.0 / np.maximum(gts[i], 1e-3), 0.0)
+        pred = _resize_depth(preds[i], gts[i].shape)
+        h, w = images[i].shape[:2]
+        cells = [images[i], viz.colorize_disparity(1.0 / pred), viz.colorize_disparity(gt_disp)]
+        cells = [cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_NEAREST) for c in cells]
+        rows.append(np.concatenate(cells, axis=1))
+    picture = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
+    workdir.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(workdir / "depth_examples.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))

@@ -1,0 +1,62 @@
+"""Metric writers: a JSONL file of scalars and TensorBoard event files (scalars and images).
+
+Only process 0 writes; on other processes every method is a no-op, so the training loop can call
+them unconditionally.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from typing import Mapping
+
+import jax
+import numpy as np
+
+
+class MetricWriter:
+    """Writes ``<workdir>/metrics.jsonl`` and TensorBoard events under ``<workdir>/tensorboard``."""
+
+    def __init__(self, workdir: str | pathlib.Path, *, tensorboard: bool = True):
+        self.active = jax.process_index() == 0
+        self._tb = None
+        self._jsonl = None
+        if not self.active:
+            return
+        workdir = pathlib.Path(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        # Line-buffered append: a crash loses at most the line being written, a resume continues.
+        self._jsonl = open(workdir / "metrics.jsonl", "a", buffering=1)
+        if tensorboard:
+            from tensorboardX import SummaryWriter  # imported lazily: optional at read time
+
+            self._tb = SummaryWriter(str(workdir / "tensorboard"))
+
+    def scalars(self, step: int, values: Mapping[str, float], prefix: str = "train") -> None:
+        if not self.active:
+            return
+        record = {"step": int(step), **{f"{prefix}/{k}": float(v) for k, v in values.items()}}
+        self._jsonl.write(json.dumps(record) + "\n")
+        if self._tb is not None:
+            for key, value in values.items():
+                self._tb.add_scalar(f"{prefix}/{key}", float(value), int(step))
+
+    def images(self, step: int, images: Mapping[str, np.ndarray]) -> None:
+        """``images``: name -> [H,W,3] float in [0,1] or uint8."""
+        if not self.active or self._tb is None:
+            return
+        for name, image in images.items():
+            image = np.asarray(image)
+            if image.dtype != np.uint8:
+                image = (np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
+            self._tb.add_image(name, image, int(step), dataformats="HWC")
+
+    def flush(self) -> None:
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        if self._jsonl is not None:
+            self._jsonl.close()
+        if self._tb is not None:
+            self._tb.close()

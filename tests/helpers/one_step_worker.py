@@ -1,0 +1,58 @@
+"""Runs one train step of the tiny synthetic config on a fixed global batch of 4 and saves params.
+
+    python one_step_worker.py OUT.npz NUM_PROCESSES PROCESS_ID PORT LOCAL_DEVICES
+
+With NUM_PROCESSES > 1 the processes join through jax.distributed on localhost (CPU collectives
+over gloo); each feeds only its own rows of the global batch.
+"""
+
+import os
+import sys
+
+out, num_processes, process_id, port, local_devices = (
+    sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
+os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={local_devices}"
+os.environ["JAX_PLATFORMS"] = "cpu"
+
+import importlib.util  # noqa: E402
+import pathlib  # noqa: E402
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fmdepth_jax import parallel, training  # noqa: E402
+
+if num_processes > 1:
+    parallel.maybe_initialize_distributed(True, coordinator_address=f"localhost:{port}",
+                                          num_processes=num_processes, process_id=process_id)
+
+config_file = pathlib.Path(__file__).resolve().parents[2] / "configs" / "synthetic.py"
+spec = importlib.util.spec_from_file_location("synthetic_config", config_file)
+module = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(module)
+config = module.get_config("tiny")
+
+from fmdepth_jax.data import make_source, pipeline  # noqa: E402
+
+nets = training.build_networks(config)
+d = config.data
+dataset = pipeline.make_dataset(make_source(d, "train"), height=d.height, width=d.width,
+                                pose_height=d.pose_height, pose_width=d.pose_width, batch_size=4,
+                                seed=0, shuffle=True, repeat=True, augment=True)
+global_batch = training.model_inputs(next(iter(dataset)), nets)
+rows = 4 // jax.process_count()
+local = {k: v[jax.process_index() * rows:(jax.process_index() + 1) * rows] for k, v in global_batch.items()}
+
+mesh = parallel.make_data_mesh()
+rng = jax.random.PRNGKey(0)
+params, stats = training.init_variables(nets, rng, d.height, d.width, d.pose_height, d.pose_width)
+tx, schedule = training.make_optimizer(config, 32, params)
+state = jax.device_put(training.create_state(params, stats, tx, rng), parallel.replicated(mesh))
+step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+new_state, metrics = step(state, parallel.to_global(local, mesh))
+flat = jax.tree_util.tree_flatten_with_path(jax.device_get(new_state["params"]))[0]
+if jax.process_index() == 0:
+    np.savez(out, **{jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat},
+             __loss=np.asarray(metrics["total"]), __devices=np.asarray(jax.device_count()))
+print(f"process {jax.process_index()}/{jax.process_count()}: {jax.device_count()} devices, "
+      f"loss {float(metrics['total']):.6f}", flush=True)

@@ -1,0 +1,41 @@
+"""Multi-process data parallelism: two processes x two CPU devices equal one process x four."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+WORKER = pathlib.Path(__file__).resolve().parent / "helpers" / "one_step_worker.py"
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _run(args, timeout=900):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("XLA_FLAGS", None)  # the worker sets its own device count
+    return subprocess.Popen([sys.executable, str(WORKER), *map(str, args)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.mark.slow
+def test_two_processes_match_one_process(tmp_path):
+    portpicker = pytest.importorskip("portpicker")
+    port = portpicker.pick_unused_port()
+    single = _run([tmp_path / "single.npz", 1, 0, port, 4])
+    out_single, _ = single.communicate(timeout=900)
+    assert single.returncode == 0, out_single[-3000:]
+    workers = [_run([tmp_path / "multi.npz", 2, i, port, 2]) for i in range(2)]
+    outs = [w.communicate(timeout=900)[0] for w in workers]
+    for w, out in zip(workers, outs):
+        assert w.returncode == 0, out[-3000:]
+    a = np.load(tmp_path / "single.npz")
+    b = np.load(tmp_path / "multi.npz")
+    assert int(a["__devices"]) == int(b["__devices"]) == 4
+    assert sorted(a.files) == sorted(b.files)
+    np.testing.assert_allclose(a["__loss"], b["__loss"], rtol=1e-5)
+    for key in a.files:
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=2e-5, err_msg=key)

@@ -1,0 +1,172 @@
+"""Training: the train step on the tiny synthetic config, schedule, resume, sharding, robustness."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import shutil
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fmdepth_jax import checkpointing, parallel, training
+from fmdepth_jax.data import make_source, pipeline
+
+CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
+
+
+def tiny_config(**overrides):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("synthetic_config", CONFIG_FILE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config = module.get_config("tiny")
+    config.eval.at_end = False
+    for key, value in overrides.items():
+        node = config
+        *path, last = key.split(".")
+        for part in path:
+            node = node[part]
+        node[last] = value
+    return config
+
+
+def batches(config, count, batch_size=None):
+    d = config.data
+    ds = pipeline.make_dataset(
+        make_source(d, "train"), height=d.height, width=d.width, pose_height=d.pose_height,
+        pose_width=d.pose_width, batch_size=batch_size or config.train.batch_size, seed=config.seed,
+        shuffle=True, repeat=True, augment=d.augment)
+    it = iter(ds)
+    return [next(it) for _ in range(count)]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """Networks, optimiser, a fresh state and the compiled single-device step, shared by the tests."""
+    config = tiny_config()
+    nets = training.build_networks(config)
+    d = config.data
+    rng = jax.random.PRNGKey(config.seed)
+    params, stats = training.init_variables(nets, rng, d.height, d.width, d.pose_height, d.pose_width)
+    tx, schedule = training.make_optimizer(config, 32, params)
+    state = training.create_state(params, stats, tx, rng)
+    step_fn = training.make_train_step(nets, tx, schedule)
+    traced = chex.assert_max_traces(step_fn, n=1)
+    jitted = jax.jit(traced)
+    data = [training.model_inputs(b, nets) for b in batches(config, 30)]
+    return dict(config=config, nets=nets, state=state, jitted=jitted, data=data, tx=tx,
+                schedule=schedule, step_fn=step_fn)
+
+
+def run_steps(setup, state, data):
+    metrics = []
+    for batch in data:
+        state, m = setup["jitted"](state, batch)
+        metrics.append(jax.device_get(m))
+    return state, metrics
+
+
+def test_schedule_warmup_and_halving():
+    schedule = training.learning_rate_schedule(1e-4, steps_per_epoch=100, warmup_steps=500,
+                                               decay_epochs=(20, 30))
+    np.testing.assert_allclose(schedule(0), 1e-4 / 3, rtol=1e-6)
+    np.testing.assert_allclose(schedule(250), 1e-4 / 3 + (1e-4 - 1e-4 / 3) * 0.5, rtol=1e-5)
+    np.testing.assert_allclose(schedule(500), 1e-4, rtol=1e-6)
+    np.testing.assert_allclose(schedule(1999), 1e-4, rtol=1e-6)
+    np.testing.assert_allclose(schedule(2000), 5e-5, rtol=1e-6)
+    np.testing.assert_allclose(schedule(3000), 2.5e-5, rtol=1e-6)
+
+
+def test_loss_goes_down_and_compiles_once(setup):
+    copy = jax.tree.map(jnp.array, setup["state"])
+    state, metrics = run_steps(setup, copy, setup["data"])
+    totals = np.array([m["total"] for m in metrics])
+    assert np.all(np.isfinite(totals))
+    first, last = totals[:5].mean(), totals[-5:].mean()
+    print(f"total loss: first 5 steps {first:.4f}, last 5 steps {last:.4f}")
+    assert last < first
+    assert int(state["step"]) == 30 and int(state["nonfinite"]) == 0
+
+
+def test_frozen_feature_net_is_untouched():
+    config = tiny_config(**{"train.feature_mode": "frozen"})
+    nets = training.build_networks(config)
+    d = config.data
+    rng = jax.random.PRNGKey(1)
+    params, stats = training.init_variables(nets, rng, d.height, d.width, d.pose_height, d.pose_width)
+    tx, schedule = training.make_optimizer(config, 32, params)
+    state = training.create_state(params, stats, tx, rng)
+    step = jax.jit(training.make_train_step(nets, tx, schedule))
+    new_state, _ = step(state, training.model_inputs(batches(config, 1)[0], nets))
+    chex.assert_trees_all_equal(new_state["params"]["feature"], params["feature"])
+    chex.assert_trees_all_equal(new_state["batch_stats"]["feature"], stats["feature"])
+    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(jnp.any(a != b)),
+                                           new_state["params"]["depth"], params["depth"]))
+    assert any(changed)
+
+
+def test_nan_batch_is_skipped_and_counted(setup):
+    state = jax.tree.map(jnp.array, setup["state"])
+    bad = dict(setup["data"][0])
+    bad["images"] = bad["images"].copy()
+    bad["images"][0, 1, 3, 4, 0] = np.nan
+    new_state, metrics = setup["jitted"](state, bad)
+    assert float(metrics["skipped"]) == 1.0
+    assert int(new_state["nonfinite"]) == 1
+    assert int(new_state["step"]) == 1
+    chex.assert_trees_all_equal(new_state["params"], state["params"])
+    chex.assert_trees_all_equal(new_state["opt_state"], state["opt_state"])
+
+
+def test_eight_devices_match_one_device(setup):
+    assert jax.device_count() >= 8, "conftest should provide 8 fake CPU devices"
+    config = setup["config"]
+    nets = setup["nets"]
+    batch = training.model_inputs(batches(config, 1, batch_size=8)[0], nets)
+    results = []
+    for devices in (jax.devices()[:1], jax.devices()[:8]):
+        mesh = parallel.make_data_mesh(devices)
+        state = jax.device_put(jax.tree.map(jnp.array, setup["state"]), parallel.replicated(mesh))
+        step = training.jit_train_step(setup["step_fn"], mesh)
+        new_state, _ = step(state, parallel.to_global(batch, mesh))
+        results.append(jax.device_get(new_state["params"]))
+    chex.assert_trees_all_close(results[0], results[1], atol=2e-5, rtol=1e-4)
+
+
+def _train(config, workdir):
+    return training.train(config, workdir)
+
+
+def test_resume_is_bit_identical(tmp_path):
+    config = tiny_config(**{"train.num_steps": 8, "train.checkpoint_every": 4, "train.val_every": 4})
+    straight = tmp_path / "straight"
+    _train(config, straight)
+    resumed = tmp_path / "resumed"
+    _train(tiny_config(**{"train.num_steps": 4, "train.checkpoint_every": 4, "train.val_every": 4}), resumed)
+    _train(config, resumed)  # picks up step 4 from the workdir and runs to 8
+    a = checkpointing.Checkpointer(straight / "checkpoints", async_save=False).restore_raw()
+    b = checkpointing.Checkpointer(resumed / "checkpoints", async_save=False).restore_raw()
+    assert int(a["step"]) == int(b["step"]) == 8
+    chex.assert_trees_all_equal(a["params"], b["params"])
+    chex.assert_trees_all_equal(a["opt_state"], b["opt_state"])
+    chex.assert_trees_all_equal(a["batch_stats"], b["batch_stats"])
+    lines = [json.loads(l) for l in (resumed / "metrics.jsonl").read_text().splitlines()]
+    assert any("train/total" in l for l in lines)
+    assert (resumed / "config.json").exists()
+
+
+def test_corrupted_checkpoint_names_the_folder(tmp_path):
+    config = tiny_config(**{"train.num_steps": 2, "train.log_every": 1})
+    _train(config, tmp_path)
+    step_dir = tmp_path / "checkpoints" / "2"
+    assert step_dir.is_dir()
+    for path in (step_dir / "state").rglob("*"):
+        if path.is_file():
+            path.write_bytes(b"garbage")
+    with pytest.raises(checkpointing.CheckpointError, match=str(step_dir)):
+        _train(tiny_config(**{"train.num_steps": 4}), tmp_path)
