@@ -25,6 +25,7 @@ def get_config(variant: str | None = None):
     c.model.depth_decoder = "monodepth2"
     c.loss.automask = True  # Monodepth2 auto-masks in M and MS
     c.loss.smoothness = "monodepth2"
+    c.loss.smooth_orders = (1,)
     c.loss.smooth_weight = 1e-3
     c.loss.use_feature_metric = False
     c.loss.use_robust_l1 = False

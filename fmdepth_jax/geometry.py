@@ -88,6 +88,22 @@ def _matvec(m, x):
     return jnp.sum(m * x[..., None, :], axis=-1)
 
 
+def _plane_affine(m, planes, offset=None):
+    """Rows of ``m [B,3,3] @ (x, y, z)`` (+ ``offset [B,3]``) for full-image planes ``[B,H,W]``.
+
+    The per-pixel product is written as three scalar-times-plane sums per row: broadcasting
+    ``[B,H,W,3,3] * [B,H,W,1,3]`` instead materialises nine full-size planes and is ~50x slower
+    forward+backward on CPU (and a matmul would run at reduced precision on accelerators).
+    """
+    rows = []
+    for i in range(3):
+        row = sum(m[:, i, j, None, None] * planes[j] for j in range(3))
+        if offset is not None:
+            row = row + offset[:, i, None, None]
+        rows.append(row)
+    return rows
+
+
 def _safe_norm(x, axis=-1):
     """Euclidean norm whose gradient is finite (zero) at x = 0.
 
@@ -194,8 +210,9 @@ def backproject(depth, K_inv):
     K_inv = jnp.asarray(K_inv, dtype)
     _, height, width = depth.shape
     grid = pixel_grid(height, width, dtype)  # [H,W,3]
-    rays = _matvec(K_inv[:, None, None], grid[None])  # [B,H,W,3]
-    return depth[..., None] * rays
+    planes = [grid[None, ..., i] for i in range(3)]
+    rays = _plane_affine(K_inv, planes)  # 3 x [B,H,W] (broadcast over the batch)
+    return jnp.stack([depth * r for r in rays], axis=-1)
 
 
 def project(points, K, T):
@@ -220,14 +237,13 @@ def project(points, K, T):
     _check_trailing("T", T, (4, 4), "[B,4,4]")
     dtype = _float_dtype(points, K, T)
     points, K, T = (jnp.asarray(x, dtype) for x in (points, K, T))
-    R = T[:, None, None, :3, :3]
-    t = T[:, None, None, :3, 3]
-    cam = _matvec(R, points) + t  # [B,H,W,3]
-    hom = _matvec(K[:, None, None], cam)  # [B,H,W,3]
-    hz = hom[..., 2]
+    planes = [points[..., i] for i in range(3)]
+    cam = _plane_affine(T[:, :3, :3], planes, T[:, :3, 3])  # 3 x [B,H,W]
+    hom = _plane_affine(K, cam)
+    hz = hom[2]
     denom = jnp.where(hz >= 0, hz + _PROJECTION_EPS, hz - _PROJECTION_EPS)
-    pix = hom[..., :2] / denom[..., None]
-    return pix, cam[..., 2]
+    pix = jnp.stack([hom[0] / denom, hom[1] / denom], axis=-1)
+    return pix, cam[2]
 
 
 # --------------------------------------------------------------------------------------------
