@@ -80,7 +80,8 @@ def main() -> None:
         nets, r, args.height, args.width, args.pose_height, args.pose_width))(rng)
     tx, schedule = training.make_optimizer(config, 1000, params)
     mesh = parallel.make_data_mesh()
-    state = jax.device_put(training.create_state(params, stats, tx, rng), parallel.replicated(mesh))
+    state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
+                           parallel.replicated(mesh))
     step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
     batch = parallel.to_global(random_batch(args.batch, args.height, args.width, args.pose_height,
                                             args.pose_width, len(config.data.frame_ids)), mesh)

@@ -27,12 +27,12 @@ def get_config(variant: str | None = None):
     c.train.batch_size = 4
     c.train.lr = 2e-4
     c.train.warmup_steps = 100
-    c.train.num_steps = 1200
+    c.train.num_steps = 600
     c.train.lr_decay_epochs = (1e9,)  # constant after warm-up (a fraction of one epoch here)
     c.train.log_every = 25
-    c.train.val_every = 400
-    c.train.checkpoint_every = 400
-    c.train.image_every = 400
+    c.train.val_every = 300
+    c.train.checkpoint_every = 300
+    c.train.image_every = 300
     c.eval.batch_size = 16
     variant = variant or ""
     if variant == "tiny":

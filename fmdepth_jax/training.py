@@ -22,6 +22,7 @@ import time
 from typing import Any, Callable, Iterator
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
@@ -260,33 +261,41 @@ def learning_rate_schedule(base_lr: float, steps_per_epoch: int, *, warmup_steps
     return lambda step: jnp.where(step < warmup_steps, warmup(step), decay(step))
 
 
-def trainable_labels(params: dict, feature_mode: str) -> dict:
-    """Labels each top-level network as "train" or "frozen" for ``optax.multi_transform``."""
-    frozen = {"frozen": {"feature"}, "joint": set(), "autoencoder": {"depth", "pose"}}[feature_mode]
-    return {name: jax.tree.map(lambda _: "frozen" if name in frozen else "train", sub)
-            for name, sub in params.items()}
+FROZEN_NETWORKS = {"frozen": ("feature",), "joint": (), "autoencoder": ("depth", "pose")}
 
 
-def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int, params: dict
+def trainable_names(feature_mode: str) -> tuple[str, ...]:
+    """The networks that the optimiser updates in a feature mode (the others stay fixed)."""
+    if feature_mode not in FROZEN_NETWORKS:
+        raise ValueError(f"train.feature_mode={feature_mode!r}; use one of {sorted(FROZEN_NETWORKS)}")
+    return tuple(n for n in ("depth", "pose", "feature") if n not in FROZEN_NETWORKS[feature_mode])
+
+
+def _flatten(tree: Any) -> tuple[jax.Array, Callable]:
+    flat, unravel = jax.flatten_util.ravel_pytree(tree)
+    return flat, unravel
+
+
+def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int, params: dict | None = None
                    ) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """Adam (no weight decay) with global-norm clipping over the trainable networks only."""
+    """Adam (no weight decay) with global-norm clipping, acting on the trainable parameters
+    flattened into one vector (see ``make_train_step``)."""
     train = config.train
     schedule = learning_rate_schedule(train.lr, steps_per_epoch, warmup_steps=train.warmup_steps,
                                       decay_epochs=tuple(train.lr_decay_epochs),
                                       decay_factor=train.lr_decay_factor)
-    chain = optax.chain(optax.clip_by_global_norm(train.grad_clip), optax.adam(schedule))
-    tx = optax.multi_transform({"train": chain, "frozen": optax.set_to_zero()},
-                               trainable_labels(params, train.feature_mode))
+    tx = optax.chain(optax.clip_by_global_norm(train.grad_clip), optax.adam(schedule))
     return tx, schedule
 
 
-def create_state(params: dict, batch_stats: dict, tx: optax.GradientTransformation, rng: jax.Array
-                 ) -> State:
+def create_state(params: dict, batch_stats: dict, tx: optax.GradientTransformation, rng: jax.Array,
+                 feature_mode: str = "joint") -> State:
+    trainable = {n: params[n] for n in trainable_names(feature_mode)}
     return {
         "step": jnp.zeros((), jnp.int32),
         "params": params,
         "batch_stats": batch_stats,
-        "opt_state": tx.init(params),
+        "opt_state": tx.init(_flatten(trainable)[0]),
         "rng": jnp.asarray(jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key)
                            else rng, jnp.uint32),
         "nonfinite": jnp.zeros((), jnp.int32),
@@ -296,31 +305,44 @@ def create_state(params: dict, batch_stats: dict, tx: optax.GradientTransformati
 def make_train_step(nets: Networks, tx: optax.GradientTransformation, schedule: optax.Schedule
                     ) -> Callable[[State, Batch], tuple[State, dict]]:
     """The pure train step. A non-finite loss or gradient leaves the state as it was (but the step
-    advances) and adds one to ``state["nonfinite"]``; metrics report ``skipped``."""
+    advances) and adds one to ``state["nonfinite"]``; metrics report ``skipped``.
+
+    The optimiser, the finiteness check and the keep-or-update selection run on the trainable
+    parameters raveled into one vector: per-leaf optimiser arithmetic over a few hundred leaves
+    compiles to as many small kernels, which cost XLA's CPU backend minutes to compile (196 s for
+    the tiny config's update alone on a loaded 2-core CPU) for no run-time benefit.
+    """
+    names = trainable_names(nets.feature_mode)
 
     def train_step(state: State, batch: Batch) -> tuple[State, dict]:
         rng = jax.random.fold_in(state["rng"], state["step"])
-        grad_fn = jax.value_and_grad(
-            lambda p: batch_objective(nets, p, state["batch_stats"], batch, rng, train=True),
-            has_aux=True)
-        (loss, (terms, new_stats)), grads = grad_fn(state["params"])
-        finite = jnp.isfinite(loss) & jnp.all(jnp.stack(
-            [jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
-        # Zeroed gradients keep NaNs out of Adam's moments; the select below keeps the old state.
-        safe_grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
-        updates, new_opt = tx.update(safe_grads, state["opt_state"], state["params"])
-        new_params = optax.apply_updates(state["params"], updates)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(finite, a, b), new, old)
+        params = state["params"]
+        trainable = {n: params[n] for n in names}
+
+        def loss_fn(trainable_params):
+            merged = dict(params, **trainable_params)
+            return batch_objective(nets, merged, state["batch_stats"], batch, rng, train=True)
+
+        (loss, (terms, new_stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
+        flat_params, unravel = _flatten(trainable)
+        flat_grads, _ = _flatten(grads)
+        finite = jnp.isfinite(loss) & jnp.all(jnp.isfinite(flat_grads))
+        # Zeroed gradients keep NaNs out of Adam's moments; the selects below keep the old state.
+        flat_grads = jnp.where(finite, flat_grads, 0.0)
+        updates, new_opt = tx.update(flat_grads, state["opt_state"], flat_params)
+        new_flat = jnp.where(finite, optax.apply_updates(flat_params, updates), flat_params)
+        flat_stats, unravel_stats = _flatten(state["batch_stats"])
+        new_flat_stats = jnp.where(finite, _flatten(new_stats)[0], flat_stats)
         new_state = {
             "step": state["step"] + 1,
-            "params": keep(new_params, state["params"]),
-            "batch_stats": keep(new_stats, state["batch_stats"]),
-            "opt_state": keep(new_opt, state["opt_state"]),
+            "params": dict(params, **unravel(new_flat)),
+            "batch_stats": unravel_stats(new_flat_stats),
+            "opt_state": jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_opt, state["opt_state"]),
             "rng": state["rng"],
             "nonfinite": state["nonfinite"] + jnp.where(finite, 0, 1).astype(jnp.int32),
         }
         metrics = {k: v.astype(jnp.float32) for k, v in terms.items() if jnp.ndim(v) == 0}
-        metrics["grad_norm"] = optax.global_norm(safe_grads)
+        metrics["grad_norm"] = jnp.sqrt(jnp.sum(flat_grads * flat_grads))
         metrics["lr"] = jnp.asarray(schedule(state["step"]), jnp.float32)
         metrics["skipped"] = jnp.where(finite, 0.0, 1.0)
         return new_state, metrics
@@ -488,7 +510,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     if config.init_from:
         params, batch_stats = _load_params_from(config.init_from, params, batch_stats)
     tx, schedule = make_optimizer(config, spe, params)
-    state = jax.device_put(create_state(params, batch_stats, tx, rng), parallel.replicated(mesh))
+    state = jax.device_put(create_state(params, batch_stats, tx, rng, config.train.feature_mode),
+                           parallel.replicated(mesh))
 
     ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,
                                       keep_best=config.train.keep_best,
