@@ -13,6 +13,7 @@ def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0
     c.distributed = False  # True: jax.distributed.initialize() (also auto-detected from cluster env vars)
+    c.num_devices = 0  # 0: every device of every process; N: the first N (single-process runs)
     c.init_from = ""  # a workdir, checkpoint folder or converted .msgpack to initialise params from
 
     c.data = d = ml_collections.ConfigDict()

@@ -483,7 +483,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
 
     workdir = pathlib.Path(workdir)
     parallel.maybe_initialize_distributed(True if config.distributed else None)
-    mesh = parallel.make_data_mesh()
+    mesh = parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
     _save_config(config, workdir)
 

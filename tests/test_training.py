@@ -26,6 +26,7 @@ def tiny_config(**overrides):
     spec.loader.exec_module(module)
     config = module.get_config("tiny")
     config.eval.at_end = False
+    config.num_devices = 1  # conftest provides 8 fake devices; train() would use them all
     for key, value in overrides.items():
         node = config
         *path, last = key.split(".")
@@ -128,14 +129,24 @@ def test_eight_devices_match_one_device(setup):
     config = setup["config"]
     nets = setup["nets"]
     batch = training.model_inputs(batches(config, 1, batch_size=8)[0], nets)
-    results = []
+    results, metrics = [], []
     for devices in (jax.devices()[:1], jax.devices()[:8]):
         mesh = parallel.make_data_mesh(devices)
         state = jax.device_put(jax.tree.map(jnp.array, setup["state"]), parallel.replicated(mesh))
         step = training.jit_train_step(setup["step_fn"], mesh)
-        new_state, _ = step(state, parallel.to_global(batch, mesh))
+        new_state, m = step(state, parallel.to_global(batch, mesh))
         results.append(jax.device_get(new_state["params"]))
-    chex.assert_trees_all_close(results[0], results[1], atol=2e-5, rtol=1e-4)
+        metrics.append(jax.device_get(m))
+    # The loss and the gradient norm see the global batch (BatchNorm statistics included).
+    for key in ("total", "photometric", "grad_norm"):
+        np.testing.assert_allclose(metrics[0][key], metrics[1][key], rtol=1e-4, err_msg=key)
+    # Adam's first step is about lr * sign(g): where g is at rounding level its sign may differ
+    # between reduction orders, so a few elements may move by up to 2 lr; the rest must agree.
+    lr = float(metrics[0]["lr"])
+    a = np.concatenate([x.ravel() for x in jax.tree.leaves(results[0])])
+    b = np.concatenate([x.ravel() for x in jax.tree.leaves(results[1])])
+    assert np.max(np.abs(a - b)) <= 2.5 * lr
+    assert np.mean(np.abs(a - b) < 1e-6) > 0.99
 
 
 def _train(config, workdir):
