@@ -1,0 +1,239 @@
+"""Pictures: disparity colour maps, PCA maps of learned features, trajectories and loss landscapes.
+
+Figures are drawn with matplotlib's object API (``matplotlib.figure.Figure``, rendered by the Agg
+canvas) rather than ``pyplot``, so nothing here touches global backend state or needs a display,
+and every figure is freed when the function returns. Saved PNGs have a fixed pixel size
+(``figsize * dpi``, no tight bounding box), which is what the tests check.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+
+def colorize_disparity(disp: np.ndarray, *, vmax_percentile: float = 95.0,
+                       cmap: str = "magma") -> np.ndarray:
+    """Colour-maps a disparity map [H,W] to RGB float [H,W,3] in [0,1] (magma, as the field does).
+
+    Normalised to the ``vmax_percentile`` percentile of the map so that a few near pixels do not
+    wash out the rest; zeros (no data) stay dark.
+    """
+    from matplotlib import colormaps
+
+    disp = np.asarray(disp, np.float32)
+    if disp.ndim != 2:
+        raise ValueError(f"colorize_disparity expects a [H,W] map, got shape {disp.shape}")
+    finite = disp[np.isfinite(disp) & (disp > 0)]
+    vmax = float(np.percentile(finite, vmax_percentile)) if finite.size else 1.0
+    vmin = float(finite.min()) if finite.size else 0.0
+    scaled = np.clip((disp - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
+    scaled = np.where(np.isfinite(disp), scaled, 0.0)
+    return colormaps[cmap](scaled)[..., :3].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------------------
+# Feature maps
+# ----------------------------------------------------------------------------------------------
+def feature_pca_map(phi: np.ndarray) -> np.ndarray:
+    """Projection of every pixel's feature onto the first principal component: [H,W,C] -> [H,W].
+
+    The features of all H*W pixels are centred (mean over pixels) and the first right-singular
+    vector v of the centred [H*W, C] matrix is the principal direction; the map is (phi - mean) . v
+    (float32, zero mean, not rescaled). A singular vector is defined up to sign, so the sign is
+    fixed deterministically: the entry of v with the largest magnitude is made positive (ties go to
+    the lowest channel index). Constant features give an all-zero map.
+    """
+    phi = np.asarray(phi, np.float64)
+    if phi.ndim != 3 or phi.shape[-1] < 1:
+        raise ValueError(f"feature_pca_map expects features [H,W,C], got shape {phi.shape}; pass one "
+                         "image's map (e.g. phi[0] of FeatureNet.features) with channels last.")
+    h, w, c = phi.shape
+    x = phi.reshape(h * w, c)
+    x = x - x.mean(axis=0, keepdims=True)
+    if not np.any(x):
+        return np.zeros((h, w), np.float32)
+    _, _, vt = np.linalg.svd(x, full_matrices=False)
+    v = vt[0]
+    if v[np.argmax(np.abs(v))] < 0:
+        v = -v
+    return (x @ v).reshape(h, w).astype(np.float32)
+
+
+def _normalise(values: np.ndarray) -> np.ndarray:
+    """Min-max scaling to [0,1] (a constant map becomes 0)."""
+    lo, hi = float(np.min(values)), float(np.max(values))
+    return np.zeros_like(values) if hi <= lo else (values - lo) / (hi - lo)
+
+
+def _resize(array: np.ndarray, height: int, width: int) -> np.ndarray:
+    import cv2
+
+    if array.shape[:2] == (height, width):
+        return array
+    return cv2.resize(np.asarray(array, np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def _check_crops(crops: Sequence[Sequence[int]], height: int, width: int) -> list[tuple[int, int, int, int]]:
+    out = []
+    for i, crop in enumerate(crops):
+        if len(crop) != 4:
+            raise ValueError(f"crops[{i}] = {crop!r}: expected (y0, x0, h, w) in image pixels")
+        y0, x0, ch, cw = (int(v) for v in crop)
+        if ch < 1 or cw < 1 or y0 < 0 or x0 < 0 or y0 + ch > height or x0 + cw > width:
+            raise ValueError(f"crops[{i}] = {crop!r} does not lie inside the {height}x{width} image; "
+                             "crops are (y0, x0, h, w) with y0 + h <= H and x0 + w <= W")
+        out.append((y0, x0, ch, cw))
+    return out
+
+
+def _save(fig, path: str | pathlib.Path, dpi: int) -> pathlib.Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=dpi, format="png")
+    return path
+
+
+def feature_pca_figure(image: np.ndarray, phi: np.ndarray, crops: Sequence[Sequence[int]],
+                       path: str | pathlib.Path, *, cmap: str = "jet", figsize: tuple[float, float] = (8.0, 6.0),
+                       dpi: int = 100, title: str | None = None) -> pathlib.Path:
+    """The paper's feature visualisation: image, PCA heat map of phi, and zoomed crops of both.
+
+    Args:
+      image: [H,W,3] RGB in [0,1] (or uint8).
+      phi: [h,w,C] features of that image (e.g. FeatureNet's H/2 map); the PCA map is resized
+        bilinearly to H,W.
+      crops: regions (y0, x0, h, w) in image pixels, outlined on the full views and shown enlarged
+        below them (image crop above heat-map crop).
+      path: PNG to write; its size is ``figsize * dpi`` pixels (default 800x600).
+    Returns:
+      The path written.
+    """
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"feature_pca_figure: image must be [H,W,3], got shape {image.shape}")
+    image = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    height, width = image.shape[:2]
+    boxes = _check_crops(crops, height, width)
+    heat = _normalise(_resize(feature_pca_map(phi), height, width))
+
+    fig = Figure(figsize=figsize)
+    columns = max(len(boxes), 1)
+    grid = fig.add_gridspec(3 if boxes else 1, 2 * columns)
+    colours = ["#00e5ff", "#ffea00", "#ff1744", "#76ff03", "#ffffff", "#d500f9"]
+    views = [(image, None, "image"), (heat, cmap, "feature PCA (1st component)")]
+    for col, (data, colormap, label) in enumerate(views):
+        ax = fig.add_subplot(grid[0, col * columns:(col + 1) * columns])
+        ax.imshow(np.clip(data, 0.0, 1.0), cmap=colormap, vmin=0.0, vmax=1.0, interpolation="nearest")
+        for k, (y0, x0, ch, cw) in enumerate(boxes):
+            ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), cw, ch, fill=False, linewidth=1.5,
+                                   edgecolor=colours[k % len(colours)]))
+        ax.set_title(label, fontsize=9)
+        ax.set_axis_off()
+    for k, (y0, x0, ch, cw) in enumerate(boxes):
+        for row, (data, colormap) in enumerate([(image, None), (heat, cmap)], start=1):
+            ax = fig.add_subplot(grid[row, 2 * k:2 * k + 2])
+            ax.imshow(np.clip(data[y0:y0 + ch, x0:x0 + cw], 0.0, 1.0), cmap=colormap, vmin=0.0,
+                      vmax=1.0, interpolation="nearest")
+            for spine in ax.spines.values():
+                spine.set_edgecolor(colours[k % len(colours)])
+                spine.set_linewidth(2.0)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if row == 1:
+                ax.set_title(f"crop {k + 1}", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return _save(fig, path, dpi)
+
+
+# ----------------------------------------------------------------------------------------------
+# Odometry and loss landscapes
+# ----------------------------------------------------------------------------------------------
+def _positions(poses_or_xyz: np.ndarray, name: str) -> np.ndarray:
+    """[N,3] positions, or the translation column of [N,4,4] / [N,3,4] poses."""
+    a = np.asarray(poses_or_xyz, np.float64)
+    if a.ndim == 3 and a.shape[1:] in ((4, 4), (3, 4)):
+        return a[:, :3, 3]
+    if a.ndim == 2 and a.shape[1] == 3:
+        return a
+    raise ValueError(f"{name} must be positions [N,3] or poses [N,4,4]/[N,3,4], got shape {a.shape}")
+
+
+def trajectory_plot(pred_xyz: np.ndarray, gt_xyz: np.ndarray, path: str | pathlib.Path,
+                    title: str = "", *, figsize: tuple[float, float] = (6.0, 6.0), dpi: int = 100
+                    ) -> pathlib.Path:
+    """Bird's-eye x-z plot (camera x right, z forward) of predicted against ground-truth positions.
+
+    Args:
+      pred_xyz, gt_xyz: [N,3] camera positions (or [N,4,4]/[N,3,4] absolute poses, whose translation
+        columns are used), e.g. the scale-aligned prediction and the KITTI ground truth.
+      path: PNG to write, ``figsize * dpi`` pixels. Axes have equal scale, so shapes are not distorted.
+    """
+    from matplotlib.figure import Figure
+
+    pred = _positions(pred_xyz, "pred_xyz")
+    gt = _positions(gt_xyz, "gt_xyz")
+    fig = Figure(figsize=figsize)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(gt[:, 0], gt[:, 2], color="black", linewidth=1.5, label="ground truth")
+    ax.plot(pred[:, 0], pred[:, 2], color="tab:red", linewidth=1.2, linestyle="--", label="prediction")
+    ax.plot([gt[0, 0]], [gt[0, 2]], marker="o", color="tab:blue", linestyle="none", label="start")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.subplots_adjust(left=0.14, right=0.96, bottom=0.1, top=0.92)
+    return _save(fig, path, dpi)
+
+
+def landscape_plot(xs: np.ndarray, curves: Mapping[str, np.ndarray], path: str | pathlib.Path,
+                   xlabel: str = "", title: str = "", *, ylabel: str = "loss",
+                   normalise: bool = False, figsize: tuple[float, float] = (6.0, 4.0), dpi: int = 100
+                   ) -> pathlib.Path:
+    """Loss landscapes: one line per named curve over the same abscissa (e.g. a depth offset).
+
+    Args:
+      xs: [N] abscissa.
+      curves: name -> [N] values (e.g. {"photometric": ..., "feature-metric": ...}).
+      normalise: min-max scale each curve to [0,1], so that losses of different magnitude can be
+        compared by shape (where the minimum is, how wide the basin is).
+      path: PNG to write, ``figsize * dpi`` pixels. The minimum of each curve is marked.
+    """
+    from matplotlib.figure import Figure
+
+    xs = np.asarray(xs, np.float64)
+    if xs.ndim != 1:
+        raise ValueError(f"landscape_plot: xs must be [N], got shape {xs.shape}")
+    if not curves:
+        raise ValueError("landscape_plot: curves is empty; pass {name: values [N]}")
+    fig = Figure(figsize=figsize)
+    ax = fig.add_subplot(1, 1, 1)
+    for name, ys in curves.items():
+        ys = np.asarray(ys, np.float64)
+        if ys.shape != xs.shape:
+            raise ValueError(f"landscape_plot: curve {name!r} has shape {ys.shape}, xs has {xs.shape}")
+        if normalise:
+            ys = _normalise(ys)
+        (line,) = ax.plot(xs, ys, linewidth=1.5, label=name)
+        best = int(np.nanargmin(ys))
+        ax.plot([xs[best]], [ys[best]], marker="v", color=line.get_color(), linestyle="none")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(f"{ylabel} (normalised)" if normalise else ylabel)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.subplots_adjust(left=0.14, right=0.96, bottom=0.14, top=0.9)
+    return _save(fig, path, dpi)
