@@ -37,5 +37,11 @@ def test_two_processes_match_one_process(tmp_path):
     assert int(a["__devices"]) == int(b["__devices"]) == 4
     assert sorted(a.files) == sorted(b.files)
     np.testing.assert_allclose(a["__loss"], b["__loss"], rtol=1e-5)
-    for key in a.files:
-        np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=2e-5, err_msg=key)
+    np.testing.assert_allclose(a["__grad_norm"], b["__grad_norm"], rtol=1e-4)
+    # Adam's first step is about lr * sign(g): an element whose gradient is at rounding level may
+    # flip sign between reduction orders and move by up to 2 lr; every other element must agree.
+    lr = float(a["__lr"])
+    keys = [k for k in a.files if not k.startswith("__")]
+    diffs = np.concatenate([np.abs(a[k] - b[k]).ravel() for k in keys])
+    assert diffs.max() <= 2.5 * lr, diffs.max()
+    assert np.mean(diffs < 1e-6) > 0.99

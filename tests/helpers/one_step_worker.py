@@ -53,6 +53,7 @@ new_state, metrics = step(state, parallel.to_global(local, mesh))
 flat = jax.tree_util.tree_flatten_with_path(jax.device_get(new_state["params"]))[0]
 if jax.process_index() == 0:
     np.savez(out, **{jax.tree_util.keystr(path): np.asarray(leaf) for path, leaf in flat},
-             __loss=np.asarray(metrics["total"]), __devices=np.asarray(jax.device_count()))
+             __loss=np.asarray(metrics["total"]), __lr=np.asarray(metrics["lr"]),
+             __grad_norm=np.asarray(metrics["grad_norm"]), __devices=np.asarray(jax.device_count()))
 print(f"process {jax.process_index()}/{jax.process_count()}: {jax.device_count()} devices, "
       f"loss {float(metrics['total']):.6f}", flush=True)
