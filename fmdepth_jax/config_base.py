@@ -49,7 +49,6 @@ def base_config() -> ml_collections.ConfigDict:
     m.depth_kwargs = ml_collections.ConfigDict()
     m.pose_kwargs = ml_collections.ConfigDict()
     m.feature_kwargs = ml_collections.ConfigDict()
-    m.init_imagenet = ""  # torchvision ResNet .pth/.safetensors/.npz for the encoders ("" = random)
 
     c.loss = l = ml_collections.ConfigDict()
     l.automask = ml_collections.config_dict.placeholder(bool)  # None: on for M, off for MS (SPEC §3)
@@ -89,6 +88,4 @@ def base_config() -> ml_collections.ConfigDict:
     e.batch_size = 8
     e.stereo_scale = 36.0  # metric depth = 36 x predicted with the nominal 0.015 baseline
     e.median_scaling = True
-    e.refine_steps = 0  # online refinement steps per test sample (SPEC §5: 20); 0 = off
-    e.odometry_sequences = ()
     return c
