@@ -97,3 +97,28 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
         lambda x: jax.make_array_from_callback(np.shape(x), sharding, lambda idx: np.asarray(x)[idx]),
         tree,
     )
+
+
+def compile_then_sync(jitted: Any, name: str) -> Any:
+    """``jitted`` for one process; for several, a callable that compiles ahead of time and then waits
+    for every process before the first execution of each new input signature.
+
+    Processes compile the same program independently and may finish tens of seconds apart (a loaded
+    host, a slower machine). Without the barrier the first to finish waits inside the program's
+    first collective, and CPU collectives (gloo) give up after 30 s, failing a healthy run.
+    """
+    if jax.process_count() == 1:
+        return jitted
+    from jax.experimental import multihost_utils
+
+    compiled: dict[Any, Any] = {}
+
+    def call(*args):
+        key = jax.tree.structure(args), tuple(
+            (np.shape(x), str(getattr(x, "dtype", type(x)))) for x in jax.tree.leaves(args))
+        if key not in compiled:
+            compiled[key] = jitted.lower(*args).compile()
+            multihost_utils.sync_global_devices(f"{name} compiled")
+        return compiled[key](*args)
+
+    return call

@@ -364,9 +364,10 @@ def make_eval_step(nets: Networks) -> Callable[[State, Batch], dict]:
 
 def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh) -> Callable:
     """Jits the train step once: state replicated and donated, batch sharded over ``data``."""
-    return jax.jit(train_step, in_shardings=(parallel.replicated(mesh), parallel.batch_sharded(mesh)),
-                   out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
-                   donate_argnums=(0,))
+    jitted = jax.jit(train_step, in_shardings=(parallel.replicated(mesh), parallel.batch_sharded(mesh)),
+                     out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
+                     donate_argnums=(0,))
+    return parallel.compile_then_sync(jitted, "train step")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -524,7 +525,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
         print(f"Resumed from {ckpt.directory} at step {int(state['step'])}.", flush=True)
 
     train_step = jit_train_step(make_train_step(nets, tx, schedule), mesh)
-    eval_step = jax.jit(make_eval_step(nets))
+    eval_step = parallel.compile_then_sync(jax.jit(make_eval_step(nets)), "eval step")
     writer = logs.MetricWriter(workdir)
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     print(f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "

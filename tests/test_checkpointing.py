@@ -23,20 +23,18 @@ def test_sigkill_during_save_leaves_previous_checkpoint(tmp_path):
     proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "helpers" / "save_then_hang.py"),
                              str(tmp_path / "ckpt")], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
-    lines = []
-    deadline = time.time() + 300
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        lines.append(line)
-        if line.startswith("saving 2") or not line:
-            break
-    assert lines and lines[-1].startswith("saving 2"), "".join(lines)[-3000:]
-    time.sleep(0.3)  # let the background writer get into the 256 MB array
+    # Kill the moment step 2's temporary folder appears: the writer then still has 512 MB to write
+    # before the commit (a rename), so the kill lands mid-save even on an idle machine.
+    partial, deadline = None, time.time() + 300
+    while time.time() < deadline and proc.poll() is None and partial is None:
+        partial = next((tmp_path / "ckpt").glob("2.*"), None)
+        time.sleep(0.001)
     proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=60)
+    out = proc.communicate(timeout=60)[0]
+    assert partial is not None, f"step 2 never started saving:\n{out[-3000:]}"
     ckpt = checkpointing.Checkpointer(tmp_path / "ckpt", async_save=False)
     assert ckpt.latest_step() == 1
-    template = {"step": jnp.asarray(0), "params": {"w": jnp.zeros((64, 1024, 1024), jnp.float32)}}
+    template = {"step": jnp.asarray(0), "params": {"w": jnp.zeros((128, 1024, 1024), jnp.float32)}}
     state, data_state, meta = ckpt.restore(template)
     assert int(state["step"]) == 1 and data_state == {"position": 1} and meta["step"] == 1
     np.testing.assert_array_equal(np.asarray(state["params"]["w"][:2, :2, :2]), 1.0)

@@ -30,8 +30,9 @@ def test_two_processes_match_one_process(tmp_path):
     assert single.returncode == 0, out_single[-3000:]
     workers = [_run([tmp_path / "multi.npz", 2, i, port, 2]) for i in range(2)]
     outs = [w.communicate(timeout=900)[0] for w in workers]
-    for w, out in zip(workers, outs):
-        assert w.returncode == 0, out[-3000:]
+    report = "\n".join(f"--- process {i} (exit {w.returncode}) ---\n{out[-2500:]}"
+                       for i, (w, out) in enumerate(zip(workers, outs)))
+    assert all(w.returncode == 0 for w in workers), report
     a = np.load(tmp_path / "single.npz")
     b = np.load(tmp_path / "multi.npz")
     assert int(a["__devices"]) == int(b["__devices"]) == 4

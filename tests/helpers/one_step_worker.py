@@ -24,10 +24,12 @@ from fmdepth_jax import parallel, training  # noqa: E402
 
 if num_processes > 1:
     # On a loaded 2-core machine a long compile can starve the heartbeat threads past the default
-    # 100 s, which the coordination service takes for a crashed task.
+    # 100 s, which the coordination service takes for a crashed task; the shutdown barrier likewise
+    # waits for the slower process.
     parallel.maybe_initialize_distributed(True, coordinator_address=f"localhost:{port}",
                                           num_processes=num_processes, process_id=process_id,
-                                          heartbeat_timeout_seconds=1200)
+                                          heartbeat_timeout_seconds=1200,
+                                          shutdown_timeout_seconds=1200)
 
 config_file = pathlib.Path(__file__).resolve().parents[2] / "configs" / "synthetic.py"
 spec = importlib.util.spec_from_file_location("synthetic_config", config_file)
