@@ -1,9 +1,14 @@
-"""Evaluate a trained model: depth on the configured test split (plus trivial baselines).
+"""Evaluate a trained model: depth on the configured test split (plus trivial baselines), odometry.
 
     python evaluate.py --config=configs/synthetic.py --workdir=runs/synthetic
     python evaluate.py --config=configs/featdepth_kitti.py:ms --workdir=runs/ms --checkpoint=runs/ms/checkpoints
+    python evaluate.py --config=configs/synthetic.py --workdir=runs/synthetic --config.eval.refine_steps=20
+    python evaluate.py --config=configs/featdepth_kitti.py:odom --workdir=runs/odom \
+        --config.eval.odometry_root=<odometry dataset folder> --config.eval.odometry_poses=<poses folder>
 
-Prints a table in the layout of SPEC §7 and writes results.json and pictures into the workdir.
+Prints tables in the layout of SPEC §7 and writes results.json and pictures (depth_examples.png,
+odometry/<sequence>_trajectory.png) into the workdir. ``eval.refine_steps`` > 0 adds rows for the
+model after online refinement (SPEC §5); ``eval.odometry_sequences`` names the odometry sequences.
 """
 
 from absl import app, flags, logging

@@ -56,6 +56,9 @@ def get_config(variant: str | None = None):
         c.data.name = "kitti_odom"
         c.data.train_split, c.data.val_split = "train_files.txt", "val_files.txt"
         c.data.test_split = "test_files_09.txt"
+        # Odometry has no depth ground truth: evaluate the pose network on the devkit's sequences.
+        c.eval.depth = False
+        c.eval.odometry_sequences = ("09", "10")
         odom_samples = 36_671  # splits/odom train_files.txt
         c.train.num_steps = EPOCHS * (odom_samples // c.train.batch_size)
     elif variant == "ms_ph_smooth":

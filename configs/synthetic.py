@@ -34,6 +34,7 @@ def get_config(variant: str | None = None):
     c.train.checkpoint_every = 300
     c.train.image_every = 300
     c.eval.batch_size = 16
+    c.eval.odometry_sequences = ("0",)  # a 100-frame drive through an unseen street
     variant = variant or ""
     if variant == "tiny":
         c.data.height, c.data.width = 64, 96
@@ -54,6 +55,7 @@ def get_config(variant: str | None = None):
         c.train.image_every = 1000
         c.train.async_checkpoints = False
         c.eval.batch_size = 4
+        c.eval.odometry_sequences = ()
     elif variant == "full":
         c.data.height, c.data.width = 96, 320
         c.data.pose_height, c.data.pose_width = 96, 320

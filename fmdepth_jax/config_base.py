@@ -88,4 +88,16 @@ def base_config() -> ml_collections.ConfigDict:
     e.batch_size = 8
     e.stereo_scale = 36.0  # metric depth = 36 x predicted with the nominal 0.015 baseline
     e.median_scaling = True
+    e.depth = True  # depth metrics on the test split (False for splits without depth, e.g. odometry)
+    # Online refinement (SPEC §5): Adam steps of the objective per test sample; 0 = off, paper 20.
+    e.refine_steps = 0
+    e.refine_lr = 1e-4
+    e.refine_chunk = 8  # samples refined per compiled call (parameter copies held at once)
+    # Odometry (SPEC §6): KITTI sequence names ("09", "10") or synthetic drive numbers ("0").
+    e.odometry_sequences = ()
+    e.odometry_root = ""  # folder with sequences/NN/ (or NN/) image folders; default data.root
+    e.odometry_poses = ""  # folder with the devkit's NN.txt poses; default <root>/poses
+    e.odometry_camera = "auto"  # image_2 (colour), image_0 (grey); auto: image_2 when present
+    e.odometry_frames = 0  # first N frames only (synthetic: drive length; 0 = 100)
+    e.odometry_lengths = ()  # segment lengths in m; () = KITTI's 100..800 (synthetic: 10..80)
     return c

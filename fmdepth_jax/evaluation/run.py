@@ -127,8 +127,10 @@ def depth_results(gts: np.ndarray, preds: np.ndarray, *, textureless: np.ndarray
 def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathlib.Path, *,
                         nets=None, state: dict | None = None, checkpoint: str | None = None,
                         baselines: bool = True) -> dict[str, Any]:
-    """Evaluates depth on the test split, prints the table and writes ``results.json``.
+    """Evaluates a model as ``config.eval`` says, prints the tables and writes ``results.json``.
 
+    Depth on the test split (``eval.depth``), optionally after online refinement
+    (``eval.refine_steps`` > 0, SPEC §5), and odometry on ``eval.odometry_sequences`` (SPEC §6).
     ``state`` (a training state) is used when given, else the latest checkpoint of ``checkpoint``
     or ``workdir``.
     """
@@ -143,6 +145,36 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     else:
         params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
 
+    results: dict[str, Any] = {}
+    if config.eval.depth:
+        results.update(_evaluate_depth(config, nets, params, batch_stats, workdir, baselines))
+    if config.eval.odometry_sequences:
+        from fmdepth_jax.evaluation import odometry_run
+
+        odo = odometry_run.evaluate_config_sequences(config, nets, params, batch_stats,
+                                                     workdir / "odometry")
+        print("\nOdometry (one global scale per sequence)\n" + odometry_run.format_odometry_table(odo),
+              flush=True)
+        results["odometry"] = odo
+    if not results:
+        raise ValueError("nothing to evaluate: eval.depth is False and eval.odometry_sequences is empty")
+    if jax.process_index() == 0:
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+        print(f"wrote {workdir / 'results.json'}", flush=True)
+    return results
+
+
+def _json_default(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"results.json: cannot write {type(value).__name__}")
+
+
+def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool) -> dict:
+    """Depth rows of the test split (model, refined model, baselines) and the example picture."""
     test = collect_test_set(config, "test")
     gts = test["depth_gt"]
     target_images = test["images"][:, 0]
@@ -159,6 +191,18 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
         settings[f"model (x{stereo_scale:g} stereo scale)"] = model_results["stereo_scale"]
     if "median_textureless" in model_results:
         settings["model, textureless pixels"] = model_results["median_textureless"]
+    steps = int(config.eval.refine_steps)
+    if steps > 0:
+        from fmdepth_jax import refine
+
+        refined = refine.refine_split(nets, params, batch_stats, test, chunk_size=config.eval.refine_chunk,
+                                      steps=steps, lr=config.eval.refine_lr,
+                                      rng=jax.random.PRNGKey(config.seed), progress=True)
+        refined_results = depth_results(gts, refined, stereo_scale=stereo_scale, crop=crop)
+        settings[f"model + {steps}-step online refinement (median scaling)"] = refined_results["median"]
+        if "stereo_scale" in refined_results:
+            settings[f"model + {steps}-step refinement (x{stereo_scale:g} stereo scale)"] = (
+                refined_results["stereo_scale"])
     if baselines:
         constant = np.ones_like(gts)
         settings["constant depth (median scaling)"] = depth_results(gts, constant, crop=crop)["median"]
@@ -174,13 +218,8 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     if "constant depth (median scaling)" in settings:
         ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
         print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
-    results = {"depth": settings, "num_test_images": int(len(gts))}
     _write_pictures(workdir, target_images, preds, gts)
-    if jax.process_index() == 0:
-        workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "results.json").write_text(json.dumps(results, indent=2))
-        print(f"wrote {workdir / 'results.json'}", flush=True)
-    return results
+    return {"depth": settings, "num_test_images": int(len(gts))}
 
 
 def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray, gts: np.ndarray,

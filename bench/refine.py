@@ -1,0 +1,168 @@
+"""Benchmark of online refinement (SPEC §5): vmapped chunks against a per-sample Python loop.
+
+All forms run the same math (``refine.make_refine_step``: K Adam steps of the training objective
+per test sample from the same trained parameters, then a depth prediction) on the same synthetic
+test samples in the same process:
+- loop:       written here: for each sample, K calls of one jitted update step, then a jitted
+              prediction (the baseline);
+- scan_vmap:  ``refine_split(loop="scan", vmap_width=None)``: one compiled call per chunk of
+              ``chunk_size`` samples, ``lax.scan`` over steps, ``vmap`` over samples (each with its
+              own parameter copy and Adam state); the default on accelerators;
+- host_vmap:  ``refine_split(loop="host", vmap_width=None)``: K jitted calls per chunk, each an
+              update vmapped over the chunk's samples;
+- default:    ``refine_split`` with its defaults (on CPU: loop="host", vmap_width=1, i.e. the
+              baseline's strategy inside the library).
+Prints one JSON line: samples/s of each form (compilation excluded and reported separately),
+their ratio to the loop, the largest relative difference of the predicted depths, and settings.
+
+    python bench/refine.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from fmdepth_jax import refine, training  # noqa: E402
+
+
+STRATEGIES = {
+    "default": {},
+    "host_vmap": {"loop": "host", "vmap_width": None},
+    "scan_vmap": {"loop": "scan", "vmap_width": None},
+}
+
+
+def load_config(spec: str):
+    path, _, variant = spec.partition(":")
+    module_spec = importlib.util.spec_from_file_location("bench_config", ROOT / path if not Path(path).is_absolute() else path)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    return module.get_config(variant or None)
+
+
+def test_samples(config, count: int) -> dict:
+    """``count`` un-augmented samples of the config's test split (numpy, leading axis count)."""
+    from fmdepth_jax.data import make_source, pipeline
+
+    d = config.data
+    source = make_source(d, "test")
+    dataset = pipeline.make_dataset(source, height=d.height, width=d.width, pose_height=d.pose_height,
+                                    pose_width=d.pose_width, batch_size=count, seed=0, shuffle=False,
+                                    repeat=False, augment=False)
+    return next(iter(dataset))
+
+
+def loop_form(nets, params, stats, samples, *, steps, lr, rng):
+    """Per-sample Python loop over a jitted single update: (depths [N,H,W], compile s, run s)."""
+    fns = refine.make_refine_step(nets, lr=lr)
+    update = jax.jit(fns.update)
+    init = jax.jit(fns.init)
+    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    feature = params["feature"]
+    n = samples["images"].shape[0]
+
+    def one(i, num_steps):
+        sample = {k: jnp.asarray(v[i:i + 1]) for k, v in samples.items()}
+        key = jax.random.fold_in(rng, i)
+        trainable = {k: params[k] for k in refine.TRAINABLE}
+        opt_state = init(trainable)
+        for k in range(num_steps):
+            trainable, opt_state, _ = update(trainable, opt_state, feature, stats, sample,
+                                             jax.random.fold_in(key, k))
+        return predict(dict(trainable, feature=feature), stats, sample["images_aug"][:, 0])[0]
+
+    t = time.perf_counter()
+    jax.block_until_ready(one(0, 1))  # compiles update, init and predict
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    depths = [one(i, steps) for i in range(n)]
+    depths = np.asarray(jax.block_until_ready(jnp.stack(depths)))
+    return depths, compile_s, time.perf_counter() - t
+
+
+def split_form(nets, params, stats, samples, *, steps, lr, rng, chunk_size, **strategy):
+    """``refine.refine_split``: (depths [N,H,W], compile s, run s)."""
+    kwargs = dict(chunk_size=chunk_size, steps=steps, lr=lr, rng=rng, **strategy)
+    first = {k: v[:chunk_size] for k, v in samples.items()}
+    t = time.perf_counter()
+    refine.refine_split(nets, params, stats, first, **kwargs)  # compiles the chunk call
+    compile_and_one_chunk_s = time.perf_counter() - t
+    t = time.perf_counter()
+    depths = refine.refine_split(nets, params, stats, samples, **kwargs)
+    run_s = time.perf_counter() - t
+    n_chunks = -(-samples["images"].shape[0] // chunk_size)
+    compile_s = max(compile_and_one_chunk_s - run_s / n_chunks, 0.0)
+    return depths, compile_s, run_s
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/synthetic.py", help="config file[:variant]")
+    parser.add_argument("--steps", type=int, default=5, help="refinement steps K (SPEC: 20)")
+    parser.add_argument("--samples", type=int, default=8)
+    parser.add_argument("--chunk_size", type=int, default=4)
+    parser.add_argument("--forms", default="loop,default,host_vmap,scan_vmap",
+                        help="comma list of the forms of the module docstring")
+    parser.add_argument("--lr", type=float, default=1e-4)
+    args = parser.parse_args()
+
+    config = load_config(args.config)
+    d, m = config.data, config.model
+    nets = training.build_networks(config)
+    params, stats = jax.jit(lambda r: training.init_variables(
+        nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(0))
+    keys = refine.select_inputs(test_samples(config, args.samples), nets)
+    samples = {k: np.asarray(v, np.float32) for k, v in keys.items()}
+    rng = jax.random.PRNGKey(1)
+    n = args.samples
+    forms = [f.strip() for f in args.forms.split(",") if f.strip()]
+    result = {
+        "bench": "refine", "config": args.config, "height": d.height, "width": d.width,
+        "pose_height": d.pose_height, "pose_width": d.pose_width, "frame_ids": list(d.frame_ids),
+        "depth_layers": m.depth_layers, "pose_layers": m.pose_layers, "feature_layers": m.feature_layers,
+        "trainable_params_M": round(sum(x.size for k in refine.TRAINABLE
+                                        for x in jax.tree.leaves(params[k])) / 1e6, 2),
+        "steps": args.steps, "samples": n, "chunk_size": args.chunk_size, "lr": args.lr,
+        "backend": jax.default_backend(), "devices": jax.device_count(),
+        "default_strategy": list(refine.default_strategy()),
+    }
+    depths = {}
+    for form in forms:
+        if form == "loop":
+            out, compile_s, run_s = loop_form(nets, params, stats, samples, steps=args.steps, lr=args.lr,
+                                              rng=rng)
+        elif form in STRATEGIES:
+            out, compile_s, run_s = split_form(nets, params, stats, samples, steps=args.steps,
+                                               lr=args.lr, rng=rng, chunk_size=args.chunk_size,
+                                               **STRATEGIES[form])
+        else:
+            raise SystemExit(f"unknown form {form!r} in --forms")
+        depths[form] = out
+        result[f"{form}_samples_per_s"] = round(n / run_s, 4)
+        result[f"{form}_compile_s"] = round(compile_s, 1)
+    if "loop" in depths:
+        for form in depths:
+            if form != "loop":
+                result[f"{form}_over_loop"] = round(result[f"{form}_samples_per_s"]
+                                                    / result["loop_samples_per_s"], 3)
+                result[f"{form}_max_rel_depth_diff_vs_loop"] = float(
+                    np.max(np.abs(depths[form] - depths["loop"]) / depths["loop"]))
+    result["peak_rss_gb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
+    print(json.dumps(result), flush=True)
+
+
+if __name__ == "__main__":
+    main()
