@@ -529,7 +529,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     writer = logs.MetricWriter(workdir)
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     print(f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "
-          f"global batch {config.train.batch_size} on {jax.device_count()} device(s), "
+          f"global batch {config.train.batch_size} on {mesh.devices.size} device(s), "
           f"{n_params / 1e6:.1f} M parameters; workdir {workdir}", flush=True)
 
     # --- Loop -------------------------------------------------------------------------------

@@ -92,6 +92,41 @@ def test_loss_goes_down_and_compiles_once(setup):
     print(f"total loss: first 5 steps {first:.4f}, last 5 steps {last:.4f}")
     assert last < first
     assert int(state["step"]) == 30 and int(state["nonfinite"]) == 0
+    setup["trained_state"] = state
+
+
+def test_depth_does_not_collapse(setup):
+    """The guard against the known pitfall (scale swinging by orders of magnitude): 70 steps on from
+    the 30 above, the stereo-scaled depth of test images stays within the world's range and the
+    median-scaled error is below the untrained model's (after 30 steps the tiny model is not better
+    yet: abs_rel 0.60 untrained, 0.65 at 30 steps, 0.43 at 100, measured on this config)."""
+    from fmdepth_jax.evaluation import depth as depth_eval
+    from fmdepth_jax.evaluation import run as eval_run
+
+    if "trained_state" not in setup:
+        pytest.skip("needs test_loss_goes_down_and_compiles_once (run the module)")
+    config, nets = setup["config"], setup["nets"]
+    test = eval_run.collect_test_set(config)
+    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+
+    def evaluate(state):
+        pred = np.asarray(predict(state["params"], state["batch_stats"], test["images"][:, 0]))
+        metric = config.eval.stereo_scale * pred  # MS: the nominal 0.015 baseline fixes the scale
+        abs_rel = depth_eval.evaluate_depth(list(test["depth_gt"]), list(pred), median_scaling=True,
+                                            crop=None, max_depth=80.0)["abs_rel"]
+        return np.median(metric, axis=(1, 2)), abs_rel
+
+    more = [training.model_inputs(b, nets) for b in batches(config, 100)[30:]]
+    trained, _ = run_steps(setup, setup["trained_state"], more)
+    medians_before, abs_rel_before = evaluate(setup["state"])
+    medians_after, abs_rel_after = evaluate(trained)
+    gt_valid = test["depth_gt"][test["depth_gt"] > 0]
+    print(f"median metric depth before {np.median(medians_before):.2f} m, after "
+          f"{np.median(medians_after):.2f} m (ground truth {np.median(gt_valid):.2f} m); abs_rel "
+          f"{abs_rel_before:.3f} -> {abs_rel_after:.3f}")
+    # Within the synthetic world's depths (0.1 m .. the 80 m far plane), per image.
+    assert np.all(medians_after > 0.1) and np.all(medians_after < 80.0), medians_after
+    assert abs_rel_after < abs_rel_before
 
 
 def test_frozen_feature_net_is_untouched():
@@ -181,3 +216,34 @@ def test_corrupted_checkpoint_names_the_folder(tmp_path):
             path.write_bytes(b"garbage")
     with pytest.raises(checkpointing.CheckpointError, match=str(step_dir)):
         _train(tiny_config(**{"train.num_steps": 4}), tmp_path)
+
+
+def test_sigterm_saves_a_checkpoint_and_exits(tmp_path):
+    """train.py as users run it: SIGTERM after the first progress line saves that step and exits 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    repo = pathlib.Path(__file__).resolve().parents[1]
+    command = [sys.executable, str(repo / "train.py"), f"--config={CONFIG_FILE}:tiny",
+               f"--workdir={tmp_path}", "--config.num_devices=1", "--config.train.num_steps=100000",
+               "--config.train.log_every=2", "--config.train.val_every=100000",
+               "--config.train.checkpoint_every=100000", "--config.eval.at_end=False"]
+    proc = subprocess.Popen(command, cwd=repo, env=dict(os.environ), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines, deadline = [], time.time() + 900
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.lstrip().startswith("step "):
+            proc.send_signal(signal.SIGTERM)
+            break
+    out = "".join(lines) + proc.communicate(timeout=600)[0]
+    assert proc.returncode == 0, out[-3000:]
+    assert "SIGTERM received: saving a checkpoint" in out, out[-3000:]
+    saved = checkpointing.Checkpointer(tmp_path / "checkpoints", async_save=False).latest_step()
+    assert saved is not None and 2 <= saved < 100000, (saved, out[-2000:])

@@ -1,0 +1,59 @@
+"""Real-data smoke test: a short overfit of the 7 real KITTI frames lowers the lidar depth error.
+
+configs/overfit_kitti_tiny.py as shipped (96x320, full ResNet-18s, 200 steps) takes about 12
+minutes here; this test runs it at 64x192 with half-width networks for 120 steps (the synthetic
+default's sizes), which keeps the real-data path (KITTI readers, calibration, lidar ground truth,
+Garg crop, stereo pairs) in CI at a fraction of the cost.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+
+from fmdepth_jax import training
+from fmdepth_jax.evaluation import run as eval_run
+
+CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "overfit_kitti_tiny.py"
+
+
+def overfit_config(shared_data):
+    spec = importlib.util.spec_from_file_location("overfit_config", CONFIG_FILE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    c = module.get_config("ms")
+    c.data.root = str(shared_data / "kitti_raw_tiny")
+    c.data.height, c.data.width = 64, 192
+    c.data.pose_height, c.data.pose_width = 64, 192
+    c.model.depth_kwargs = {"width": 32, "decoder_channels": 64}
+    c.model.pose_kwargs = {"width": 32, "decoder_channels": 64}
+    c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
+    c.num_devices = 1
+    c.train.num_steps = 120
+    c.train.val_every = c.train.checkpoint_every = 120
+    c.eval.at_end = False
+    return c
+
+
+@pytest.mark.slow
+def test_overfitting_real_frames_lowers_the_lidar_error(shared_data, tmp_path):
+    config = overfit_config(shared_data)
+    nets = training.build_networks(config)
+    d = config.data
+    untrained_params, untrained_stats = jax.jit(lambda r: training.init_variables(
+        nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(config.seed))
+    training.train(config, tmp_path)
+    before = eval_run.evaluate_checkpoint(config, tmp_path / "untrained", nets=nets, baselines=False,
+                                           state={"params": untrained_params,
+                                                  "batch_stats": untrained_stats})
+    after = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets, baselines=False)
+    before_abs = before["depth"]["model (median scaling)"]["abs_rel"]
+    after_abs = after["depth"]["model (median scaling)"]["abs_rel"]
+    print(f"abs_rel against the projected lidar (median scaling, Garg crop): untrained {before_abs:.3f}, "
+          f"after {config.train.num_steps} steps {after_abs:.3f}")
+    assert after["num_test_images"] == 5
+    assert np.isfinite(after_abs) and after_abs < 0.8 * before_abs
