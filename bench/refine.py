@@ -21,7 +21,6 @@ their ratio to the loop, the largest relative difference of the predicted depths
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import resource
 import sys
@@ -35,7 +34,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import refine, training  # noqa: E402
+from fmdepth_jax import config_base, refine, training  # noqa: E402
 
 
 STRATEGIES = {
@@ -43,14 +42,6 @@ STRATEGIES = {
     "host_vmap": {"loop": "host", "vmap_width": None},
     "scan_vmap": {"loop": "scan", "vmap_width": None},
 }
-
-
-def load_config(spec: str):
-    path, _, variant = spec.partition(":")
-    module_spec = importlib.util.spec_from_file_location("bench_config", ROOT / path if not Path(path).is_absolute() else path)
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    return module.get_config(variant or None)
 
 
 def test_samples(config, count: int) -> dict:
@@ -119,7 +110,7 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-4)
     args = parser.parse_args()
 
-    config = load_config(args.config)
+    config = config_base.load_config(args.config)
     d, m = config.data, config.model
     nets = training.build_networks(config)
     params, stats = jax.jit(lambda r: training.init_variables(

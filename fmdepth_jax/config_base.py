@@ -6,6 +6,10 @@ loudly (the config is locked by the entry points).
 
 from __future__ import annotations
 
+import importlib.util
+import os
+import pathlib
+
 import ml_collections
 
 
@@ -101,3 +105,24 @@ def base_config() -> ml_collections.ConfigDict:
     e.odometry_frames = 0  # first N frames only (synthetic: drive length; 0 = 100)
     e.odometry_lengths = ()  # segment lengths in m; () = KITTI's 100..800 (synthetic: 10..80)
     return c
+
+
+def load_config(spec: str | os.PathLike) -> ml_collections.ConfigDict:
+    """The config of ``"path/to/file.py[:variant]"`` (what ``--config=`` takes), for scripts and tests.
+
+    A relative path that does not exist from the working directory is looked up from the
+    repository root (the folder above this package), so ``load_config("configs/synthetic.py:tiny")``
+    works from anywhere in an editable checkout.
+    """
+    path, _, variant = str(spec).partition(":")
+    file = pathlib.Path(path)
+    if not file.is_absolute() and not file.exists():
+        file = pathlib.Path(__file__).resolve().parents[1] / file
+    if not file.is_file():
+        raise FileNotFoundError(f"config file {path!r} not found (from {os.getcwd()} or the repository root)")
+    module_spec = importlib.util.spec_from_file_location(f"fmdepth_config_{file.stem}", file)
+    module = importlib.util.module_from_spec(module_spec)
+    module_spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise AttributeError(f"config file {file} defines no get_config(variant)")
+    return module.get_config(variant or None)

@@ -4,7 +4,6 @@ and the untrained tiny model runs end to end on the synthetic drive and on real 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import pathlib
 
 import jax
@@ -12,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import training
+from fmdepth_jax import config_base, training
 from fmdepth_jax.data import synthetic
 from fmdepth_jax.evaluation import odometry, odometry_run
 
@@ -23,10 +22,7 @@ SHORT_LENGTHS = (5, 10, 20)
 
 
 def tiny_config():
-    spec = importlib.util.spec_from_file_location("synthetic_config", CONFIG_FILE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config("tiny")
+    return config_base.load_config(f"{CONFIG_FILE}:tiny")
 
 
 @pytest.fixture(scope="module")

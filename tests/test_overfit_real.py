@@ -8,24 +8,20 @@ Garg crop, stereo pairs) in CI at a fraction of the cost.
 
 from __future__ import annotations
 
-import importlib.util
 import pathlib
 
 import jax
 import numpy as np
 import pytest
 
-from fmdepth_jax import training
+from fmdepth_jax import config_base, training
 from fmdepth_jax.evaluation import run as eval_run
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "overfit_kitti_tiny.py"
 
 
 def overfit_config(shared_data):
-    spec = importlib.util.spec_from_file_location("overfit_config", CONFIG_FILE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    c = module.get_config("ms")
+    c = config_base.load_config(f"{CONFIG_FILE}:ms")
     c.data.root = str(shared_data / "kitti_raw_tiny")
     c.data.height, c.data.width = 64, 192
     c.data.pose_height, c.data.pose_width = 64, 192

@@ -4,7 +4,6 @@ the running statistics alone, and the vmapped forms agree with refining one samp
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import pathlib
 
 import jax
@@ -12,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import refine, training
+from fmdepth_jax import config_base, refine, training
 from fmdepth_jax.data import pipeline, synthetic
 from fmdepth_jax.evaluation import depth as depth_eval
 
@@ -31,10 +30,7 @@ LR_SPEC = 1e-4
 
 
 def tiny_config():
-    spec = importlib.util.spec_from_file_location("synthetic_config", CONFIG_FILE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config("tiny")
+    return config_base.load_config(f"{CONFIG_FILE}:tiny")
 
 
 @pytest.fixture(scope="module")

@@ -12,19 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing, parallel, training
+from fmdepth_jax import checkpointing, config_base, parallel, training
 from fmdepth_jax.data import make_source, pipeline
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
 
 
 def tiny_config(**overrides):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("synthetic_config", CONFIG_FILE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    config = module.get_config("tiny")
+    config = config_base.load_config(f"{CONFIG_FILE}:tiny")
     config.eval.at_end = False
     config.num_devices = 1  # conftest provides 8 fake devices; train() would use them all
     for key, value in overrides.items():

@@ -14,13 +14,12 @@ out, num_processes, process_id, port, local_devices = (
 os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={local_devices}"
 os.environ["JAX_PLATFORMS"] = "cpu"
 
-import importlib.util  # noqa: E402
 import pathlib  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import parallel, training  # noqa: E402
+from fmdepth_jax import config_base, parallel, training  # noqa: E402
 
 if num_processes > 1:
     # On a loaded 2-core machine a long compile can starve the heartbeat threads past the default
@@ -32,10 +31,7 @@ if num_processes > 1:
                                           shutdown_timeout_seconds=1200)
 
 config_file = pathlib.Path(__file__).resolve().parents[2] / "configs" / "synthetic.py"
-spec = importlib.util.spec_from_file_location("synthetic_config", config_file)
-module = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(module)
-config = module.get_config("tiny")
+config = config_base.load_config(f"{config_file}:tiny")
 
 from fmdepth_jax.data import make_source, pipeline  # noqa: E402
 
