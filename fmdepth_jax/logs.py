@@ -1,4 +1,5 @@
-"""Metric writers: a JSONL file of scalars and TensorBoard event files (scalars and images).
+"""Metric writers: a JSONL file of scalars and TensorBoard event files (scalars and images), and the
+one-line progress report of long host-side loops (evaluation, refinement, odometry).
 
 Only process 0 writes; on other processes every method is a no-op, so the training loop can call
 them unconditionally.
@@ -8,6 +9,8 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
+import time
 from typing import Mapping
 
 import jax
@@ -60,3 +63,14 @@ class MetricWriter:
             self._jsonl.close()
         if self._tb is not None:
             self._tb.close()
+
+
+def print_progress(what: str, done: int, total: int, start: float, unit: str) -> None:
+    """Rewrites one stderr line ``what: done/total unit, elapsed, ETA``; ends it when done == total.
+
+    ``start`` is the ``time.time()`` at which the loop began.
+    """
+    elapsed = time.time() - start
+    eta = elapsed / max(done, 1) * (total - done)
+    print(f"\r{what}: {done}/{total} {unit}, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
+          end="" if done < total else "\n", file=sys.stderr, flush=True)

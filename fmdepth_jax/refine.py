@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import sys
 import time
 from typing import Callable, NamedTuple
 
@@ -54,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fmdepth_jax import training
+from fmdepth_jax import logs, training
 
 # The networks refinement updates; FeatureNet stays frozen.
 TRAINABLE = ("depth", "pose")
@@ -262,13 +261,6 @@ refine_with_losses_jit = jax.jit(refine_with_losses, static_argnums=0,
                                  static_argnames=("steps", "train"))
 
 
-def _progress(done: int, total: int, start: float) -> None:
-    elapsed = time.time() - start
-    eta = elapsed / max(done, 1) * (total - done)
-    print(f"\rrefining: {done}/{total} samples, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
-          end="" if done < total else "\n", file=sys.stderr, flush=True)
-
-
 # ----------------------------------------------------------------------------------------------
 # The "host" loop: K jitted (vmapped) update calls per group of samples. XLA:CPU runs
 # convolutions inside compiled loops (scan / while) several times slower than the same
@@ -417,7 +409,7 @@ def refine_split(nets: training.Networks, params: dict, batch_stats: dict, sampl
         depths.append(np.asarray(d)[:idx.size])
         losses.append(np.asarray(l)[:idx.size])
         if progress:
-            _progress(int(idx[-1]) + 1, n, start)
+            logs.print_progress("refining", int(idx[-1]) + 1, n, start, "samples")
     depths = np.concatenate(depths)
     return (depths, np.concatenate(losses)) if with_losses else depths
 

@@ -168,6 +168,16 @@ def _positions(poses_or_xyz: np.ndarray, name: str) -> np.ndarray:
     raise ValueError(f"{name} must be positions [N,3] or poses [N,4,4]/[N,3,4], got shape {a.shape}")
 
 
+def _finish_line_plot(fig, ax, title: str, path, dpi: int, *, bottom: float, top: float) -> pathlib.Path:
+    """Grid, legend, optional title and margins of a single-axes line plot, then the PNG."""
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.subplots_adjust(left=0.14, right=0.96, bottom=bottom, top=top)
+    return _save(fig, path, dpi)
+
+
 def trajectory_plot(pred_xyz: np.ndarray, gt_xyz: np.ndarray, path: str | pathlib.Path,
                     title: str = "", *, figsize: tuple[float, float] = (6.0, 6.0), dpi: int = 100
                     ) -> pathlib.Path:
@@ -190,12 +200,7 @@ def trajectory_plot(pred_xyz: np.ndarray, gt_xyz: np.ndarray, path: str | pathli
     ax.set_xlabel("x [m]")
     ax.set_ylabel("z [m]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.subplots_adjust(left=0.14, right=0.96, bottom=0.1, top=0.92)
-    return _save(fig, path, dpi)
+    return _finish_line_plot(fig, ax, title, path, dpi, bottom=0.1, top=0.92)
 
 
 def landscape_plot(xs: np.ndarray, curves: Mapping[str, np.ndarray], path: str | pathlib.Path,
@@ -231,9 +236,4 @@ def landscape_plot(xs: np.ndarray, curves: Mapping[str, np.ndarray], path: str |
         ax.plot([xs[best]], [ys[best]], marker="v", color=line.get_color(), linestyle="none")
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"{ylabel} (normalised)" if normalise else ylabel)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    if title:
-        ax.set_title(title, fontsize=10)
-    fig.subplots_adjust(left=0.14, right=0.96, bottom=0.14, top=0.9)
-    return _save(fig, path, dpi)
+    return _finish_line_plot(fig, ax, title, path, dpi, bottom=0.14, top=0.9)

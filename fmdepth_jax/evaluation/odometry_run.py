@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import pathlib
-import sys
 import time
 from collections.abc import Sequence
 
@@ -22,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import geometry
+from fmdepth_jax import geometry, logs
 from fmdepth_jax.evaluation import odometry
 
 
@@ -73,10 +72,7 @@ def predict_sequence_poses(nets, params: dict, batch_stats: dict, frames: np.nda
         T = pair_poses(nets, params, batch_stats, frames[take], frames[take + 1])
         out.append(np.asarray(T, np.float64)[:idx.size])
         if progress:
-            done = int(idx[-1]) + 1
-            eta = (time.time() - start) / done * (n_pairs - done)
-            print(f"\rposes: {done}/{n_pairs} pairs, ETA {eta:.0f} s", end="" if done < n_pairs else "\n",
-                  file=sys.stderr, flush=True)
+            logs.print_progress("poses", int(idx[-1]) + 1, n_pairs, start, "pairs")
     return np.concatenate(out)
 
 

@@ -16,17 +16,11 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from fmdepth_jax import logs
 from fmdepth_jax.evaluation import depth as depth_eval
 
 # Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
 MAX_EVAL_DEPTH = 80.0
-
-
-def _progress(done: int, total: int, start: float, what: str) -> None:
-    elapsed = time.time() - start
-    eta = elapsed / max(done, 1) * (total - done)
-    print(f"\r{what}: {done}/{total} images, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
-          end="" if done < total else "\n", flush=True)
 
 
 def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> dict[str, np.ndarray]:
@@ -93,7 +87,7 @@ def predict_test_depths(nets, params, batch_stats, images: np.ndarray, batch_siz
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
         out.append(np.asarray(predict(params, batch_stats, jnp.asarray(chunk)))[:batch_size - pad])
-        _progress(min(i + batch_size, n), n, start, "predicting")
+        logs.print_progress("predicting", min(i + batch_size, n), n, start, "images")
     return np.concatenate(out)
 
 
