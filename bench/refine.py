@@ -12,10 +12,12 @@ test samples in the same process:
               update vmapped over the chunk's samples;
 - default:    ``refine_split`` with its defaults (on CPU: loop="host", vmap_width=1, i.e. the
               baseline's strategy inside the library).
-Prints one JSON line: samples/s of each form (compilation excluded and reported separately),
+Every form is compiled first; then each runs the whole set ``--rounds`` times, interleaved, so a
+change of machine load hits all forms alike. Prints one JSON line: the median samples/s of each
+form over the rounds (compilation excluded and reported separately),
 their ratio to the loop, the largest relative difference of the predicted depths, and settings.
 
-    python bench/refine.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4]
+    python bench/refine.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4 --rounds 3]
 """
 
 from __future__ import annotations
@@ -57,16 +59,17 @@ def test_samples(config, count: int) -> dict:
 
 
 def loop_form(nets, params, stats, samples, *, steps, lr, rng):
-    """Per-sample Python loop over a jitted single update: (depths [N,H,W], compile s, run s)."""
+    """Per-sample Python loop over a jitted single update: (run() -> depths [N,H,W], compile s)."""
     fns = refine.make_refine_step(nets, lr=lr)
     update = jax.jit(fns.update)
     init = jax.jit(fns.init)
     predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     feature = params["feature"]
     n = samples["images"].shape[0]
+    on_device = {k: jnp.asarray(v) for k, v in samples.items()}
 
     def one(i, num_steps):
-        sample = {k: jnp.asarray(v[i:i + 1]) for k, v in samples.items()}
+        sample = {k: v[i:i + 1] for k, v in on_device.items()}
         key = jax.random.fold_in(rng, i)
         trainable = {k: params[k] for k in refine.TRAINABLE}
         opt_state = init(trainable)
@@ -75,28 +78,30 @@ def loop_form(nets, params, stats, samples, *, steps, lr, rng):
                                              jax.random.fold_in(key, k))
         return predict(dict(trainable, feature=feature), stats, sample["images_aug"][:, 0])[0]
 
+    def run():
+        return np.asarray(jax.block_until_ready(jnp.stack([one(i, steps) for i in range(n)])))
+
     t = time.perf_counter()
     jax.block_until_ready(one(0, 1))  # compiles update, init and predict
-    compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    depths = [one(i, steps) for i in range(n)]
-    depths = np.asarray(jax.block_until_ready(jnp.stack(depths)))
-    return depths, compile_s, time.perf_counter() - t
+    return run, time.perf_counter() - t
 
 
 def split_form(nets, params, stats, samples, *, steps, lr, rng, chunk_size, **strategy):
-    """``refine.refine_split``: (depths [N,H,W], compile s, run s)."""
+    """``refine.refine_split``: (run() -> depths [N,H,W], compile s)."""
     kwargs = dict(chunk_size=chunk_size, steps=steps, lr=lr, rng=rng, **strategy)
     first = {k: v[:chunk_size] for k, v in samples.items()}
     t = time.perf_counter()
     refine.refine_split(nets, params, stats, first, **kwargs)  # compiles the chunk call
     compile_and_one_chunk_s = time.perf_counter() - t
+
+    def run():
+        return refine.refine_split(nets, params, stats, samples, **kwargs)
+
     t = time.perf_counter()
-    depths = refine.refine_split(nets, params, stats, samples, **kwargs)
+    run()
     run_s = time.perf_counter() - t
     n_chunks = -(-samples["images"].shape[0] // chunk_size)
-    compile_s = max(compile_and_one_chunk_s - run_s / n_chunks, 0.0)
-    return depths, compile_s, run_s
+    return run, max(compile_and_one_chunk_s - run_s / n_chunks, 0.0)
 
 
 def main() -> None:
@@ -108,6 +113,8 @@ def main() -> None:
     parser.add_argument("--forms", default="loop,default,host_vmap,scan_vmap",
                         help="comma list of the forms of the module docstring")
     parser.add_argument("--lr", type=float, default=1e-4)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="timed runs of every form, interleaved (form A, B, ..., A, B, ...)")
     args = parser.parse_args()
 
     config = config_base.load_config(args.config)
@@ -130,20 +137,27 @@ def main() -> None:
         "backend": jax.default_backend(), "devices": jax.device_count(),
         "default_strategy": list(refine.default_strategy()),
     }
-    depths = {}
-    for form in forms:
+    runs = {}
+    for form in forms:  # compile every form first, then time them in interleaved rounds
         if form == "loop":
-            out, compile_s, run_s = loop_form(nets, params, stats, samples, steps=args.steps, lr=args.lr,
-                                              rng=rng)
+            runs[form], compile_s = loop_form(nets, params, stats, samples, steps=args.steps,
+                                              lr=args.lr, rng=rng)
         elif form in STRATEGIES:
-            out, compile_s, run_s = split_form(nets, params, stats, samples, steps=args.steps,
+            runs[form], compile_s = split_form(nets, params, stats, samples, steps=args.steps,
                                                lr=args.lr, rng=rng, chunk_size=args.chunk_size,
                                                **STRATEGIES[form])
         else:
             raise SystemExit(f"unknown form {form!r} in --forms")
-        depths[form] = out
-        result[f"{form}_samples_per_s"] = round(n / run_s, 4)
         result[f"{form}_compile_s"] = round(compile_s, 1)
+    depths, rates = {}, {form: [] for form in forms}
+    for _ in range(max(args.rounds, 1)):
+        for form in forms:
+            t = time.perf_counter()
+            depths[form] = runs[form]()
+            rates[form].append(n / (time.perf_counter() - t))
+    for form in forms:
+        result[f"{form}_samples_per_s"] = round(float(np.median(rates[form])), 4)
+        result[f"{form}_samples_per_s_rounds"] = [round(r, 3) for r in rates[form]]
     if "loop" in depths:
         for form in depths:
             if form != "loop":

@@ -4,6 +4,11 @@ ResNet-50 DepthNet and FeatureNet (frozen), ResNet-18 PoseNet, MS (two temporal 
 global batch 2, 192x640 by default (``--height 320 --width 1024`` on a GPU).
 
     python bench/train_step.py [--height 192 --width 640 --batch 2 --steps 3 --dtype float32]
+                               [--conv fast|xla]
+
+``--conv xla`` traces the networks with plain ``lax.conv_general_dilated`` instead of
+``fmdepth_jax.models.conv`` (its matmul 1x1 path and CPU kernel gradients): the baseline of that
+module's speed-up.
 
 Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that
 achieves, the FLOP/s of a large float32 matmul in the same process (the machine's practical peak),
@@ -14,6 +19,7 @@ and peak RSS. Reference point for the authors' PyTorch code on the project's 2-c
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import sys
@@ -27,6 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from fmdepth_jax import config_base, geometry, parallel, training  # noqa: E402
+from fmdepth_jax.models import conv  # noqa: E402
 
 PYTORCH_REFERENCE_S_PER_STEP = 48.5  # measured on the project's 2-core CPU, 192x640, batch 2, MS
 
@@ -66,6 +73,8 @@ def main() -> None:
     parser.add_argument("--depth_layers", type=int, default=50)
     parser.add_argument("--feature_layers", type=int, default=50)
     parser.add_argument("--feature_mode", default="frozen", choices=["frozen", "joint"])
+    parser.add_argument("--conv", default="fast", choices=["fast", "xla"],
+                        help="the networks' convolutions: fmdepth_jax.models.conv or plain lax")
     args = parser.parse_args()
 
     config = config_base.base_config()
@@ -87,7 +96,8 @@ def main() -> None:
                                             args.pose_width, len(config.data.frame_ids)), mesh)
 
     t0 = time.perf_counter()
-    compiled = step.lower(state, batch).compile()
+    with conv.xla_convolutions() if args.conv == "xla" else contextlib.nullcontext():
+        compiled = step.lower(state, batch).compile()
     compile_s = time.perf_counter() - t0
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -107,7 +117,8 @@ def main() -> None:
         "num_devices": jax.device_count(),
         "config": {"height": args.height, "width": args.width, "batch": args.batch,
                    "depth_layers": args.depth_layers, "feature_layers": args.feature_layers,
-                   "pose_layers": 18, "mode": "MS", "dtype": args.dtype, "feature_mode": args.feature_mode},
+                   "pose_layers": 18, "mode": "MS", "dtype": args.dtype, "feature_mode": args.feature_mode,
+                   "conv": args.conv},
         "compile_seconds": round(compile_s, 2),
         "step_seconds": round(step_s, 3),
         "step_seconds_all": [round(t, 3) for t in times[1:]],

@@ -7,9 +7,10 @@ alone and returns the refined parameters. Because parameters are a pytree and th
 ``lax.scan``, the same function is ``jax.vmap``ped over many test samples at once
 (``refine_batch``: each sample gets its own copy of the parameters and its own optimiser state),
 and ``refine_split`` refines a whole test split chunk by chunk: on accelerators in one compiled
-call per chunk (``refine_chunk``: scan over steps, vmap over samples); on CPU, where XLA runs both
-of those slowly, one sample at a time with the steps dispatched from Python
-(``refine_chunk_host``, ``default_strategy``). Every form computes the same thing.
+call per chunk (``refine_chunk``: scan over steps, vmap over samples); on CPU, where XLA runs
+convolutions inside compiled loops slowly and vmapping gains nothing, one sample at a time with
+the steps dispatched from Python (``refine_chunk_host``, ``default_strategy``). Every form
+computes the same thing.
 
 Choices, and why:
 - Only DepthNet and PoseNet are updated; FeatureNet is frozen (SPEC §5), so the feature-metric
@@ -271,8 +272,8 @@ refine_with_losses_jit = jax.jit(refine_with_losses, static_argnums=0,
 def _map_samples(f, batched: tuple, shared: tuple = ()):
     """Applies f(*batched_i, *shared) to every sample of the leading axis of ``batched``.
 
-    vmap, except for one sample, where the leading axis is dropped and re-added: per-sample
-    parameters make vmapped convolutions grouped, which some backends run slowly even for 1 group.
+    vmap, except for one sample, where the leading axis is dropped and re-added, so that one
+    sample runs exactly the unbatched program (no batching rules, no per-sample stacking).
     """
     n = jax.tree.leaves(batched)[0].shape[0]
     if n == 1:
@@ -287,7 +288,9 @@ def _host_init(trainable: dict, *, width: int) -> tuple[dict, optax.OptState]:
     return stacked, jax.vmap(optax.adam(1.0).init)(stacked)  # Adam's state does not depend on lr
 
 
-@functools.partial(jax.jit, static_argnames=("nets", "train"), donate_argnums=(0, 1))
+# Not donating the parameters and Adam state: on XLA:CPU donation made this call ~10 % slower
+# (0.133 against 0.117 s per sample and step, default synthetic model, 4 samples vmapped).
+@functools.partial(jax.jit, static_argnames=("nets", "train"))
 def _host_update(trainable, opt_state, feature_params, batch_stats, group, keys, step, lr, *,
                  nets, train):
     fns = make_refine_step(nets, lr=lr, train=train)
@@ -347,12 +350,13 @@ def default_strategy(backend: str | None = None) -> tuple[str, int | None]:
     """``(loop, vmap_width)`` that ``refine_split`` uses for "auto": ("host", 1) on CPU, else ("scan", None).
 
     On accelerators one compiled call per chunk (``lax.scan`` over steps, ``vmap`` over samples) is
-    the fast form. On CPU both ingredients are slow in XLA: convolutions inside compiled loops
-    (see above), and vmapping over per-sample parameters, which turns every convolution into a
-    grouped one (measured on the 2-core CPU with ``bench/refine.py``, default synthetic model, 4
-    samples per chunk: the one-call vmapped form refines 5x slower than a Python loop over samples
-    of the jitted step). On CPU the default is therefore that loop: one sample at a time, steps
-    dispatched from Python.
+    the fast form. On CPU, convolutions inside compiled loops are slow (see above), so the steps
+    stay in Python. Vmapping over samples there costs nothing since ``fmdepth_jax.models.conv``
+    runs per-sample kernels as separate convolutions instead of XLA's grouped ones, but it gains
+    nothing either (``bench/refine.py``, default synthetic model, chunks of 4 or 8, 2-core CPU: the
+    steps vmapped over a chunk 0.96-0.97x the samples/s of a per-sample loop, against 0.68x with
+    grouped convolutions), while holding a parameter copy per sample. On CPU the default is
+    therefore one sample at a time, steps dispatched from Python.
     """
     backend = backend or jax.default_backend()
     return ("host", 1) if backend == "cpu" else ("scan", None)

@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from fmdepth_jax.models.conv import conv_general_dilated
+
 Dtype = Any
 
 #: Blocks per stage, torchvision's definitions.
@@ -155,6 +157,7 @@ def conv(
         param_dtype=jnp.float32,
         kernel_init=torch_default_kernel_init(),
         bias_init=torch_default_bias_init(fan_in),
+        conv_general_dilated=conv_general_dilated,
         name=name,
     )(x)
 
@@ -175,6 +178,7 @@ def _resnet_conv(features: int, kernel: int, stride: int, dtype: Dtype) -> nn.Co
         dtype=dtype,
         param_dtype=jnp.float32,
         kernel_init=_resnet_kernel_init,
+        conv_general_dilated=conv_general_dilated,
     )
 
 
@@ -269,6 +273,7 @@ class ResNetEncoder(nn.Module):
         self.conv1 = nn.Conv(
             self.width, (7, 7), strides=(2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
             dtype=self.dtype, param_dtype=jnp.float32, kernel_init=_resnet_kernel_init,
+            conv_general_dilated=conv_general_dilated,
         )
         self.bn1 = _batch_norm(self.dtype)
         names = []

@@ -1,0 +1,90 @@
+"""Benchmark of fmdepth_jax.models.conv against lax.conv_general_dilated, layer by layer.
+
+For convolution shapes of the paper's networks at 192x640 (ResNet-50 encoder layers and decoder
+layers, 6 images: a batch of 2 with 3 frames), the GFLOP/s of the forward pass, of the input
+gradient and of the kernel gradient, each jitted alone, for plain lax and for the module (its 1x1
+matmul path, its im2col kernel gradient where kh*kw*Cin >= IM2COL_MIN_DEPTH). Prints one JSON
+line: per layer, the three rates of both and the module's speed-up on forward + backward.
+
+    python bench/conv.py [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax import lax  # noqa: E402
+
+from fmdepth_jax.models import conv  # noqa: E402
+
+LAYOUT = ("NHWC", "HWIO", "NHWC")
+
+# (name, height, width, Cin, Cout, kernel, stride) for 6 images of 192x640
+LAYERS = [
+    ("stem 7x7/2", 192, 640, 3, 64, 7, 2),
+    ("layer1 1x1 256->64", 48, 160, 256, 64, 1, 1),
+    ("layer1 3x3 64", 48, 160, 64, 64, 3, 1),
+    ("layer1 1x1 64->256", 48, 160, 64, 256, 1, 1),
+    ("layer2 3x3 128", 24, 80, 128, 128, 3, 1),
+    ("layer3 3x3 256", 12, 40, 256, 256, 3, 1),
+    ("layer3 1x1 1024->256", 12, 40, 1024, 256, 1, 1),
+    ("decoder 3x3 64->32", 96, 320, 64, 32, 3, 1),
+    ("decoder 3x3 16 full res", 192, 640, 16, 16, 3, 1),
+]
+
+
+def seconds(f, args, repeats: int) -> float:
+    jax.block_until_ready(f(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def rates(conv_fn, x, w, dy, stride, pads, repeats):
+    """GFLOP/s of forward, input gradient and kernel gradient of conv_fn(x, w)."""
+    f = lambda x, w: conv_fn(x, w, (stride, stride), pads, dimension_numbers=LAYOUT)
+    flops = 2.0 * dy.size * w.shape[0] * w.shape[1] * w.shape[2]
+    forward = jax.jit(f)
+    input_grad = jax.jit(lambda x, w, dy: jax.vjp(lambda x: f(x, w), x)[1](dy)[0])
+    kernel_grad = jax.jit(lambda x, w, dy: jax.vjp(lambda w: f(x, w), w)[1](dy)[0])
+    t = [seconds(forward, (x, w), repeats), seconds(input_grad, (x, w, dy), repeats),
+         seconds(kernel_grad, (x, w, dy), repeats)]
+    return [round(flops / s / 1e9, 1) for s in t], sum(t)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--images", type=int, default=6)
+    args = parser.parse_args()
+    layers = []
+    key = jax.random.PRNGKey(0)
+    for name, h, w_, ci, co, k, s in LAYERS:
+        x = jax.random.normal(key, (args.images, h, w_, ci))
+        w = jax.random.normal(key, (k, k, ci, co)) / np.sqrt(k * k * ci)
+        pads = [(k // 2, k // 2)] * 2
+        y = lax.conv_general_dilated(x, w, (s, s), pads, dimension_numbers=LAYOUT)
+        dy = jax.random.normal(key, y.shape)
+        lax_rates, lax_s = rates(lax.conv_general_dilated, x, w, dy, s, pads, args.repeats)
+        ours_rates, ours_s = rates(conv.conv_general_dilated, x, w, dy, s, pads, args.repeats)
+        layers.append({"layer": name, "lax_gflops_fwd_dx_dw": lax_rates,
+                       "module_gflops_fwd_dx_dw": ours_rates, "speedup": round(lax_s / ours_s, 2)})
+        print(f"{name}: lax {lax_rates} module {ours_rates} GFLOP/s", file=sys.stderr, flush=True)
+    print(json.dumps({"bench": "conv", "device": jax.devices()[0].device_kind, "images": args.images,
+                      "im2col_min_depth": conv.IM2COL_MIN_DEPTH, "layers": layers}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""The networks' 2-D convolution: ``lax.conv_general_dilated`` with faster CPU paths.
+
+``conv_general_dilated`` is a drop-in for the function of the same name that ``flax.linen.Conv``
+calls (its ``conv_general_dilated`` attribute); it computes the same convolution, differently:
+- 1x1 kernels are a matrix product (``dot_general`` over channels after the stride's subsampling).
+  XLA:CPU runs 1x1 convolutions at a fraction of its matmul rate (``bench/conv.py``: a
+  48x160x256->64 layer 22 GFLOP/s as a convolution, 53 as a matmul forward; its kernel gradient 7
+  against 63), and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample
+  kernels gives a batched matmul, not a grouped convolution.
+- Larger kernels keep XLA's forward and input-gradient convolutions, with a ``custom_vjp`` whose
+  kernel gradient is, on CPU and for wide inputs (kh*kw*Cin >= ``IM2COL_MIN_DEPTH``), one matmul of
+  the im2col patches with the output gradient (XLA:CPU's kernel-gradient convolution runs ~5x
+  slower than its forward one). Elsewhere it is XLA's own kernel gradient.
+- Per-sample kernels (``jax.vmap`` over parameters, as online refinement does: each test sample
+  has its own copy of the networks) turn XLA's batching of a convolution into a grouped
+  convolution, which XLA:CPU runs several times slower than the separate convolutions. A
+  ``custom_vmap`` rule on the three convolutions (forward, input gradient, kernel gradient) runs
+  them as separate per-sample convolutions on CPU (unrolled, since convolutions inside compiled
+  loops are slow there too) and keeps XLA's batching on other platforms (``lax.platform_dependent``,
+  decided when the computation is lowered). A batch of inputs with one shared kernel is folded into
+  the convolution's own batch.
+Arguments outside what the networks use (dilation, groups, layouts other than NHWC/HWIO) go to
+``lax.conv_general_dilated`` unchanged.
+
+Autodiff: reverse mode (``jax.grad``, ``jax.vjp``) of first order, under ``jit``, ``vmap`` and
+``scan``. Kernels larger than 1x1 are ``custom_vjp`` functions, so forward mode (``jax.jvp``,
+``jax.jacfwd``) and second derivatives through the networks are not available on these paths;
+for those, trace inside ``with conv.xla_convolutions():``, which makes every call trace plain
+``lax.conv_general_dilated`` (a trace-time switch: a function jitted before keeps the
+implementation it was traced with). Benchmarks use it for the baseline.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+_LAYOUT = ("NHWC", "HWIO", "NHWC")
+
+# kh*kw*Cin from which the CPU kernel gradient is an im2col matmul (bench/conv.py: 3x3 with 64 input
+# channels, depth 576, is even; with 256, depth 2304, the matmul is 1.7x faster; with 16, 144, 4x slower).
+IM2COL_MIN_DEPTH = 1024
+
+
+_use_fast_paths = True
+
+
+@contextlib.contextmanager
+def xla_convolutions():
+    """Within the block, ``conv_general_dilated`` traces ``lax.conv_general_dilated`` itself."""
+    global _use_fast_paths
+    previous, _use_fast_paths = _use_fast_paths, False
+    try:
+        yield
+    finally:
+        _use_fast_paths = previous
+
+
+def _pads(padding, window: Sequence[int], x_hw: Sequence[int], strides: Sequence[int]
+          ) -> tuple[tuple[int, int], ...]:
+    if isinstance(padding, str):
+        return tuple(lax.padtype_to_pads(tuple(x_hw), tuple(window), tuple(strides), padding))
+    return tuple((int(lo), int(hi)) for lo, hi in padding)
+
+
+def _is_plain_nhwc(x, w, dimension_numbers) -> bool:
+    expected = lax.conv_dimension_numbers(x.shape, w.shape, _LAYOUT)
+    if dimension_numbers is None:
+        return False
+    given = (dimension_numbers if isinstance(dimension_numbers, lax.ConvDimensionNumbers)
+             else lax.conv_dimension_numbers(x.shape, w.shape, dimension_numbers))
+    return tuple(given) == tuple(expected)
+
+
+def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                         dimension_numbers=None, feature_group_count: int = 1,
+                         batch_group_count: int = 1, precision=None, preferred_element_type=None):
+    """``lax.conv_general_dilated`` (same arguments and result), faster on CPU (module docstring).
+
+    The fast paths take NHWC inputs [N,H,W,Cin] and HWIO kernels [kh,kw,Cin,Cout] without
+    dilation or groups and return [N,Ho,Wo,Cout]; anything else is passed to lax unchanged.
+    """
+    plain = (_use_fast_paths and lhs.ndim == 4 and _is_plain_nhwc(lhs, rhs, dimension_numbers)
+             and all(d == 1 for d in (lhs_dilation or (1, 1)))
+             and all(d == 1 for d in (rhs_dilation or (1, 1)))
+             and feature_group_count == 1 and batch_group_count == 1
+             and preferred_element_type is None)
+    if not plain:
+        return lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
+                                        rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
+                                        feature_group_count=feature_group_count,
+                                        batch_group_count=batch_group_count, precision=precision,
+                                        preferred_element_type=preferred_element_type)
+    strides = tuple(int(s) for s in window_strides)
+    pads = _pads(padding, rhs.shape[:2], lhs.shape[1:3], strides)
+    if rhs.shape[:2] == (1, 1):
+        return pointwise_conv(lhs, rhs, strides, pads, precision)
+    return spatial_conv(lhs, rhs, strides, pads, precision)
+
+
+def pointwise_conv(x, w, strides: tuple[int, int], pads, precision=None):
+    """1x1 convolution as a matmul: x [N,H,W,Cin], w [1,1,Cin,Cout] -> [N,Ho,Wo,Cout]."""
+    if any(p != (0, 0) for p in pads):
+        x = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    if strides != (1, 1):
+        x = x[:, ::strides[0], ::strides[1]]
+    return lax.dot_general(x, w[0, 0], (((3,), (0,)), ((), ())), precision=precision)
+
+
+# ------------------------------------------------------------------------------------------------
+# kh x kw > 1: XLA's convolutions behind a custom_vjp, each with a per-sample-kernel batching rule.
+# ------------------------------------------------------------------------------------------------
+def _lax_conv(x, w, strides, pads, precision):
+    return lax.conv_general_dilated(x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision)
+
+
+def _im2col_kernel_grad(x, dy, window, strides, pads, precision):
+    """Kernel gradient as one matmul: x [N,H,W,Cin], dy [N,Ho,Wo,Cout] -> [kh,kw,Cin,Cout]."""
+    kh, kw = window
+    n, ho, wo, co = dy.shape
+    ci = x.shape[-1]
+    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+    taps = [lax.slice(xp, (0, i, j, 0), (n, i + (ho - 1) * strides[0] + 1, j + (wo - 1) * strides[1] + 1, ci),
+                      (1, strides[0], strides[1], 1))
+            for i in range(kh) for j in range(kw)]
+    patches = jnp.stack(taps, axis=3).reshape(n * ho * wo, kh * kw * ci)
+    grad = lax.dot_general(patches, dy.reshape(n * ho * wo, co), (((0,), (0,)), ((), ())),
+                           precision=precision)
+    return grad.reshape(kh, kw, ci, co).astype(x.dtype)
+
+
+def _per_sample(op, axis_size: int, in_batched: Sequence[bool], *args):
+    """custom_vmap rule body: op applied per sample, unrolled on CPU, XLA's batching elsewhere."""
+    args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
+
+    def unrolled(*batched):
+        return jnp.stack([op(*(a[i] for a in batched)) for i in range(axis_size)])
+
+    def native(*batched):
+        return jax.vmap(op)(*batched)
+
+    return lax.platform_dependent(*args, cpu=unrolled, default=native)
+
+
+def _fold_batch(op, batched, *args):
+    """op(x_batched [B,N,...], shared...) with the vmapped axis folded into the conv's own batch."""
+    b, n = batched.shape[:2]
+    out = op(batched.reshape((b * n,) + batched.shape[2:]), *args)
+    return out.reshape((b, n) + out.shape[1:])
+
+
+def _with_rule(op, fold_first: bool):
+    """``op`` as a custom_vmap function; ``fold_first``: op is linear per sample in its first
+    argument (the conv's batch), so a batched first argument with a shared second one folds."""
+    fun = jax.custom_batching.custom_vmap(op)
+
+    @fun.def_vmap
+    def rule(axis_size, in_batched, *args):
+        if fold_first and in_batched[0] and not any(in_batched[1:]):
+            return _fold_batch(op, *args), True
+        return _per_sample(op, axis_size, in_batched, *args), True
+
+    return fun
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def spatial_conv(x, w, strides: tuple[int, int], pads, precision=None):
+    """kh x kw convolution (NHWC, HWIO; module docstring): x [N,H,W,Cin], w [kh,kw,Cin,Cout]."""
+    return _with_rule(functools.partial(_lax_conv, strides=strides, pads=pads, precision=precision),
+                      fold_first=True)(x, w)
+
+
+def _spatial_fwd(x, w, strides, pads, precision):
+    return spatial_conv(x, w, strides, pads, precision), (x, w)
+
+
+def _spatial_bwd(strides, pads, precision, residuals, dy):
+    x, w = residuals
+    x_struct = jax.ShapeDtypeStruct(x.shape[1:], x.dtype)  # per sample, as the rule sees it
+
+    def input_grad(dy1, w1):  # dy1 [N,Ho,Wo,Cout], w1 [kh,kw,Cin,Cout] -> [N,H,W,Cin]
+        struct = jax.ShapeDtypeStruct((dy1.shape[0],) + x_struct.shape, x_struct.dtype)
+        transpose = jax.linear_transpose(lambda xx: _lax_conv(xx, w1, strides, pads, precision), struct)
+        return transpose(dy1)[0]
+
+    def kernel_grad(x1, dy1):  # x1 [N,H,W,Cin], dy1 [N,Ho,Wo,Cout] -> [kh,kw,Cin,Cout]
+        def xla(x1, dy1):
+            struct = jax.ShapeDtypeStruct(w.shape[-4:], w.dtype)
+            transpose = jax.linear_transpose(lambda ww: _lax_conv(x1, ww, strides, pads, precision),
+                                             struct)
+            return transpose(dy1)[0]
+
+        if w.shape[0] * w.shape[1] * w.shape[2] < IM2COL_MIN_DEPTH:
+            return xla(x1, dy1)
+        im2col = functools.partial(_im2col_kernel_grad, window=w.shape[:2], strides=strides, pads=pads,
+                                   precision=precision)
+        return lax.platform_dependent(x1, dy1, cpu=im2col, default=xla)
+
+    dx = _with_rule(input_grad, fold_first=True)(dy, w)
+    dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
+    return dx, dw
+
+
+spatial_conv.defvjp(_spatial_fwd, _spatial_bwd)
