@@ -4,11 +4,12 @@ ResNet-50 DepthNet and FeatureNet (frozen), ResNet-18 PoseNet, MS (two temporal 
 global batch 2, 192x640 by default (``--height 320 --width 1024`` on a GPU).
 
     python bench/train_step.py [--height 192 --width 640 --batch 2 --steps 3 --dtype float32]
-                               [--conv fast|xla]
+                               [--conv fast|xla|both] [--config configs/synthetic.py]
 
 ``--conv xla`` traces the networks with plain ``lax.conv_general_dilated`` instead of
 ``fmdepth_jax.models.conv`` (its matmul 1x1 path and CPU kernel gradients): the baseline of that
-module's speed-up.
+module's speed-up; ``--conv both`` compiles both and alternates their steps in one process (the
+figures then carry an ``xla_`` / ``fast_`` prefix).
 
 Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that
 achieves, the FLOP/s of a large float32 matmul in the same process (the machine's practical peak),
@@ -63,53 +64,87 @@ def random_batch(batch: int, height: int, width: int, pose_h: int, pose_w: int, 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--height", type=int, default=192)
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--pose_height", type=int, default=192)
-    parser.add_argument("--pose_width", type=int, default=640)
-    parser.add_argument("--batch", type=int, default=2)
+    parser.add_argument("--config", default=None,
+                        help="a config file[:variant] whose data sizes, networks and feature mode to "
+                             "use (default: the paper configuration below; flags still override)")
+    parser.add_argument("--height", type=int, default=None, help="default 192")
+    parser.add_argument("--width", type=int, default=None, help="default 640")
+    parser.add_argument("--pose_height", type=int, default=None, help="default 192")
+    parser.add_argument("--pose_width", type=int, default=None, help="default 640")
+    parser.add_argument("--batch", type=int, default=None, help="global batch, default 2")
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    parser.add_argument("--depth_layers", type=int, default=50)
-    parser.add_argument("--feature_layers", type=int, default=50)
-    parser.add_argument("--feature_mode", default="frozen", choices=["frozen", "joint"])
-    parser.add_argument("--conv", default="fast", choices=["fast", "xla"],
-                        help="the networks' convolutions: fmdepth_jax.models.conv or plain lax")
+    parser.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="default float32")
+    parser.add_argument("--depth_layers", type=int, default=None, help="default 50")
+    parser.add_argument("--feature_layers", type=int, default=None, help="default 50")
+    parser.add_argument("--feature_mode", default=None, choices=["frozen", "joint"], help="default frozen")
+    parser.add_argument("--conv", default="fast", choices=["fast", "xla", "both"],
+                        help="the networks' convolutions: fmdepth_jax.models.conv, plain lax, or "
+                             "both compiled and stepped alternately in this process")
     args = parser.parse_args()
 
-    config = config_base.base_config()
-    config.data.height, config.data.width = args.height, args.width
-    config.data.pose_height, config.data.pose_width = args.pose_height, args.pose_width
-    config.model.depth_layers, config.model.feature_layers = args.depth_layers, args.feature_layers
-    config.model.dtype = args.dtype
-    config.train.feature_mode = args.feature_mode
+    if args.config:
+        config = config_base.load_config(args.config)
+    else:
+        config = config_base.base_config()
+        config.data.height, config.data.width = 192, 640
+        config.data.pose_height, config.data.pose_width = 192, 640
+        config.model.depth_layers, config.model.feature_layers = 50, 50
+        config.model.dtype = "float32"
+        config.train.feature_mode = "frozen"
+        config.train.batch_size = 2
+    for flag, (section, field) in {"height": ("data", "height"), "width": ("data", "width"),
+                                   "pose_height": ("data", "pose_height"),
+                                   "pose_width": ("data", "pose_width"),
+                                   "batch": ("train", "batch_size"), "dtype": ("model", "dtype"),
+                                   "depth_layers": ("model", "depth_layers"),
+                                   "feature_layers": ("model", "feature_layers"),
+                                   "feature_mode": ("train", "feature_mode")}.items():
+        if getattr(args, flag) is not None:
+            setattr(config[section], field, getattr(args, flag))
+    d = config.data
+    args.height, args.width, args.pose_height, args.pose_width = d.height, d.width, d.pose_height, d.pose_width
+    args.batch, args.dtype = config.train.batch_size, config.model.dtype
+    args.depth_layers, args.feature_layers = config.model.depth_layers, config.model.feature_layers
+    args.feature_mode = config.train.feature_mode
     nets = training.build_networks(config)
     rng = jax.random.PRNGKey(0)
     params, stats = jax.jit(lambda r: training.init_variables(
         nets, r, args.height, args.width, args.pose_height, args.pose_width))(rng)
     tx, schedule = training.make_optimizer(config, 1000, params)
     mesh = parallel.make_data_mesh()
-    state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
-                           parallel.replicated(mesh))
-    step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+    def fresh_state():  # the train step donates its state: a copy per variant
+        state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
+                               parallel.replicated(mesh))
+        return jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, state)
+
+    state = fresh_state()
     batch = parallel.to_global(random_batch(args.batch, args.height, args.width, args.pose_height,
                                             args.pose_width, len(config.data.frame_ids)), mesh)
 
-    t0 = time.perf_counter()
-    with conv.xla_convolutions() if args.conv == "xla" else contextlib.nullcontext():
-        compiled = step.lower(state, batch).compile()
-    compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    variants = ["xla", "fast"] if args.conv == "both" else [args.conv]
+    compiled, compile_s, flops = {}, {}, {}
+    for variant in variants:
+        # a new jitted function per variant: a trace is cached per function, and the conv switch
+        # acts when tracing
+        step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+        t0 = time.perf_counter()
+        with conv.xla_convolutions() if variant == "xla" else contextlib.nullcontext():
+            compiled[variant] = step.lower(state, batch).compile()
+        compile_s[variant] = time.perf_counter() - t0
+        cost = compiled[variant].cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        flops[variant] = float(cost.get("flops", float("nan"))) if cost else float("nan")
 
-    times = []
+    # Every variant steps its own copy of the state; with several variants the steps alternate
+    # (A, B, A, B, ...) so that a drift of the machine's speed hits all of them alike.
+    states = {v: fresh_state() for v in variants}
+    times = {v: [] for v in variants}
     for _ in range(args.steps + 1):  # the first call includes transfers and allocation: dropped
-        t = time.perf_counter()
-        state, metrics = compiled(state, batch)
-        jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - t)
-    step_s = float(np.median(times[1:]))
+        for variant in variants:
+            t = time.perf_counter()
+            states[variant], metrics = compiled[variant](states[variant], batch)
+            jax.block_until_ready(metrics)
+            times[variant].append(time.perf_counter() - t)
     peak = matmul_flops_per_second()
     result = {
         "bench": "train_step",
@@ -117,21 +152,29 @@ def main() -> None:
         "num_devices": jax.device_count(),
         "config": {"height": args.height, "width": args.width, "batch": args.batch,
                    "depth_layers": args.depth_layers, "feature_layers": args.feature_layers,
-                   "pose_layers": 18, "mode": "MS", "dtype": args.dtype, "feature_mode": args.feature_mode,
+                   "pose_layers": config.model.pose_layers, "mode": "MS" if nets.stereo else "M",
+                   "config_file": args.config, "dtype": args.dtype, "feature_mode": args.feature_mode,
                    "conv": args.conv},
-        "compile_seconds": round(compile_s, 2),
-        "step_seconds": round(step_s, 3),
-        "step_seconds_all": [round(t, 3) for t in times[1:]],
-        "images_per_second": round(args.batch / step_s, 3),
-        "gflop_per_step": round(flops / 1e9, 1),
-        "achieved_gflops": round(flops / step_s / 1e9, 1),
         "matmul_gflops": round(peak / 1e9, 1),
-        "achieved_fraction_of_matmul": round(flops / step_s / peak, 3),
         "pytorch_reference_step_seconds": PYTORCH_REFERENCE_S_PER_STEP,
-        "speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "loss": float(metrics["total"]),
     }
+    for variant in variants:
+        step_s = float(np.median(times[variant][1:]))
+        prefix = "" if len(variants) == 1 else f"{variant}_"
+        result.update({
+            f"{prefix}compile_seconds": round(compile_s[variant], 2),
+            f"{prefix}step_seconds": round(step_s, 3),
+            f"{prefix}step_seconds_all": [round(t, 3) for t in times[variant][1:]],
+            f"{prefix}images_per_second": round(args.batch / step_s, 3),
+            f"{prefix}gflop_per_step": round(flops[variant] / 1e9, 1),
+            f"{prefix}achieved_gflops": round(flops[variant] / step_s / 1e9, 1),
+            f"{prefix}achieved_fraction_of_matmul": round(flops[variant] / step_s / peak, 3),
+            f"{prefix}speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
+        })
+    if len(variants) == 2:
+        result["fast_over_xla_speedup"] = round(result["xla_step_seconds"] / result["fast_step_seconds"], 3)
+    result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    result["loss"] = float(metrics["total"])
     print(json.dumps(result))
 
 

@@ -9,8 +9,9 @@ calls (its ``conv_general_dilated`` attribute); it computes the same convolution
   kernels gives a batched matmul, not a grouped convolution.
 - Larger kernels keep XLA's forward and input-gradient convolutions, with a ``custom_vjp`` whose
   kernel gradient is, on CPU and for wide inputs (kh*kw*Cin >= ``IM2COL_MIN_DEPTH``), one matmul of
-  the im2col patches with the output gradient (XLA:CPU's kernel-gradient convolution runs ~5x
-  slower than its forward one). Elsewhere it is XLA's own kernel gradient.
+  the im2col patches with the output gradient where the maps are large too (N*Ho*Wo >=
+  ``IM2COL_MIN_ROWS``; XLA:CPU's kernel-gradient convolution runs ~5x slower than its forward
+  one). Elsewhere it is XLA's own kernel gradient.
 - Per-sample kernels (``jax.vmap`` over parameters, as online refinement does: each test sample
   has its own copy of the networks) turn XLA's batching of a convolution into a grouped
   convolution, which XLA:CPU runs several times slower than the separate convolutions. A
@@ -42,9 +43,15 @@ from jax import lax
 
 _LAYOUT = ("NHWC", "HWIO", "NHWC")
 
-# kh*kw*Cin from which the CPU kernel gradient is an im2col matmul (bench/conv.py: 3x3 with 64 input
-# channels, depth 576, is even; with 256, depth 2304, the matmul is 1.7x faster; with 16, 144, 4x slower).
+# The CPU kernel gradient is an im2col matmul from a depth kh*kw*Cin of IM2COL_MIN_DEPTH and N*Ho*Wo
+# rows of IM2COL_MIN_ROWS. Depth (bench/conv.py, 6 images): 3x3 over 64 input channels, depth 576,
+# is even; over 256, depth 2304, the matmul is 1.7x faster; over 16, 144, 4x slower. Rows: on small
+# maps the matmul loses (the synthetic default's train step, 64x192 half-width ResNet-18s, whose
+# deep layers have a few hundred rows: 0.861 s against 0.79 with XLA's kernel gradient everywhere;
+# with IM2COL_MIN_ROWS the two are level), on the paper configuration's large ones it wins (train
+# step at 192x640, same process: 1.21x over plain lax with the matmul, 1.09x without).
 IM2COL_MIN_DEPTH = 1024
+IM2COL_MIN_ROWS = 1024
 
 
 _use_fast_paths = True
@@ -195,7 +202,8 @@ def _spatial_bwd(strides, pads, precision, residuals, dy):
                                              struct)
             return transpose(dy1)[0]
 
-        if w.shape[0] * w.shape[1] * w.shape[2] < IM2COL_MIN_DEPTH:
+        rows = dy1.shape[0] * dy1.shape[1] * dy1.shape[2]
+        if w.shape[0] * w.shape[1] * w.shape[2] < IM2COL_MIN_DEPTH or rows < IM2COL_MIN_ROWS:
             return xla(x1, dy1)
         im2col = functools.partial(_im2col_kernel_grad, window=w.shape[:2], strides=strides, pads=pads,
                                    precision=precision)
