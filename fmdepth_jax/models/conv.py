@@ -3,9 +3,9 @@
 ``conv_general_dilated`` is a drop-in for the function of the same name that ``flax.linen.Conv``
 calls (its ``conv_general_dilated`` attribute); it computes the same convolution, differently:
 - 1x1 kernels are a matrix product (``dot_general`` over channels after the stride's subsampling).
-  XLA:CPU runs 1x1 convolutions at a fraction of its matmul rate (``bench/conv.py``: a
-  48x160x256->64 layer 22 GFLOP/s as a convolution, 53 as a matmul forward; its kernel gradient 7
-  against 63), and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample
+  XLA:CPU runs 1x1 convolutions at a fraction of its matmul rate (``bench/conv.py``, a
+  48x160x256->64 layer, forward / input / kernel gradient: 25 / 32 / 7 GFLOP/s as a convolution,
+  151 / 75 / 56 as matmuls), and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample
   kernels gives a batched matmul, not a grouped convolution.
 - Larger kernels keep XLA's forward and input-gradient convolutions, with a ``custom_vjp`` whose
   kernel gradient is, on CPU and for wide inputs (kh*kw*Cin >= ``IM2COL_MIN_DEPTH``), one matmul of
@@ -44,12 +44,13 @@ from jax import lax
 _LAYOUT = ("NHWC", "HWIO", "NHWC")
 
 # The CPU kernel gradient is an im2col matmul from a depth kh*kw*Cin of IM2COL_MIN_DEPTH and N*Ho*Wo
-# rows of IM2COL_MIN_ROWS. Depth (bench/conv.py, 6 images): 3x3 over 64 input channels, depth 576,
-# is even; over 256, depth 2304, the matmul is 1.7x faster; over 16, 144, 4x slower. Rows: on small
-# maps the matmul loses (the synthetic default's train step, 64x192 half-width ResNet-18s, whose
-# deep layers have a few hundred rows: 0.861 s against 0.79 with XLA's kernel gradient everywhere;
-# with IM2COL_MIN_ROWS the two are level), on the paper configuration's large ones it wins (train
-# step at 192x640, same process: 1.21x over plain lax with the matmul, 1.09x without).
+# rows of IM2COL_MIN_ROWS. The evidence is mixed, so treat these as tunable: in a scratch
+# microbenchmark (6 images) the matmul was even at depth 576, 1.7x faster at depth 2304 (3x3 over
+# 256 channels at 24x80) and 4x slower at depth 144; in the whole paper train step (same process)
+# the module gave 1.21x over plain lax with it and 1.09x without; but `python bench/conv.py`
+# measured the layer-2/3 kernel gradients alone at 0.94x and 0.63x of XLA's. On small maps it loses
+# clearly (synthetic default's train step: 0.861 s against 0.79 s with XLA's kernel gradient), hence
+# the row threshold, under which the two are level.
 IM2COL_MIN_DEPTH = 1024
 IM2COL_MIN_ROWS = 1024
 
