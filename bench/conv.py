@@ -14,10 +14,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
 from fmdepth_jax.models import conv  # noqa: E402
+from networks import time_compiled  # noqa: E402  (bench/networks.py)
 
 LAYOUT = ("NHWC", "HWIO", "NHWC")
 
@@ -42,25 +43,14 @@ LAYERS = [
 ]
 
 
-def seconds(f, args, repeats: int) -> float:
-    jax.block_until_ready(f(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(f(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
 def rates(conv_fn, x, w, dy, stride, pads, repeats):
     """GFLOP/s of forward, input gradient and kernel gradient of conv_fn(x, w)."""
     f = lambda x, w: conv_fn(x, w, (stride, stride), pads, dimension_numbers=LAYOUT)
     flops = 2.0 * dy.size * w.shape[0] * w.shape[1] * w.shape[2]
-    forward = jax.jit(f)
-    input_grad = jax.jit(lambda x, w, dy: jax.vjp(lambda x: f(x, w), x)[1](dy)[0])
-    kernel_grad = jax.jit(lambda x, w, dy: jax.vjp(lambda w: f(x, w), w)[1](dy)[0])
-    t = [seconds(forward, (x, w), repeats), seconds(input_grad, (x, w, dy), repeats),
-         seconds(kernel_grad, (x, w, dy), repeats)]
+    input_grad = lambda x, w, dy: jax.vjp(lambda x: f(x, w), x)[1](dy)[0]
+    kernel_grad = lambda x, w, dy: jax.vjp(lambda w: f(x, w), w)[1](dy)[0]
+    t = [time_compiled(fn, args, repeats, warmup=1)["ms"] / 1e3
+         for fn, args in ((f, (x, w)), (input_grad, (x, w, dy)), (kernel_grad, (x, w, dy)))]
     return [round(flops / s / 1e9, 1) for s in t], sum(t)
 
 

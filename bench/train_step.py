@@ -112,16 +112,17 @@ def main() -> None:
         nets, r, args.height, args.width, args.pose_height, args.pose_width))(rng)
     tx, schedule = training.make_optimizer(config, 1000, params)
     mesh = parallel.make_data_mesh()
+
     def fresh_state():  # the train step donates its state: a copy per variant
         state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
                                parallel.replicated(mesh))
         return jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, state)
 
-    state = fresh_state()
     batch = parallel.to_global(random_batch(args.batch, args.height, args.width, args.pose_height,
                                             args.pose_width, len(config.data.frame_ids)), mesh)
 
     variants = ["xla", "fast"] if args.conv == "both" else [args.conv]
+    states = {v: fresh_state() for v in variants}
     compiled, compile_s, flops = {}, {}, {}
     for variant in variants:
         # a new jitted function per variant: a trace is cached per function, and the conv switch
@@ -129,7 +130,7 @@ def main() -> None:
         step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
         t0 = time.perf_counter()
         with conv.xla_convolutions() if variant == "xla" else contextlib.nullcontext():
-            compiled[variant] = step.lower(state, batch).compile()
+            compiled[variant] = step.lower(states[variant], batch).compile()
         compile_s[variant] = time.perf_counter() - t0
         cost = compiled[variant].cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -137,7 +138,6 @@ def main() -> None:
 
     # Every variant steps its own copy of the state; with several variants the steps alternate
     # (A, B, A, B, ...) so that a drift of the machine's speed hits all of them alike.
-    states = {v: fresh_state() for v in variants}
     times = {v: [] for v in variants}
     for _ in range(args.steps + 1):  # the first call includes transfers and allocation: dropped
         for variant in variants:
