@@ -221,7 +221,7 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
     import jax
     import jax.numpy as jnp
 
-    from fmdepth_jax import training, viz
+    from fmdepth_jax import compiler, training, viz
 
     items = expand_inputs(inputs)  # fails on missing inputs before the model is loaded
     config, nets, params, batch_stats, step = load_model(checkpoint, config)
@@ -237,7 +237,7 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
     print(f"predict: step {step} of {checkpoint}, {height}x{width}, batch {batch_size}; depth in {units}",
           file=sys.stderr, flush=True)
 
-    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     total = sum(1 if kind == "image" else _video_frame_count(path) for kind, path in items)
     bar = _Progress(total) if progress else None
     names: list[str] = []

@@ -2,9 +2,11 @@
 
 For convolution shapes of the paper's networks at 192x640 (ResNet-50 encoder layers and decoder
 layers, 6 images: a batch of 2 with 3 frames), the GFLOP/s of the forward pass, of the input
-gradient and of the kernel gradient, each jitted alone, for plain lax and for the module (its 1x1
-matmul path, its im2col kernel gradient where kh*kw*Cin >= IM2COL_MIN_DEPTH). Prints one JSON
-line: per layer, the three rates of both and the module's speed-up on forward + backward.
+gradient and of the kernel gradient, each jitted alone: plain lax compiled with XLA's default
+options (``lax_xla_options``), plain lax and the module (its 1x1 matmul path) compiled with the
+options of ``fmdepth_jax.compiler``. Prints one JSON line: per layer, the three rates of each and
+the speed-ups on forward + backward (``speedup``: module against lax, both with the library's
+options; ``speedup_vs_xla_options``: module against lax with XLA's defaults).
 
     python bench/conv.py [--repeats 3]
 """
@@ -24,6 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
+from fmdepth_jax import compiler  # noqa: E402
 from fmdepth_jax.models import conv  # noqa: E402
 from networks import time_compiled  # noqa: E402  (bench/networks.py)
 
@@ -67,13 +70,18 @@ def main() -> None:
         pads = [(k // 2, k // 2)] * 2
         y = lax.conv_general_dilated(x, w, (s, s), pads, dimension_numbers=LAYOUT)
         dy = jax.random.normal(key, y.shape)
+        with compiler.xla_defaults():
+            plain_rates, plain_s = rates(lax.conv_general_dilated, x, w, dy, s, pads, args.repeats)
         lax_rates, lax_s = rates(lax.conv_general_dilated, x, w, dy, s, pads, args.repeats)
         ours_rates, ours_s = rates(conv.conv_general_dilated, x, w, dy, s, pads, args.repeats)
-        layers.append({"layer": name, "lax_gflops_fwd_dx_dw": lax_rates,
-                       "module_gflops_fwd_dx_dw": ours_rates, "speedup": round(lax_s / ours_s, 2)})
-        print(f"{name}: lax {lax_rates} module {ours_rates} GFLOP/s", file=sys.stderr, flush=True)
+        layers.append({"layer": name, "lax_xla_options_gflops_fwd_dx_dw": plain_rates,
+                       "lax_gflops_fwd_dx_dw": lax_rates, "module_gflops_fwd_dx_dw": ours_rates,
+                       "speedup": round(lax_s / ours_s, 2),
+                       "speedup_vs_xla_options": round(plain_s / ours_s, 2)})
+        print(f"{name}: lax (XLA options) {plain_rates} lax {lax_rates} module {ours_rates} GFLOP/s",
+              file=sys.stderr, flush=True)
     print(json.dumps({"bench": "conv", "device": jax.devices()[0].device_kind, "images": args.images,
-                      "im2col_min_depth": conv.IM2COL_MIN_DEPTH, "layers": layers}))
+                      "compiler_options": compiler.OPTIONS, "layers": layers}))
 
 
 if __name__ == "__main__":

@@ -31,16 +31,16 @@ def build(height: int, width: int, depth_layers: int):
     """(jitted predict, params, batch_stats, nets) for a DepthNet at height x width."""
     import jax
 
-    from fmdepth_jax import config_base, training
+    from fmdepth_jax import compiler, config_base, training
 
     config = config_base.base_config()
     config.data.height, config.data.width = height, width
     config.data.pose_height, config.data.pose_width = height, width
     config.model.depth_layers = depth_layers
     nets = training.build_networks(config)
-    params, stats = jax.jit(lambda r: training.init_variables(nets, r, height, width, height, width))(
+    params, stats = compiler.jit(lambda r: training.init_variables(nets, r, height, width, height, width))(
         jax.random.PRNGKey(0))
-    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     return predict, params, stats
 
 

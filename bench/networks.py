@@ -30,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fmdepth_jax import compiler  # noqa: E402
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet, ResNetEncoder  # noqa: E402
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -68,7 +69,7 @@ def flops_of(compiled) -> float | None:
 def time_compiled(fn, args, repeats: int, warmup: int) -> dict:
     """Compile fn for args, run `warmup` untimed runs, then time `repeats` runs."""
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
+    compiled = compiler.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
     for _ in range(warmup):
         jax.block_until_ready(compiled(*args))

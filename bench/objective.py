@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import geometry
+from fmdepth_jax import compiler, geometry
 from fmdepth_jax.objective import ObjectiveConfig, featdepth_objective
 
 B, H, W, S, C_PHI = 2, 192, 640, 3, 64
@@ -62,7 +62,7 @@ def main() -> None:
     def loss(disparities, rest):
         return featdepth_objective(disparities, *rest, config=config, rng=None)
 
-    step = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    step = compiler.jit(jax.value_and_grad(loss, has_aux=True))
     disparities, rest = _inputs(0)
 
     start = time.perf_counter()

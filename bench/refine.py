@@ -36,7 +36,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base, refine, training  # noqa: E402
+from fmdepth_jax import compiler, config_base, refine, training  # noqa: E402
 
 
 STRATEGIES = {
@@ -61,9 +61,9 @@ def test_samples(config, count: int) -> dict:
 def loop_form(nets, params, stats, samples, *, steps, lr, rng):
     """Per-sample Python loop over a jitted single update: (run() -> depths [N,H,W], compile s)."""
     fns = refine.make_refine_step(nets, lr=lr)
-    update = jax.jit(fns.update)
-    init = jax.jit(fns.init)
-    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    update = compiler.jit(fns.update)
+    init = compiler.jit(fns.init)
+    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     feature = params["feature"]
     n = samples["images"].shape[0]
     on_device = {k: jnp.asarray(v) for k, v in samples.items()}
@@ -120,7 +120,7 @@ def main() -> None:
     config = config_base.load_config(args.config)
     d, m = config.data, config.model
     nets = training.build_networks(config)
-    params, stats = jax.jit(lambda r: training.init_variables(
+    params, stats = compiler.jit(lambda r: training.init_variables(
         nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(0))
     keys = refine.select_inputs(test_samples(config, args.samples), nets)
     samples = {k: np.asarray(v, np.float32) for k, v in keys.items()}

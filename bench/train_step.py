@@ -6,10 +6,12 @@ global batch 2, 192x640 by default (``--height 320 --width 1024`` on a GPU).
     python bench/train_step.py [--height 192 --width 640 --batch 2 --steps 3 --dtype float32]
                                [--conv fast|xla|both] [--config configs/synthetic.py]
 
-``--conv xla`` traces the networks with plain ``lax.conv_general_dilated`` instead of
-``fmdepth_jax.models.conv`` (its matmul 1x1 path and CPU kernel gradients): the baseline of that
-module's speed-up; ``--conv both`` compiles both and alternates their steps in one process (the
-figures then carry an ``xla_`` / ``fast_`` prefix).
+``--conv xla`` is a direct port: the networks traced with plain XLA ops (``lax.conv_general_dilated``,
+``reduce_window`` max pooling) and compiled with XLA's default options, instead of
+``fmdepth_jax.models.conv`` / ``models.pooling`` and the options of ``fmdepth_jax.compiler``; the
+baseline of those modules' speed-up. ``--conv both`` compiles both and alternates their steps in one
+process (the figures then carry an ``xla_`` / ``fast_`` prefix); ``--conv all`` adds
+``fast_xla_options`` (the library's ops with XLA's default options), which separates the two effects.
 
 Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that
 achieves, the FLOP/s of a large float32 matmul in the same process (the machine's practical peak),
@@ -33,22 +35,25 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base, geometry, parallel, training  # noqa: E402
+from fmdepth_jax import compiler, config_base, geometry, parallel, training  # noqa: E402
 from fmdepth_jax.models import conv  # noqa: E402
 
 PYTORCH_REFERENCE_S_PER_STEP = 48.5  # measured on the project's 2-core CPU, 192x640, batch 2, MS
 
 
 def matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
+    """FLOP/s of an n x n float32 matmul: the better of XLA's default and the library's options."""
     a = jnp.ones((n, n), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+    best = 0.0
+    for f in (jax.jit(lambda x: x @ x), compiler.jit(lambda x: x @ x)):
         f(a).block_until_ready()
-        times.append(time.perf_counter() - t)
-    return 2 * n**3 / float(np.median(times))
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f(a).block_until_ready()
+            times.append(time.perf_counter() - t)
+        best = max(best, 2 * n**3 / float(np.median(times)))
+    return best
 
 
 def random_batch(batch: int, height: int, width: int, pose_h: int, pose_w: int, frames: int) -> dict:
@@ -77,9 +82,10 @@ def main() -> None:
     parser.add_argument("--depth_layers", type=int, default=None, help="default 50")
     parser.add_argument("--feature_layers", type=int, default=None, help="default 50")
     parser.add_argument("--feature_mode", default=None, choices=["frozen", "joint"], help="default frozen")
-    parser.add_argument("--conv", default="fast", choices=["fast", "xla", "both"],
-                        help="the networks' convolutions: fmdepth_jax.models.conv, plain lax, or "
-                             "both compiled and stepped alternately in this process")
+    parser.add_argument("--conv", default="fast", choices=["fast", "xla", "both", "all"],
+                        help="fast: the library's ops and compiler options; xla: plain XLA ops and "
+                             "options; both / all: compiled and stepped alternately in this process "
+                             "(all adds fast_xla_options; module docstring)")
     args = parser.parse_args()
 
     if args.config:
@@ -108,7 +114,7 @@ def main() -> None:
     args.feature_mode = config.train.feature_mode
     nets = training.build_networks(config)
     rng = jax.random.PRNGKey(0)
-    params, stats = jax.jit(lambda r: training.init_variables(
+    params, stats = compiler.jit(lambda r: training.init_variables(
         nets, r, args.height, args.width, args.pose_height, args.pose_width))(rng)
     tx, schedule = training.make_optimizer(config, 1000, params)
     mesh = parallel.make_data_mesh()
@@ -121,13 +127,14 @@ def main() -> None:
     batch = parallel.to_global(random_batch(args.batch, args.height, args.width, args.pose_height,
                                             args.pose_width, len(config.data.frame_ids)), mesh)
 
-    variants = ["xla", "fast"] if args.conv == "both" else [args.conv]
+    variants = {"both": ["xla", "fast"], "all": ["xla", "fast_xla_options", "fast"]}.get(args.conv, [args.conv])
     states = {v: fresh_state() for v in variants}
     compiled, compile_s, flops = {}, {}, {}
     for variant in variants:
-        # a new jitted function per variant: a trace is cached per function, and the conv switch
-        # acts when tracing
-        step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+        # a new jitted function per variant: a trace is cached per function, the ops switch acts
+        # when tracing and the options switch when jitting
+        with compiler.xla_defaults() if variant != "fast" else contextlib.nullcontext():
+            step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
         t0 = time.perf_counter()
         with conv.xla_convolutions() if variant == "xla" else contextlib.nullcontext():
             compiled[variant] = step.lower(states[variant], batch).compile()
@@ -171,8 +178,10 @@ def main() -> None:
             f"{prefix}achieved_fraction_of_matmul": round(flops[variant] / step_s / peak, 3),
             f"{prefix}speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
         })
-    if len(variants) == 2:
-        result["fast_over_xla_speedup"] = round(result["xla_step_seconds"] / result["fast_step_seconds"], 3)
+    for variant in variants:
+        if variant != "xla" and "xla" in variants:
+            result[f"{variant}_over_xla_speedup"] = round(result["xla_step_seconds"]
+                                                          / result[f"{variant}_step_seconds"], 3)
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["loss"] = float(metrics["total"])
     print(json.dumps(result))

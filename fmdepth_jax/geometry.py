@@ -438,8 +438,12 @@ def bilinear_sample(image, pix):
     flat = image.reshape(batch, src_h * src_w, channels)
 
     def gather(vi, ui):
+        # The clamps above keep every index in range: promising it drops the bounds checks and the
+        # NaN fill that the default mode adds as a separate full-size pass (~10 % of the objective).
         idx = (vi * src_w + ui).reshape(batch, out_h * out_w, 1)
-        return jnp.take_along_axis(flat, idx, axis=1).reshape(batch, out_h, out_w, channels)
+        return jnp.take_along_axis(
+            flat, idx, axis=1, mode="promise_in_bounds", wrap_negative_indices=False
+        ).reshape(batch, out_h, out_w, channels)
 
     top = gather(v0i, u0i) * (1.0 - wu) + gather(v0i, u1i) * wu
     bottom = gather(v1i, u0i) * (1.0 - wu) + gather(v1i, u1i) * wu

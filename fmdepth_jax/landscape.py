@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import geometry
+from fmdepth_jax import compiler, geometry
 from fmdepth_jax import losses
 
 __all__ = [
@@ -107,7 +107,7 @@ def pose_parameters(T: jax.Array) -> jax.Array:
     return jnp.concatenate([geometry.matrix_to_axis_angle(T[:, :3, :3]), T[:, :3, 3]], axis=-1)
 
 
-@jax.jit
+@compiler.jit
 def perturb_pose(T: jax.Array, param, offset) -> jax.Array:
     """``T [B,4,4]`` with ``offset`` added to pose parameter ``param`` (index into PARAM_NAMES).
 
@@ -180,7 +180,7 @@ def pixel_weights(mask, depth, K, T, *, margin: float = 0.0) -> jax.Array:
                           jnp.float32(margin))
 
 
-@jax.jit  # one compilation instead of a few dozen eagerly dispatched primitives
+@compiler.jit  # one compilation instead of a few dozen eagerly dispatched primitives
 def _pixel_weights(mask, depth, K, T, margin):
     _, height, width = depth.shape
     pix, z = geometry.project(geometry.backproject(depth, geometry.invert_intrinsics(K)), K, T)
@@ -255,7 +255,7 @@ def _curve(loss, xs, derivative):
     return jax.vmap(value_and_derivative)(xs)
 
 
-@functools.partial(jax.jit, static_argnames=("error_fn", "derivative"))
+@functools.partial(compiler.jit, static_argnames=("error_fn", "derivative"))
 def _line_curve(target, source, depth, K, T, weights, ts, depth_rate, pose_rate, param, error_fn, derivative):
     """The loss along a line in (log depth scale, pose parameter ``param``) space, sampled at ``ts``.
 
@@ -506,7 +506,7 @@ def feature_extractor(model, variables, *, method_name: str = "features") -> Cal
     method = getattr(type(model), method_name, None)
     if method is None:
         raise ValueError(f"landscape.feature_extractor: {type(model).__name__} has no method {method_name!r}")
-    return jax.jit(lambda images: model.apply(variables, images, method=method))
+    return compiler.jit(lambda images: model.apply(variables, images, method=method))
 
 
 def compare_landscapes(

@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fmdepth_jax import logs, training
+from fmdepth_jax import compiler, logs, training
 
 # The networks refinement updates; FeatureNet stays frozen.
 TRAINABLE = ("depth", "pose")
@@ -228,7 +228,7 @@ def _refine_and_predict(nets: training.Networks, params: dict, batch_stats: dict
     return depth[0], losses
 
 
-@functools.partial(jax.jit, static_argnames=("nets", "steps", "train", "vmap_width", "final_loss"))
+@functools.partial(compiler.jit, static_argnames=("nets", "steps", "train", "vmap_width", "final_loss"))
 def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, lr: float | jax.Array,
                  *, nets: training.Networks, steps: int, train: bool = False,
                  vmap_width: int | None = None, final_loss: bool = True
@@ -257,9 +257,9 @@ def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, 
 
 # ``refine`` / ``refine_with_losses`` jitted with the networks, ``steps`` and ``train`` static
 # (``lr`` is traced: changing it does not recompile).
-refine_jit = jax.jit(refine, static_argnums=0, static_argnames=("steps", "train"))
-refine_with_losses_jit = jax.jit(refine_with_losses, static_argnums=0,
-                                 static_argnames=("steps", "train"))
+refine_jit = compiler.jit(refine, static_argnums=0, static_argnames=("steps", "train"))
+refine_with_losses_jit = compiler.jit(refine_with_losses, static_argnums=0,
+                                      static_argnames=("steps", "train"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -282,7 +282,7 @@ def _map_samples(f, batched: tuple, shared: tuple = ()):
     return jax.vmap(lambda *b: f(*b, *shared))(*batched)
 
 
-@functools.partial(jax.jit, static_argnames=("width",))
+@functools.partial(compiler.jit, static_argnames=("width",))
 def _host_init(trainable: dict, *, width: int) -> tuple[dict, optax.OptState]:
     stacked = jax.tree.map(lambda x: jnp.broadcast_to(x, (width,) + x.shape), trainable)
     return stacked, jax.vmap(optax.adam(1.0).init)(stacked)  # Adam's state does not depend on lr
@@ -290,7 +290,7 @@ def _host_init(trainable: dict, *, width: int) -> tuple[dict, optax.OptState]:
 
 # Not donating the parameters and Adam state: on XLA:CPU donation made this call ~10 % slower
 # (0.133 against 0.117 s per sample and step, default synthetic model, 4 samples vmapped).
-@functools.partial(jax.jit, static_argnames=("nets", "train"))
+@functools.partial(compiler.jit, static_argnames=("nets", "train"))
 def _host_update(trainable, opt_state, feature_params, batch_stats, group, keys, step, lr, *,
                  nets, train):
     fns = make_refine_step(nets, lr=lr, train=train)
@@ -300,7 +300,7 @@ def _host_update(trainable, opt_state, feature_params, batch_stats, group, keys,
                         (feature_params, batch_stats))
 
 
-@functools.partial(jax.jit, static_argnames=("nets", "train", "final_loss"))
+@functools.partial(compiler.jit, static_argnames=("nets", "train", "final_loss"))
 def _host_finish(trainable, feature_params, batch_stats, group, keys, step, *, nets, train, final_loss):
     fns = make_refine_step(nets, train=train)
 

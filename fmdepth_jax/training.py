@@ -29,7 +29,7 @@ import numpy as np
 import optax
 from absl import logging
 
-from fmdepth_jax import geometry, objective, parallel
+from fmdepth_jax import compiler, geometry, objective, parallel
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet
 
 State = dict[str, Any]
@@ -364,7 +364,7 @@ def make_eval_step(nets: Networks) -> Callable[[State, Batch], dict]:
 
 def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh) -> Callable:
     """Jits the train step once: state replicated and donated, batch sharded over ``data``."""
-    jitted = jax.jit(train_step, in_shardings=(parallel.replicated(mesh), parallel.batch_sharded(mesh)),
+    jitted = compiler.jit(train_step, in_shardings=(parallel.replicated(mesh), parallel.batch_sharded(mesh)),
                      out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
                      donate_argnums=(0,))
     return parallel.compile_then_sync(jitted, "train step")
@@ -504,7 +504,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
 
     # --- State: fresh, or resumed from the workdir (priority), or initialised from elsewhere ----
     rng = jax.random.PRNGKey(config.seed)
-    params, batch_stats = jax.jit(
+    params, batch_stats = compiler.jit(
         lambda r: init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width))(rng)
     if config.train.feature_mode == "frozen" and config.train.feature_init:
         params, batch_stats = _load_params_from(config.train.feature_init, params, batch_stats)
@@ -525,7 +525,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
         print(f"Resumed from {ckpt.directory} at step {int(state['step'])}.", flush=True)
 
     train_step = jit_train_step(make_train_step(nets, tx, schedule), mesh)
-    eval_step = parallel.compile_then_sync(jax.jit(make_eval_step(nets)), "eval step")
+    eval_step = parallel.compile_then_sync(compiler.jit(make_eval_step(nets)), "eval step")
     writer = logs.MetricWriter(workdir)
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     print(f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "

@@ -11,9 +11,8 @@ from fmdepth_jax.models import conv
 
 LAYOUT = ("NHWC", "HWIO", "NHWC")
 
-# (input channels, output channels, kernel, stride): 1x1 (matmul path, strided), 3x3 (custom_vjp,
-# XLA kernel gradient; 128 channels on a small map stays below the im2col row threshold), 7x7 stride
-# 2 (stem). The im2col kernel gradient has its own test.
+# (input channels, output channels, kernel, stride): 1x1 (matmul path, strided), 3x3 (custom_vjp),
+# 3x3 over 128 channels, 7x7 stride 2 (stem).
 CASES = [(6, 5, 1, 1), (6, 5, 1, 2), (3, 4, 3, 1), (128, 3, 3, 2), (3, 4, 7, 2)]
 
 
@@ -58,20 +57,6 @@ def test_forward_and_gradients_match_lax(ci, co, k, stride):
     for g, r, name in zip(got, want, ("input", "kernel")):
         assert g.shape == r.shape
         assert rel(g, r) < 1e-5, name
-
-
-@pytest.mark.parametrize("stride", [1, 2])
-def test_im2col_kernel_gradient_matches_lax(stride):
-    """Depth 3*3*128 over 2x48x48 outputs (2x24x24 strided): the im2col path's thresholds."""
-    x, w = arrays(128, 4, 3, hw=(48, 48), seed=5)
-    rows = 2 * (-(-48 // stride)) ** 2
-    assert 9 * 128 >= conv.IM2COL_MIN_DEPTH and rows >= conv.IM2COL_MIN_ROWS
-    kernel_grad = lambda fn: jax.jit(lambda x, w: jax.grad(scalar_loss(fn, stride, pads(3)), 1)(x, w))
-    got = kernel_grad(ours)(x, w)
-    assert rel(got, kernel_grad(reference)(x, w)) < 1e-5
-    if jax.default_backend() == "cpu":  # the matmul is there, not a kernel-gradient convolution
-        text = kernel_grad(ours).lower(x, w).as_text()
-        assert "dot_general" in text
 
 
 @pytest.mark.parametrize("padding", ["VALID", "SAME", [(0, 2), (1, 0)]])

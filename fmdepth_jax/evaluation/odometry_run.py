@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import geometry, logs
+from fmdepth_jax import compiler, geometry, logs
 from fmdepth_jax.evaluation import odometry
 
 
@@ -35,7 +35,7 @@ def _as_float_frames(frames: np.ndarray) -> np.ndarray:
     return frames.astype(np.float32)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(compiler.jit, static_argnums=0)
 def pair_poses(nets, params: dict, batch_stats: dict, first: jax.Array, second: jax.Array) -> jax.Array:
     """T [B,4,4] mapping points of camera ``first`` [B,Hp,Wp,3] into camera ``second`` (jitted).
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax import logs
+from fmdepth_jax import compiler, logs
 from fmdepth_jax.evaluation import depth as depth_eval
 
 # Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
@@ -77,7 +77,7 @@ def predict_test_depths(nets, params, batch_stats, images: np.ndarray, batch_siz
     """Depth [N,H,W] for target images [N,H,W,3], predicted in jitted batches (the last one padded)."""
     from fmdepth_jax.training import predict_depth
 
-    predict = jax.jit(lambda p, s, x: predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: predict_depth(nets, p, s, x))
     out = []
     start = time.time()
     n = images.shape[0]

@@ -7,11 +7,12 @@ calls (its ``conv_general_dilated`` attribute); it computes the same convolution
   48x160x256->64 layer, forward / input / kernel gradient: 25 / 32 / 7 GFLOP/s as a convolution,
   151 / 75 / 56 as matmuls), and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample
   kernels gives a batched matmul, not a grouped convolution.
-- Larger kernels keep XLA's forward and input-gradient convolutions, with a ``custom_vjp`` whose
-  kernel gradient is, on CPU and for wide inputs (kh*kw*Cin >= ``IM2COL_MIN_DEPTH``), one matmul of
-  the im2col patches with the output gradient where the maps are large too (N*Ho*Wo >=
-  ``IM2COL_MIN_ROWS``; XLA:CPU's kernel-gradient convolution runs ~5x slower than its forward
-  one). Elsewhere it is XLA's own kernel gradient.
+- Larger kernels are XLA's forward, input-gradient and kernel-gradient convolutions behind a
+  ``custom_vjp``, so that each of the three carries the batching rule below. (An im2col matmul
+  for the kernel gradient was tried and removed: it only beat XLA's kernel gradient while XLA:CPU
+  ran convolutions through YNNPACK, which ``fmdepth_jax.compiler`` now turns off; without it XLA's
+  kernel gradient was 1.4-2.9x faster than the im2col matmul at the decoder's and encoder's 3x3
+  shapes.)
 - Per-sample kernels (``jax.vmap`` over parameters, as online refinement does: each test sample
   has its own copy of the networks) turn XLA's batching of a convolution into a grouped
   convolution, which XLA:CPU runs several times slower than the separate convolutions. A
@@ -43,24 +44,18 @@ from jax import lax
 
 _LAYOUT = ("NHWC", "HWIO", "NHWC")
 
-# The CPU kernel gradient is an im2col matmul from a depth kh*kw*Cin of IM2COL_MIN_DEPTH and N*Ho*Wo
-# rows of IM2COL_MIN_ROWS. The evidence is mixed, so treat these as tunable: in a scratch
-# microbenchmark (6 images) the matmul was even at depth 576, 1.7x faster at depth 2304 (3x3 over
-# 256 channels at 24x80) and 4x slower at depth 144; in the whole paper train step (same process)
-# the module gave 1.21x over plain lax with it and 1.09x without; but `python bench/conv.py`
-# measured the layer-2/3 kernel gradients alone at 0.94x and 0.63x of XLA's. On small maps it loses
-# clearly (synthetic default's train step: 0.861 s against 0.79 s with XLA's kernel gradient), hence
-# the row threshold, under which the two are level.
-IM2COL_MIN_DEPTH = 1024
-IM2COL_MIN_ROWS = 1024
-
-
 _use_fast_paths = True
+
+
+def fast_paths_enabled() -> bool:
+    """False inside ``xla_convolutions()`` (read at trace time, also by ``models.pooling``)."""
+    return _use_fast_paths
 
 
 @contextlib.contextmanager
 def xla_convolutions():
-    """Within the block, ``conv_general_dilated`` traces ``lax.conv_general_dilated`` itself."""
+    """Within the block, the networks trace plain XLA ops: ``conv_general_dilated`` traces
+    ``lax.conv_general_dilated`` itself and ``models.pooling.max_pool`` traces ``reduce_window``."""
     global _use_fast_paths
     previous, _use_fast_paths = _use_fast_paths, False
     try:
@@ -127,21 +122,6 @@ def _lax_conv(x, w, strides, pads, precision):
     return lax.conv_general_dilated(x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision)
 
 
-def _im2col_kernel_grad(x, dy, window, strides, pads, precision):
-    """Kernel gradient as one matmul: x [N,H,W,Cin], dy [N,Ho,Wo,Cout] -> [kh,kw,Cin,Cout]."""
-    kh, kw = window
-    n, ho, wo, co = dy.shape
-    ci = x.shape[-1]
-    xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
-    taps = [lax.slice(xp, (0, i, j, 0), (n, i + (ho - 1) * strides[0] + 1, j + (wo - 1) * strides[1] + 1, ci),
-                      (1, strides[0], strides[1], 1))
-            for i in range(kh) for j in range(kw)]
-    patches = jnp.stack(taps, axis=3).reshape(n * ho * wo, kh * kw * ci)
-    grad = lax.dot_general(patches, dy.reshape(n * ho * wo, co), (((0,), (0,)), ((), ())),
-                           precision=precision)
-    return grad.reshape(kh, kw, ci, co).astype(x.dtype)
-
-
 def _per_sample(op, axis_size: int, in_batched: Sequence[bool], *args):
     """custom_vmap rule body: op applied per sample, unrolled on CPU, XLA's batching elsewhere."""
     args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
@@ -197,18 +177,9 @@ def _spatial_bwd(strides, pads, precision, residuals, dy):
         return transpose(dy1)[0]
 
     def kernel_grad(x1, dy1):  # x1 [N,H,W,Cin], dy1 [N,Ho,Wo,Cout] -> [kh,kw,Cin,Cout]
-        def xla(x1, dy1):
-            struct = jax.ShapeDtypeStruct(w.shape[-4:], w.dtype)
-            transpose = jax.linear_transpose(lambda ww: _lax_conv(x1, ww, strides, pads, precision),
-                                             struct)
-            return transpose(dy1)[0]
-
-        rows = dy1.shape[0] * dy1.shape[1] * dy1.shape[2]
-        if w.shape[0] * w.shape[1] * w.shape[2] < IM2COL_MIN_DEPTH or rows < IM2COL_MIN_ROWS:
-            return xla(x1, dy1)
-        im2col = functools.partial(_im2col_kernel_grad, window=w.shape[:2], strides=strides, pads=pads,
-                                   precision=precision)
-        return lax.platform_dependent(x1, dy1, cpu=im2col, default=xla)
+        struct = jax.ShapeDtypeStruct(w.shape[-4:], w.dtype)
+        transpose = jax.linear_transpose(lambda ww: _lax_conv(x1, ww, strides, pads, precision), struct)
+        return transpose(dy1)[0]
 
     dx = _with_rule(input_grad, fold_first=True)(dy, w)
     dw = _with_rule(kernel_grad, fold_first=False)(x, dy)

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from fmdepth_jax.models.conv import conv_general_dilated
+from fmdepth_jax.models import pooling
 
 Dtype = Any
 
@@ -105,11 +106,12 @@ def check_images(x: jax.Array, *, channels: int, multiple: int, min_size: int, w
 
 
 def max_pool_torch(x: jax.Array, window: int, stride: int, padding: int) -> jax.Array:
-    """torch.nn.MaxPool2d(window, stride, padding) on NHWC: padded cells are -inf, never win."""
-    # flax's max_pool pads with -inf and lowers to the differentiable reduce_window_max; a generic
-    # reduce_window with an array-valued init value has no reverse-mode rule.
-    pads = ((padding, padding), (padding, padding))
-    return nn.max_pool(x, (window, window), strides=(stride, stride), padding=pads)
+    """torch.nn.MaxPool2d(window, stride, padding) on NHWC: padded cells are -inf, never win.
+
+    Separable, with an argmax-reusing gradient (``models.pooling``: XLA:CPU's 2-D window max and
+    its transpose are slow).
+    """
+    return pooling.max_pool(x, window, stride, padding)
 
 
 def reflect_pad(x: jax.Array, pad: int = 1) -> jax.Array:
