@@ -167,9 +167,13 @@ def test_eight_devices_match_one_device(setup):
         new_state, m = step(state, parallel.to_global(batch, mesh))
         results.append(jax.device_get(new_state["params"]))
         metrics.append(jax.device_get(m))
-    # The loss and the gradient norm see the global batch (BatchNorm statistics included).
-    for key in ("total", "photometric", "grad_norm"):
-        np.testing.assert_allclose(metrics[0][key], metrics[1][key], rtol=1e-4, err_msg=key)
+    # The loss and the gradient norm see the global batch (BatchNorm statistics included). The
+    # gradient norm's tolerance is its rounding spread: two single-device compilations of the same
+    # step (XLA's default options and the library's, fmdepth_jax.compiler) differed by 1.2e-4
+    # relative, and 1 against 8 devices by 1.2e-4 with the library's options (2.4e-7 with XLA's),
+    # with plain XLA convolutions as with the library's, while the loss agreed to 1e-6.
+    for key, rtol in (("total", 1e-5), ("photometric", 1e-5), ("grad_norm", 5e-4)):
+        np.testing.assert_allclose(metrics[0][key], metrics[1][key], rtol=rtol, err_msg=key)
     # Adam's first step is about lr * sign(g): where g is at rounding level its sign may differ
     # between reduction orders, so a few elements may move by up to 2 lr; the rest must agree.
     lr = float(metrics[0]["lr"])

@@ -3,10 +3,12 @@
 ``conv_general_dilated`` is a drop-in for the function of the same name that ``flax.linen.Conv``
 calls (its ``conv_general_dilated`` attribute); it computes the same convolution, differently:
 - 1x1 kernels are a matrix product (``dot_general`` over channels after the stride's subsampling).
-  XLA:CPU runs 1x1 convolutions at a fraction of its matmul rate (``bench/conv.py``, a
-  48x160x256->64 layer, forward / input / kernel gradient: 25 / 32 / 7 GFLOP/s as a convolution,
-  151 / 75 / 56 as matmuls), and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample
-  kernels gives a batched matmul, not a grouped convolution.
+  With the library's compiler options (``fmdepth_jax.compiler``: YNNPACK off), XLA:CPU's 1x1
+  convolution is as fast as the matmul forward and for the input gradient but not for the kernel
+  gradient (a 6x48x160x256->64 layer, ms forward / input / kernel gradient: 9.9 / 28.4 / 63.3 as a
+  convolution, 11.0 / 27.6 / 28.6 as a matmul; with YNNPACK the convolution took 55 / 51 / 226),
+  and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample kernels gives a
+  batched matmul, not a grouped convolution.
 - Larger kernels are XLA's forward, input-gradient and kernel-gradient convolutions behind a
   ``custom_vjp``, so that each of the three carries the batching rule below. (An im2col matmul
   for the kernel gradient was tried and removed: it only beat XLA's kernel gradient while XLA:CPU
