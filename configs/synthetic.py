@@ -1,7 +1,8 @@
 """The built-in default: FeatDepth (MS) on the procedural synthetic street world.
 
 Variants: ``configs/synthetic.py`` (the README's main job, about 10 minutes on a 2-core CPU),
-``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (about an hour on a 2-core CPU).
+``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (4000 steps at 96x320: about
+1.5 hours on a 2-core CPU, 0.66-0.73 steps/s measured).
 """
 
 from fmdepth_jax.config_base import base_config
