@@ -352,11 +352,11 @@ def default_strategy(backend: str | None = None) -> tuple[str, int | None]:
     On accelerators one compiled call per chunk (``lax.scan`` over steps, ``vmap`` over samples) is
     the fast form. On CPU, convolutions inside compiled loops are slow (see above), so the steps
     stay in Python. Vmapping over samples there gains nothing: ``fmdepth_jax.models.conv`` runs
-    per-sample kernels as separate convolutions instead of XLA's grouped ones, but the vmapped
-    steps still ran at 0.76-0.97x the samples/s of a per-sample loop (``bench/refine.py``, default
-    synthetic model, chunks of 4 or 8, 2-core CPU; 0.68x with grouped convolutions), while holding a
-    parameter copy per sample. On CPU the default is therefore one sample at a time, steps
-    dispatched from Python.
+    per-sample kernels as separate convolutions and matmuls instead of XLA's grouped and batched
+    ones, but the vmapped steps still ran at 0.86x the samples/s of a per-sample loop
+    (``bench/refine.py``, default synthetic model, chunks of 4, 2-core CPU; 0.76-0.97x in earlier
+    versions, 0.68x with grouped convolutions), while holding a parameter copy per sample. On CPU
+    the default is therefore one sample at a time, steps dispatched from Python.
     """
     backend = backend or jax.default_backend()
     return ("host", 1) if backend == "cpu" else ("scan", None)

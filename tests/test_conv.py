@@ -118,6 +118,24 @@ def test_per_sample_kernels_lower_to_separate_convolutions_on_cpu():
     assert "feature_group_count = 3" in plain_text or "batch_group_count = 3" in plain_text
 
 
+def test_per_sample_1x1_kernels_lower_to_separate_matmuls_on_cpu():
+    """1x1 layers vmapped over kernels: separate matmuls, not XLA's batched one (slower on CPU)."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("the unrolled rule is the CPU branch")
+    xs, ws = arrays(6, 5, 1, batch=(3,), seed=6)
+    grad = jax.vmap(jax.grad(scalar_loss(ours, 1, pads(1)), (0, 1)))
+    text = jax.jit(grad).lower(xs, ws).as_text()
+    assert "dot_general" in text and "batching_dims" not in text
+    got = jax.jit(grad)(xs, ws)
+    for i in range(3):
+        want = jax.grad(scalar_loss(reference, 1, pads(1)), (0, 1))(xs[i], ws[i])
+        for g, r in zip(got, want):
+            assert rel(g[i], r) < 1e-5
+    plain = jax.vmap(jax.grad(lambda x, w: jnp.sum(jnp.sin(3.0 * jnp.einsum("nhwc,cd->nhwd", x, w[0, 0]))),
+                              (0, 1)))
+    assert "batching_dims" in jax.jit(plain).lower(xs, ws).as_text()
+
+
 def test_unsupported_arguments_fall_back_to_lax():
     x, w = arrays(4, 6, 3)
     dn = lax.conv_dimension_numbers(x.shape, w.shape, LAYOUT)

@@ -7,8 +7,10 @@ calls (its ``conv_general_dilated`` attribute); it computes the same convolution
   convolution is as fast as the matmul forward and for the input gradient but not for the kernel
   gradient (a 6x48x160x256->64 layer, ms forward / input / kernel gradient: 9.9 / 28.4 / 63.3 as a
   convolution, 11.0 / 27.6 / 28.6 as a matmul; with YNNPACK the convolution took 55 / 51 / 226),
-  and half of a ResNet-50's FLOPs are 1x1. As a matmul, vmapping over per-sample kernels gives a
-  batched matmul, not a grouped convolution.
+  and half of a ResNet-50's FLOPs are 1x1. The matmul and both its gradients carry the batching
+  rule below (``channel_matmul``): per-sample kernels give separate matmuls on CPU, where XLA's
+  batched matmul was up to 1.7x slower (4 samples, 32x96x64->64, forward and gradients: 15.3 ms
+  batched, 7.5 ms with the rule).
 - Larger kernels are XLA's forward, input-gradient and kernel-gradient convolutions behind a
   ``custom_vjp``, so that each of the three carries the batching rule below. (An im2col matmul
   for the kernel gradient was tried and removed: it only beat XLA's kernel gradient while XLA:CPU
@@ -27,7 +29,7 @@ Arguments outside what the networks use (dilation, groups, layouts other than NH
 ``lax.conv_general_dilated`` unchanged.
 
 Autodiff: reverse mode (``jax.grad``, ``jax.vjp``) of first order, under ``jit``, ``vmap`` and
-``scan``. Kernels larger than 1x1 are ``custom_vjp`` functions, so forward mode (``jax.jvp``,
+``scan``. Both paths are ``custom_vjp`` functions, so forward mode (``jax.jvp``,
 ``jax.jacfwd``) and second derivatives through the networks are not available on these paths;
 for those, trace inside ``with conv.xla_convolutions():``, which makes every call trace plain
 ``lax.conv_general_dilated`` (a trace-time switch: a function jitted before keeps the
@@ -114,7 +116,40 @@ def pointwise_conv(x, w, strides: tuple[int, int], pads, precision=None):
         x = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
     if strides != (1, 1):
         x = x[:, ::strides[0], ::strides[1]]
-    return lax.dot_general(x, w[0, 0], (((3,), (0,)), ((), ())), precision=precision)
+    return channel_matmul(x, w[0, 0], precision)
+
+
+def _matmul(x, w2, precision):  # x [N,H,W,Cin], w2 [Cin,Cout] -> [N,H,W,Cout]
+    return lax.dot_general(x, w2, (((3,), (0,)), ((), ())), precision=precision)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def channel_matmul(x, w2, precision=None):
+    """x [N,H,W,Cin] @ w2 [Cin,Cout] over channels, with the per-sample-kernel batching rule on the
+    product and on both of its gradients (vmapped over kernels: separate matmuls on CPU, where
+    XLA's batched matmul was up to 1.7x slower without YNNPACK)."""
+    return _with_rule(functools.partial(_matmul, precision=precision), fold_first=True)(x, w2)
+
+
+def _channel_matmul_fwd(x, w2, precision):
+    return channel_matmul(x, w2, precision), (x, w2)
+
+
+def _channel_matmul_bwd(precision, residuals, dy):
+    x, w2 = residuals
+
+    def input_grad(dy1, w1):  # [N,H,W,Cout], [Cin,Cout] -> [N,H,W,Cin]
+        return lax.dot_general(dy1, w1, (((3,), (1,)), ((), ())), precision=precision)
+
+    def kernel_grad(x1, dy1):  # [N,H,W,Cin], [N,H,W,Cout] -> [Cin,Cout]
+        return lax.dot_general(x1, dy1, (((0, 1, 2), (0, 1, 2)), ((), ())), precision=precision)
+
+    dx = _with_rule(input_grad, fold_first=True)(dy, w2)
+    dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
+    return dx, dw
+
+
+channel_matmul.defvjp(_channel_matmul_fwd, _channel_matmul_bwd)
 
 
 # ------------------------------------------------------------------------------------------------
