@@ -104,36 +104,37 @@ def test_vmap_over_kernels_inside_scan():
         assert rel(got[i], steps(reference, xs[i], ws[i])) < 1e-5
 
 
-def test_per_sample_kernels_lower_to_separate_convolutions_on_cpu():
-    """No grouped convolution: the batching rule's point (XLA:CPU runs grouped ones slowly)."""
+def _vmapped_kernel_grad(fn, ci, co, k, seed):
+    """(jitted vmap over 3 samples of grad wrt input and kernel, xs, ws); skips off CPU."""
     if jax.default_backend() != "cpu":
         pytest.skip("the unrolled rule is the CPU branch")
-    xs, ws = arrays(3, 4, 3, batch=(3,), seed=4)
-    grad = jax.vmap(jax.grad(scalar_loss(ours, 1, pads(3)), (0, 1)))
-    text = jax.jit(grad).lower(xs, ws).as_text()
+    xs, ws = arrays(ci, co, k, batch=(3,), seed=seed)
+    return jax.jit(jax.vmap(jax.grad(scalar_loss(fn, 1, pads(k)), (0, 1)))), xs, ws
+
+
+def test_per_sample_kernels_lower_to_separate_convolutions_on_cpu():
+    """No grouped convolution: the batching rule's point (XLA:CPU runs grouped ones slowly)."""
+    grad, xs, ws = _vmapped_kernel_grad(ours, 3, 4, 3, seed=4)
+    text = grad.lower(xs, ws).as_text()
     assert "convolution" in text
     assert "feature_group_count = 3" not in text and "batch_group_count = 3" not in text
-    plain = jax.vmap(jax.grad(scalar_loss(reference, 1, pads(3)), (0, 1)))
-    plain_text = jax.jit(plain).lower(xs, ws).as_text()
+    plain, _, _ = _vmapped_kernel_grad(reference, 3, 4, 3, seed=4)
+    plain_text = plain.lower(xs, ws).as_text()
     assert "feature_group_count = 3" in plain_text or "batch_group_count = 3" in plain_text
 
 
 def test_per_sample_1x1_kernels_lower_to_separate_matmuls_on_cpu():
     """1x1 layers vmapped over kernels: separate matmuls, not XLA's batched one (slower on CPU)."""
-    if jax.default_backend() != "cpu":
-        pytest.skip("the unrolled rule is the CPU branch")
-    xs, ws = arrays(6, 5, 1, batch=(3,), seed=6)
-    grad = jax.vmap(jax.grad(scalar_loss(ours, 1, pads(1)), (0, 1)))
-    text = jax.jit(grad).lower(xs, ws).as_text()
-    assert "dot_general" in text and "batching_dims" not in text
-    got = jax.jit(grad)(xs, ws)
+    grad, xs, ws = _vmapped_kernel_grad(ours, 6, 5, 1, seed=6)
+    assert "dot_general" in (text := grad.lower(xs, ws).as_text()) and "batching_dims" not in text
+    got = grad(xs, ws)
     for i in range(3):
         want = jax.grad(scalar_loss(reference, 1, pads(1)), (0, 1))(xs[i], ws[i])
         for g, r in zip(got, want):
             assert rel(g[i], r) < 1e-5
-    plain = jax.vmap(jax.grad(lambda x, w: jnp.sum(jnp.sin(3.0 * jnp.einsum("nhwc,cd->nhwd", x, w[0, 0]))),
-                              (0, 1)))
-    assert "batching_dims" in jax.jit(plain).lower(xs, ws).as_text()
+    einsum = lambda x, w, stride, padding: jnp.einsum("nhwc,cd->nhwd", x, w[0, 0])  # noqa: E731
+    plain, _, _ = _vmapped_kernel_grad(einsum, 6, 5, 1, seed=6)
+    assert "batching_dims" in plain.lower(xs, ws).as_text()
 
 
 def test_unsupported_arguments_fall_back_to_lax():
