@@ -119,43 +119,23 @@ def pointwise_conv(x, w, strides: tuple[int, int], pads, precision=None):
     return channel_matmul(x, w[0, 0], precision)
 
 
-def _matmul(x, w2, precision):  # x [N,H,W,Cin], w2 [Cin,Cout] -> [N,H,W,Cout]
-    return lax.dot_general(x, w2, (((3,), (0,)), ((), ())), precision=precision)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def channel_matmul(x, w2, precision=None):
-    """x [N,H,W,Cin] @ w2 [Cin,Cout] over channels, with the per-sample-kernel batching rule on the
-    product and on both of its gradients (vmapped over kernels: separate matmuls on CPU, where
-    XLA's batched matmul was up to 1.7x slower without YNNPACK)."""
-    return _with_rule(functools.partial(_matmul, precision=precision), fold_first=True)(x, w2)
-
-
-def _channel_matmul_fwd(x, w2, precision):
-    return channel_matmul(x, w2, precision), (x, w2)
-
-
-def _channel_matmul_bwd(precision, residuals, dy):
-    x, w2 = residuals
-
-    def input_grad(dy1, w1):  # [N,H,W,Cout], [Cin,Cout] -> [N,H,W,Cin]
-        return lax.dot_general(dy1, w1, (((3,), (1,)), ((), ())), precision=precision)
-
-    def kernel_grad(x1, dy1):  # [N,H,W,Cin], [N,H,W,Cout] -> [Cin,Cout]
-        return lax.dot_general(x1, dy1, (((0, 1, 2), (0, 1, 2)), ((), ())), precision=precision)
-
-    dx = _with_rule(input_grad, fold_first=True)(dy, w2)
-    dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
-    return dx, dw
-
-
-channel_matmul.defvjp(_channel_matmul_fwd, _channel_matmul_bwd)
+    """x [N,H,W,Cin] @ w2 [Cin,Cout] over channels -> [N,H,W,Cout], with the per-sample-kernel
+    batching rule on the product and on both of its gradients (vmapped over kernels: separate
+    matmuls on CPU, where XLA's batched matmul was up to 1.7x slower without YNNPACK)."""
+    return _per_sample_bilinear(x, w2, ("matmul", None, None, precision))
 
 
 # ------------------------------------------------------------------------------------------------
-# kh x kw > 1: XLA's convolutions behind a custom_vjp, each with a per-sample-kernel batching rule.
+# The matmul and kh x kw > 1 convolutions: one custom_vjp whose product and gradients each carry a
+# per-sample-kernel batching rule.
 # ------------------------------------------------------------------------------------------------
-def _lax_conv(x, w, strides, pads, precision):
+def _apply(spec, x, w):
+    """The bilinear op of ``spec``: ("matmul", None, None, precision) or ("conv", strides, pads,
+    precision) (NHWC x HWIO)."""
+    kind, strides, pads, precision = spec
+    if kind == "matmul":
+        return lax.dot_general(x, w, (((3,), (0,)), ((), ())), precision=precision)
     return lax.conv_general_dilated(x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision)
 
 
@@ -193,34 +173,34 @@ def _with_rule(op, fold_first: bool):
     return fun
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
 def spatial_conv(x, w, strides: tuple[int, int], pads, precision=None):
     """kh x kw convolution (NHWC, HWIO; module docstring): x [N,H,W,Cin], w [kh,kw,Cin,Cout]."""
-    return _with_rule(functools.partial(_lax_conv, strides=strides, pads=pads, precision=precision),
-                      fold_first=True)(x, w)
+    return _per_sample_bilinear(x, w, ("conv", tuple(strides), tuple(map(tuple, pads)), precision))
 
 
-def _spatial_fwd(x, w, strides, pads, precision):
-    return spatial_conv(x, w, strides, pads, precision), (x, w)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _per_sample_bilinear(x, w, spec):
+    return _with_rule(functools.partial(_apply, spec), fold_first=True)(x, w)
 
 
-def _spatial_bwd(strides, pads, precision, residuals, dy):
-    x, w = residuals
-    x_struct = jax.ShapeDtypeStruct(x.shape[1:], x.dtype)  # per sample, as the rule sees it
+def _bilinear_fwd(x, w, spec):
+    return _per_sample_bilinear(x, w, spec), (x, w)
 
-    def input_grad(dy1, w1):  # dy1 [N,Ho,Wo,Cout], w1 [kh,kw,Cin,Cout] -> [N,H,W,Cin]
-        struct = jax.ShapeDtypeStruct((dy1.shape[0],) + x_struct.shape, x_struct.dtype)
-        transpose = jax.linear_transpose(lambda xx: _lax_conv(xx, w1, strides, pads, precision), struct)
-        return transpose(dy1)[0]
 
-    def kernel_grad(x1, dy1):  # x1 [N,H,W,Cin], dy1 [N,Ho,Wo,Cout] -> [kh,kw,Cin,Cout]
-        struct = jax.ShapeDtypeStruct(w.shape[-4:], w.dtype)
-        transpose = jax.linear_transpose(lambda ww: _lax_conv(x1, ww, strides, pads, precision), struct)
-        return transpose(dy1)[0]
+def _bilinear_bwd(spec, residuals, dy):
+    x, w = residuals  # per sample, as the rules see them
+
+    def input_grad(dy1, w1):  # dy1 [N,Ho,Wo,Cout] -> [N,H,W,Cin]
+        struct = jax.ShapeDtypeStruct((dy1.shape[0],) + x.shape[1:], x.dtype)
+        return jax.linear_transpose(lambda xx: _apply(spec, xx, w1), struct)(dy1)[0]
+
+    def kernel_grad(x1, dy1):  # x1 [N,H,W,Cin], dy1 [N,Ho,Wo,Cout] -> w's shape
+        struct = jax.ShapeDtypeStruct(w.shape, w.dtype)
+        return jax.linear_transpose(lambda ww: _apply(spec, x1, ww), struct)(dy1)[0]
 
     dx = _with_rule(input_grad, fold_first=True)(dy, w)
     dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
     return dx, dw
 
 
-spatial_conv.defvjp(_spatial_fwd, _spatial_bwd)
+_per_sample_bilinear.defvjp(_bilinear_fwd, _bilinear_bwd)
