@@ -115,13 +115,19 @@ def l1(x: jax.Array, y: jax.Array) -> jax.Array:
 def _box3(x: jax.Array) -> jax.Array:
     """3x3 mean of a [B,H,W,C] map over its reflection padding (pad 1, edge not repeated).
 
-    Separable window sums (rows, then columns): on CPU this is ~4x faster forward+backward than
-    sums of shifted slices, whose transposes are full-size pads.
+    Separable window sums (rows, then columns) on the map viewed as [B,H,W*C], so that the minor
+    axis is long: the column sum steps over C values (window dilation C) instead of windowing a
+    minor axis of 3 channels. The objective's value and gradient took 6 % less wall time and 10 %
+    less CPU time than with [B,H,W,C] windows (``bench/objective.py`` shapes, one process); sums of
+    shifted slices were ~2x slower than either, their transposes being full-size pads.
     """
-    x = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-    x = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, 3, 1, 1), (1, 1, 1, 1), "VALID")
-    x = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, 1, 3, 1), (1, 1, 1, 1), "VALID")
-    return x / 9.0
+    b, h, w, c = x.shape
+    y = x.reshape(b, h, w * c)
+    y = jnp.concatenate([y[:, 1:2], y, y[:, h - 2:h - 1]], axis=1)  # reflect rows 1 and h-2
+    y = jax.lax.reduce_window(y, 0.0, jax.lax.add, (1, 3, 1), (1, 1, 1), "VALID")
+    y = jnp.concatenate([y[:, :, c:2 * c], y, y[:, :, (w - 2) * c:(w - 1) * c]], axis=2)  # columns
+    y = jax.lax.reduce_window(y, 0.0, jax.lax.add, (1, 1, 3), (1, 1, 1), "VALID", window_dilation=(1, 1, c))
+    return y.reshape(b, h, w, c) / 9.0
 
 
 def _ssim_from_moments(mu_x, mu_y, ex2, ey2, exy):

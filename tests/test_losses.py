@@ -121,6 +121,14 @@ def test_robust_l1_and_l1_formula(images):
     assert float(jnp.abs(L.l1(x, x)).max()) == 0.0
 
 
+@pytest.mark.parametrize("shape", [(1, 2, 2, 3), (2, 2, 5, 1), (1, 5, 2, 4), (1, 3, 3, 2)])
+def test_ssim_loss_on_the_smallest_maps_matches_loop_reference(shape):
+    # Two-pixel axes are where reflection padding folds back onto the map itself.
+    rng = np.random.default_rng(sum(shape))
+    x, y = (rng.uniform(size=shape).astype(np.float32) for _ in range(2))
+    np.testing.assert_allclose(L.ssim_loss(x, y), np_ssim_loss(x, y), atol=2e-5)
+
+
 def test_ssim_loss_matches_loop_reference(images):
     x, y = images
     got = np.asarray(L.ssim_loss(x, y))
