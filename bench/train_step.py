@@ -5,6 +5,13 @@ global batch 2, 192x640 by default (``--height 320 --width 1024`` on a GPU).
 
     python bench/train_step.py [--height 192 --width 640 --batch 2 --steps 3 --dtype float32]
                                [--conv fast|xla|both] [--config configs/synthetic.py]
+                               [--largest_batch [--memory_gb 70]]
+
+``--largest_batch`` also searches the largest global batch whose compiled step fits the device's
+memory (doubling from ``--batch``, then bisecting; each candidate is compiled and its footprint read
+from XLA's memory analysis, the largest is then run, stepping down if it runs out of memory) and
+reports its step time and images/s as ``largest_*``. The memory is the accelerator's limit, or
+``--memory_gb`` (required on CPU, where the device reports none).
 
 ``--conv xla`` is a direct port: the networks traced with plain XLA ops (``lax.conv_general_dilated``,
 ``reduce_window`` max pooling) and compiled with XLA's default options, instead of
@@ -56,6 +63,40 @@ def matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
     return best
 
 
+def largest_batch(fits, start: int, limit: int) -> int | None:
+    """The largest multiple of ``start`` in ``[start, limit]`` for which ``fits(batch)`` holds,
+    assuming ``fits`` is monotone (true up to some batch, false above): doubling from ``start``,
+    then bisecting the last interval, so about 2 log2(limit / start) calls. None if ``start`` does
+    not fit. (``start`` is a multiple of the device count, so every candidate shards evenly.)"""
+    limit = limit // start * start
+    if limit < start or not fits(start):
+        return None
+    good, bad = start, None
+    while bad is None:
+        candidate = min(2 * good, limit)
+        if candidate == good:
+            return good
+        if fits(candidate):
+            good = candidate
+        else:
+            bad = candidate
+    while True:
+        middle = (good + bad) // 2 // start * start
+        if middle <= good:
+            return good
+        if fits(middle):
+            good = middle
+        else:
+            bad = middle
+
+
+def compiled_bytes(compiled) -> int:
+    """Device bytes of a compiled program: arguments + outputs + temporaries - donated aliases."""
+    m = compiled.memory_analysis()
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
+               - m.alias_size_in_bytes)
+
+
 def random_batch(batch: int, height: int, width: int, pose_h: int, pose_w: int, frames: int) -> dict:
     rng = np.random.default_rng(0)
     images = rng.random((batch, frames, height, width, 3), dtype=np.float32)
@@ -86,6 +127,11 @@ def main() -> None:
                         help="fast: the library's ops and compiler options; xla: plain XLA ops and "
                              "options; both / all: compiled and stepped alternately in this process "
                              "(all adds fast_xla_options; module docstring)")
+    parser.add_argument("--largest_batch", action="store_true",
+                        help="also find and time the largest batch that fits (module docstring)")
+    parser.add_argument("--max_batch", type=int, default=256, help="upper end of the batch search")
+    parser.add_argument("--memory_gb", type=float, default=None,
+                        help="memory budget of the batch search (default: the device's limit)")
     args = parser.parse_args()
 
     if args.config:
@@ -182,9 +228,64 @@ def main() -> None:
         if variant != "xla" and "xla" in variants:
             result[f"{variant}_over_xla_speedup"] = round(result["xla_step_seconds"]
                                                           / result[f"{variant}_step_seconds"], 3)
+    if args.largest_batch:
+        result.update(largest_batch_figures(args, config, nets, params, stats, tx, schedule, mesh, rng))
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["loss"] = float(metrics["total"])
     print(json.dumps(result))
+
+
+def largest_batch_figures(args, config, nets, params, stats, tx, schedule, mesh, rng) -> dict:
+    """``largest_*`` figures of ``--largest_batch`` for the library's variant (module docstring)."""
+    limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
+    if args.memory_gb is not None:
+        limit = args.memory_gb * 2**30
+    if not limit:
+        raise SystemExit(f"--largest_batch: the {jax.default_backend()} device reports no memory "
+                         f"limit; give the budget with --memory_gb")
+    step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+    frames = len(config.data.frame_ids)
+    footprints = {}
+
+    def inputs(batch):
+        state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
+                               parallel.replicated(mesh))
+        return state, parallel.to_global(random_batch(batch, args.height, args.width, args.pose_height,
+                                                      args.pose_width, frames), mesh)
+
+    def fits(batch):
+        state, data = jax.eval_shape(lambda: inputs(batch))
+        footprints[batch] = compiled_bytes(step.lower(state, data).compile())
+        print(f"batch {batch}: {footprints[batch] / 2**30:.2f} GiB of {limit / 2**30:.2f}",
+              file=sys.stderr, flush=True)
+        return footprints[batch] <= limit
+
+    start = max(args.batch, jax.device_count())
+    best = largest_batch(fits, start, args.max_batch)
+    figures = {"largest_batch_limit_gb": round(limit / 2**30, 2),
+               "largest_batch_footprints_gb": {str(b): round(v / 2**30, 2) for b, v in sorted(footprints.items())}}
+    while best is not None:
+        try:
+            state, data = inputs(best)
+            compiled = step.lower(state, data).compile()
+            times = []
+            for _ in range(args.steps + 1):
+                t = time.perf_counter()
+                state, metrics = compiled(state, data)
+                jax.block_until_ready(metrics)
+                times.append(time.perf_counter() - t)
+        except jax.errors.JaxRuntimeError as error:  # the estimate fitted but the run did not
+            if "RESOURCE_EXHAUSTED" not in str(error) or best - start < start:
+                raise
+            print(f"batch {best} ran out of memory; trying {best - start}", file=sys.stderr, flush=True)
+            best -= start
+            continue
+        step_s = float(np.median(times[1:]))
+        figures.update({"largest_batch": best, "largest_batch_step_seconds": round(step_s, 3),
+                        "largest_batch_images_per_second": round(best / step_s, 3)})
+        return figures
+    figures["largest_batch"] = None  # not even the starting batch fits the budget
+    return figures
 
 
 if __name__ == "__main__":
