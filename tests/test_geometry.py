@@ -265,6 +265,33 @@ def test_bilinear_sample_matches_numpy_loops(fns):
     assert ref_inside.any() and not ref_inside.all()
 
 
+@pytest.mark.parametrize("height,width", [(1, 12), (8, 1), (1, 1), (2, 2)])
+def test_bilinear_sample_on_one_and_two_pixel_axes_matches_numpy_loops(height, width):
+    # The cell's right/bottom neighbour is clamped onto a 1-pixel axis; 2-pixel axes have one cell.
+    rng = np.random.default_rng(8)
+    image = rng.uniform(size=(2, height, width, 3)).astype(np.float32)
+    pix = _sample_points(rng, 2, height, width, 3, 5)
+    sampled, inside = g.bilinear_sample(image, pix)
+    ref, ref_inside = _bilinear_numpy(image, pix)
+    np.testing.assert_allclose(sampled, ref, atol=1e-5)
+    np.testing.assert_array_equal(inside, ref_inside)
+
+
+def test_bilinear_sample_under_vmap_and_forward_mode_matches_reverse_mode():
+    rng = np.random.default_rng(9)
+    image = jnp.asarray(rng.uniform(size=(3, 2, 6, 7, 4)), jnp.float32)  # [vmap, B, H, W, C]
+    pix = jnp.asarray(rng.uniform(0.2, 5.8, (3, 2, 4, 5, 2)), jnp.float32)
+    batched = jax.vmap(lambda im, p: g.bilinear_sample(im, p)[0])(image, pix)
+    for i in range(3):
+        np.testing.assert_allclose(batched[i], _bilinear_numpy(np.asarray(image[i]), np.asarray(pix[i]))[0], atol=1e-5)
+    direction = jnp.asarray(rng.normal(size=pix.shape[1:]), jnp.float32)
+    cot = jnp.asarray(rng.normal(size=(2, 4, 5, 4)), jnp.float32)
+    f = lambda p: jnp.sum(g.bilinear_sample(image[0], p)[0] * cot)  # noqa: E731
+    forward = jax.jvp(f, (pix[0],), (direction,))[1]
+    reverse = jnp.sum(jax.grad(f)(pix[0]) * direction)
+    np.testing.assert_allclose(forward, reverse, rtol=1e-5)
+
+
 def test_bilinear_sample_matches_torch_grid_sample(fns):
     torch = pytest.importorskip("torch")
     F = torch.nn.functional
