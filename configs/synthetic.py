@@ -1,8 +1,8 @@
 """The built-in default: FeatDepth (MS) on the procedural synthetic street world.
 
 Variants: ``configs/synthetic.py`` (the README's main job, about 10 minutes on a 2-core CPU),
-``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (4000 steps at 96x320: about
-1.5 hours on a 2-core CPU, 0.66-0.73 steps/s measured).
+``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (3000 steps at 96x320: 61 minutes
+with the evaluation on a 2-core CPU, 1.07 steps/s unloaded; docs/results.md).
 """
 
 from fmdepth_jax.config_base import base_config
@@ -61,7 +61,7 @@ def get_config(variant: str | None = None):
         c.data.height, c.data.width = 96, 320
         c.data.pose_height, c.data.pose_width = 96, 320
         c.data.num_train = 20000
-        c.train.num_steps = 4000
+        c.train.num_steps = 3000
         c.train.val_every = 1000
         c.train.checkpoint_every = 1000
         c.train.image_every = 1000
