@@ -170,8 +170,11 @@ def main() -> None:
                                parallel.replicated(mesh))
         return jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, state)
 
-    batch = parallel.to_global(random_batch(args.batch, args.height, args.width, args.pose_height,
-                                            args.pose_width, len(config.data.frame_ids)), mesh)
+    def host_batch(size):
+        return random_batch(size, args.height, args.width, args.pose_height, args.pose_width,
+                            len(config.data.frame_ids))
+
+    batch = parallel.to_global(host_batch(args.batch), mesh)
 
     variants = {"both": ["xla", "fast"], "all": ["xla", "fast_xla_options", "fast"]}.get(args.conv, [args.conv])
     states = {v: fresh_state() for v in variants}
@@ -229,33 +232,31 @@ def main() -> None:
             result[f"{variant}_over_xla_speedup"] = round(result["xla_step_seconds"]
                                                           / result[f"{variant}_step_seconds"], 3)
     if args.largest_batch:
-        result.update(largest_batch_figures(args, config, nets, params, stats, tx, schedule, mesh, rng))
+        step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
+        result.update(largest_batch_figures(args, step, fresh_state, host_batch, mesh))
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["loss"] = float(metrics["total"])
     print(json.dumps(result))
 
 
-def largest_batch_figures(args, config, nets, params, stats, tx, schedule, mesh, rng) -> dict:
-    """``largest_*`` figures of ``--largest_batch`` for the library's variant (module docstring)."""
+def largest_batch_figures(args, step, fresh_state, host_batch, mesh) -> dict:
+    """``largest_*`` figures of ``--largest_batch`` for the library's variant (module docstring):
+    ``step`` the jitted train step, ``fresh_state()`` a new state on the mesh, ``host_batch(n)`` a
+    numpy batch of n samples."""
     limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
     if args.memory_gb is not None:
         limit = args.memory_gb * 2**30
     if not limit:
         raise SystemExit(f"--largest_batch: the {jax.default_backend()} device reports no memory "
                          f"limit; give the budget with --memory_gb")
-    step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
-    frames = len(config.data.frame_ids)
+    # Candidates are only compiled, from shapes: no state or batch is built for them.
+    state_shape = jax.eval_shape(fresh_state)
+    sample = host_batch(1)
     footprints = {}
 
-    def inputs(batch):
-        state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
-                               parallel.replicated(mesh))
-        return state, parallel.to_global(random_batch(batch, args.height, args.width, args.pose_height,
-                                                      args.pose_width, frames), mesh)
-
     def fits(batch):
-        state, data = jax.eval_shape(lambda: inputs(batch))
-        footprints[batch] = compiled_bytes(step.lower(state, data).compile())
+        shapes = {k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in sample.items()}
+        footprints[batch] = compiled_bytes(step.lower(state_shape, shapes).compile())
         print(f"batch {batch}: {footprints[batch] / 2**30:.2f} GiB of {limit / 2**30:.2f}",
               file=sys.stderr, flush=True)
         return footprints[batch] <= limit
@@ -266,12 +267,11 @@ def largest_batch_figures(args, config, nets, params, stats, tx, schedule, mesh,
                "largest_batch_footprints_gb": {str(b): round(v / 2**30, 2) for b, v in sorted(footprints.items())}}
     while best is not None:
         try:
-            state, data = inputs(best)
-            compiled = step.lower(state, data).compile()
+            state, data = fresh_state(), parallel.to_global(host_batch(best), mesh)
             times = []
-            for _ in range(args.steps + 1):
+            for _ in range(args.steps + 1):  # the first call includes transfers: dropped
                 t = time.perf_counter()
-                state, metrics = compiled(state, data)
+                state, metrics = step(state, data)
                 jax.block_until_ready(metrics)
                 times.append(time.perf_counter() - t)
         except jax.errors.JaxRuntimeError as error:  # the estimate fitted but the run did not

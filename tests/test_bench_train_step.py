@@ -4,6 +4,8 @@ import importlib.util
 import math
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import pytest
 
 _PATH = Path(__file__).resolve().parents[1] / "bench" / "train_step.py"
@@ -34,8 +36,6 @@ def test_largest_batch_is_the_largest_fitting_multiple_of_start(bench, start, li
 
 
 def test_compiled_bytes_counts_arguments_outputs_and_temporaries(bench):
-    jax = pytest.importorskip("jax")
-    jnp = jax.numpy
     x = jnp.ones((256, 256), jnp.float32)
     compiled = jax.jit(lambda a: a @ a + 1.0).lower(x).compile()
     # one 256x256 float32 argument and one output of the same size, at least
