@@ -22,7 +22,8 @@ process (the figures then carry an ``xla_`` / ``fast_`` prefix); ``--conv all`` 
 
 Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that
 achieves, the FLOP/s of a large float32 matmul in the same process (the machine's practical peak),
-and peak RSS. Reference point for the authors' PyTorch code on the project's 2-core CPU:
+the compiled temporaries (GB), the minor page faults and system CPU seconds of a step (median), and
+peak RSS. Reference point for the authors' PyTorch code on the project's 2-core CPU:
 48.5 s per step at 192x640, batch 2, MS (docs/performance.md).
 """
 
@@ -195,12 +196,16 @@ def main() -> None:
     # Every variant steps its own copy of the state; with several variants the steps alternate
     # (A, B, A, B, ...) so that a drift of the machine's speed hits all of them alike.
     times = {v: [] for v in variants}
+    kernel = {v: [] for v in variants}  # (minor page faults, system CPU s) of each step
     for _ in range(args.steps + 1):  # the first call includes transfers and allocation: dropped
         for variant in variants:
+            before = resource.getrusage(resource.RUSAGE_SELF)
             t = time.perf_counter()
             states[variant], metrics = compiled[variant](states[variant], batch)
             jax.block_until_ready(metrics)
             times[variant].append(time.perf_counter() - t)
+            after = resource.getrusage(resource.RUSAGE_SELF)
+            kernel[variant].append((after.ru_minflt - before.ru_minflt, after.ru_stime - before.ru_stime))
     peak = matmul_flops_per_second()
     result = {
         "bench": "train_step",
@@ -226,6 +231,11 @@ def main() -> None:
             f"{prefix}achieved_gflops": round(flops[variant] / step_s / 1e9, 1),
             f"{prefix}achieved_fraction_of_matmul": round(flops[variant] / step_s / peak, 3),
             f"{prefix}speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
+            # XLA:CPU mallocs its temporaries at every call; glibc maps large blocks afresh, so
+            # each step faults its temporaries in again (docs/performance.md)
+            f"{prefix}minor_page_faults_per_step": int(np.median([f for f, _ in kernel[variant][1:]])),
+            f"{prefix}system_cpu_seconds_per_step": round(float(np.median([s for _, s in kernel[variant][1:]])), 3),
+            f"{prefix}temp_gb": round(compiled[variant].memory_analysis().temp_size_in_bytes / 2**30, 2),
         })
     for variant in variants:
         if variant != "xla" and "xla" in variants:
