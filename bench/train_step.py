@@ -196,7 +196,7 @@ def main() -> None:
     # Every variant steps its own copy of the state; with several variants the steps alternate
     # (A, B, A, B, ...) so that a drift of the machine's speed hits all of them alike.
     times = {v: [] for v in variants}
-    kernel = {v: [] for v in variants}  # (minor page faults, system CPU s) of each step
+    os_costs = {v: [] for v in variants}  # (minor page faults, system CPU s) of each step
     for _ in range(args.steps + 1):  # the first call includes transfers and allocation: dropped
         for variant in variants:
             before = resource.getrusage(resource.RUSAGE_SELF)
@@ -205,7 +205,8 @@ def main() -> None:
             jax.block_until_ready(metrics)
             times[variant].append(time.perf_counter() - t)
             after = resource.getrusage(resource.RUSAGE_SELF)
-            kernel[variant].append((after.ru_minflt - before.ru_minflt, after.ru_stime - before.ru_stime))
+            os_costs[variant].append((after.ru_minflt - before.ru_minflt,
+                                      after.ru_stime - before.ru_stime))
     peak = matmul_flops_per_second()
     result = {
         "bench": "train_step",
@@ -233,8 +234,9 @@ def main() -> None:
             f"{prefix}speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
             # XLA:CPU mallocs its temporaries at every call; glibc maps large blocks afresh, so
             # each step faults its temporaries in again (docs/performance.md)
-            f"{prefix}minor_page_faults_per_step": int(np.median([f for f, _ in kernel[variant][1:]])),
-            f"{prefix}system_cpu_seconds_per_step": round(float(np.median([s for _, s in kernel[variant][1:]])), 3),
+            f"{prefix}minor_page_faults_per_step": int(np.median([f for f, _ in os_costs[variant][1:]])),
+            f"{prefix}system_cpu_seconds_per_step": round(float(np.median(
+                [s for _, s in os_costs[variant][1:]])), 3),
             f"{prefix}temp_gb": round(compiled[variant].memory_analysis().temp_size_in_bytes / 2**30, 2),
         })
     for variant in variants:
