@@ -135,7 +135,11 @@ def _apply(spec, x, w):
     precision) (NHWC x HWIO)."""
     kind, strides, pads, precision = spec
     if kind == "matmul":
-        return lax.dot_general(x, w, (((3,), (0,)), ((), ())), precision=precision)
+        # Over rows of a 2-D view: contracting the 4-D x over N,H,W (its kernel gradient) made
+        # XLA:CPU copy x into a channel-major transpose before the product.
+        rows = x.reshape(-1, x.shape[-1])
+        out = lax.dot_general(rows, w, (((1,), (0,)), ((), ())), precision=precision)
+        return out.reshape(x.shape[:-1] + (w.shape[-1],))
     return lax.conv_general_dilated(x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision)
 
 

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from fmdepth_jax.models.conv import conv_general_dilated
-from fmdepth_jax.models import pooling
+from fmdepth_jax.models import norm, pooling
 
 Dtype = Any
 
@@ -184,9 +184,9 @@ def _resnet_conv(features: int, kernel: int, stride: int, dtype: Dtype) -> nn.Co
     )
 
 
-def _batch_norm(dtype: Dtype) -> nn.BatchNorm:
+def _batch_norm(dtype: Dtype) -> norm.BatchNorm:
     # torch BatchNorm2d defaults: eps 1e-5, momentum 0.1 (flax counts the other way: 0.9).
-    return nn.BatchNorm(momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32)
+    return norm.BatchNorm(momentum=0.9, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32)
 
 
 class BasicBlock(nn.Module):
