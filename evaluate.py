@@ -11,6 +11,11 @@ odometry/<sequence>_trajectory.png) into the workdir. ``eval.refine_steps`` > 0 
 model after online refinement (SPEC §5); ``eval.odometry_sequences`` names the odometry sequences.
 """
 
+from fmdepth_jax import hugepages
+
+if __name__ == "__main__":
+    hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 

@@ -7,6 +7,11 @@ Any config field can be overridden with --config.a.b=value; an unknown field is 
 Re-running with the same --workdir resumes from its latest checkpoint.
 """
 
+from fmdepth_jax import hugepages
+
+if __name__ == "__main__":
+    hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 

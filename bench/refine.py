@@ -32,6 +32,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fmdepth_jax import hugepages  # noqa: E402
+
+if __name__ == "__main__":  # as train.py runs; FMDEPTH_HUGE_PAGES=0 measures without
+    hugepages.reexec_with_huge_pages()
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -134,7 +139,7 @@ def main() -> None:
         "trainable_params_M": round(sum(x.size for k in refine.TRAINABLE
                                         for x in jax.tree.leaves(params[k])) / 1e6, 2),
         "steps": args.steps, "samples": n, "chunk_size": args.chunk_size, "lr": args.lr,
-        "backend": jax.default_backend(), "devices": jax.device_count(),
+        "backend": jax.default_backend(), "devices": jax.device_count(), "huge_pages": hugepages.active(),
         "default_strategy": list(refine.default_strategy()),
     }
     runs = {}

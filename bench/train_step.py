@@ -39,6 +39,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from fmdepth_jax import hugepages  # noqa: E402
+
+if __name__ == "__main__":  # as train.py runs; FMDEPTH_HUGE_PAGES=0 measures without
+    hugepages.reexec_with_huge_pages()
+
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -218,6 +223,7 @@ def main() -> None:
                    "config_file": args.config, "dtype": args.dtype, "feature_mode": args.feature_mode,
                    "conv": args.conv},
         "matmul_gflops": round(peak / 1e9, 1),
+        "huge_pages": hugepages.active(),
         "pytorch_reference_step_seconds": PYTORCH_REFERENCE_S_PER_STEP,
     }
     for variant in variants:
