@@ -94,3 +94,18 @@ def test_bfloat16_inputs_keep_their_dtype_and_float32_statistics():
     assert y.dtype == jnp.bfloat16 and updates["batch_stats"]["mean"].dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(y, np.float32), np.asarray(y_ref, np.float32), atol=0.05)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), updates, updates_ref)
+
+
+def test_plain_ops_inside_xla_convolutions_allow_forward_mode():
+    from fmdepth_jax.models import conv
+
+    x, variables, ours, ref = _both((2, 4, 6, 3))
+    tangent = jnp.ones_like(x)
+
+    def jvp(module):
+        f = lambda x: module.apply(variables, x, use_running_average=False, mutable=["batch_stats"])[0]
+        return jax.jvp(f, (x,), (tangent,))
+
+    with conv.xla_convolutions():
+        got = jvp(ours)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), got, jvp(ref))

@@ -11,7 +11,9 @@ statistics) and backward (the gradients of scale and bias and of the statistics)
 second of the two cores' time per step (a ``jax.profiler`` trace of ``bench/train_step.py``).
 Here every channel sum is a product with a row of ones, ``ones[1,P] @ x[P,C]``, which XLA:CPU
 runs as a streaming matrix product. Results agree with flax's to float rounding
-(``tests/test_models.py``).
+(``tests/test_norm.py``). The normalisation carries a ``custom_vjp``, so forward-mode autodiff
+does not pass through it; inside ``models.conv.xla_convolutions()`` BatchNorm traces plain ops
+(flax's reductions and no custom rule), as the convolution and the max pool do there.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ import jax
 import jax.numpy as jnp
 from flax import linen as nn
 from jax import lax
+
+from fmdepth_jax.models import conv
 
 Dtype = jnp.dtype
 
@@ -72,8 +76,12 @@ def batch_moments(x: jax.Array) -> tuple[jax.Array, jax.Array]:
 
     flax's fast variance: E[x^2] - E[x]^2, clipped at zero against round-off.
     """
-    count = x.size // x.shape[-1]
     xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+    if not conv.fast_paths_enabled():  # inside conv.xla_convolutions(): the reductions flax uses
+        axes = tuple(range(x.ndim - 1))
+        mean, mean2 = xf.mean(axes), (xf * xf).mean(axes)
+        return mean, jnp.maximum(0.0, mean2 - mean * mean)
+    count = x.size // x.shape[-1]
     mean = channel_sum(xf) / count
     mean2 = channel_sum(xf * xf) / count
     return mean, jnp.maximum(0.0, mean2 - mean * mean)
@@ -107,4 +115,7 @@ class BatchNorm(nn.Module):
                 ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
                 ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
         dtype = self.dtype or jnp.result_type(x, scale)
-        return normalize(x.astype(dtype), mean, scale * lax.rsqrt(var + self.epsilon), bias)
+        a = scale * lax.rsqrt(var + self.epsilon)
+        if not conv.fast_paths_enabled():  # plain ops: forward-mode autodiff works (models.conv)
+            return ((x.astype(dtype) - mean.astype(dtype)) * a.astype(dtype) + bias.astype(dtype)).astype(dtype)
+        return normalize(x.astype(dtype), mean, a, bias)
