@@ -48,19 +48,22 @@ def channel_sum(x: jax.Array, groups: int = 32) -> jax.Array:
     return partial.reshape(groups, c).sum(0)
 
 
-@jax.custom_vjp
-def normalize(x: jax.Array, mean: jax.Array, a: jax.Array, bias: jax.Array) -> jax.Array:
+def shift_scale(x: jax.Array, mean: jax.Array, a: jax.Array, bias: jax.Array) -> jax.Array:
     """(x - mean) * a + bias per channel, as flax computes it: x [..., C]; mean, a, bias [C]."""
     dt = x.dtype
     return ((x - mean.astype(dt)) * a.astype(dt) + bias.astype(dt)).astype(dt)
 
 
+# ``shift_scale`` whose gradients of mean, a and bias are channel sums (autodiff's would be
+# reductions over N, H, W: module docstring).
+normalize = jax.custom_vjp(shift_scale)
+
+
 def _normalize_fwd(x, mean, a, bias):
-    return normalize(x, mean, a, bias), (x, mean, a, bias)
+    return shift_scale(x, mean, a, bias), (x, mean, a, bias)
 
 
 def _normalize_bwd(residuals, g):
-    # autodiff's gradients of mean, a and bias would be reductions over N, H, W (module docstring)
     x, mean, a, bias = residuals
     g_sum = channel_sum(g)
     da = channel_sum(g * (x - mean.astype(x.dtype)))
@@ -74,16 +77,15 @@ normalize.defvjp(_normalize_fwd, _normalize_bwd)
 def batch_moments(x: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Mean and biased variance per channel of x [..., C] (float32 at least): ([C], [C]).
 
-    flax's fast variance: E[x^2] - E[x]^2, clipped at zero against round-off.
+    flax's fast variance: E[x^2] - E[x]^2, clipped at zero against round-off. Inside
+    ``conv.xla_convolutions()`` the means are flax's reductions.
     """
     xf = x.astype(jnp.promote_types(x.dtype, jnp.float32))
-    if not conv.fast_paths_enabled():  # inside conv.xla_convolutions(): the reductions flax uses
-        axes = tuple(range(x.ndim - 1))
-        mean, mean2 = xf.mean(axes), (xf * xf).mean(axes)
-        return mean, jnp.maximum(0.0, mean2 - mean * mean)
-    count = x.size // x.shape[-1]
-    mean = channel_sum(xf) / count
-    mean2 = channel_sum(xf * xf) / count
+    if conv.fast_paths_enabled():
+        channel_mean = lambda y: channel_sum(y) / (y.size // y.shape[-1])
+    else:
+        channel_mean = lambda y: y.mean(tuple(range(y.ndim - 1)))
+    mean, mean2 = channel_mean(xf), channel_mean(xf * xf)
     return mean, jnp.maximum(0.0, mean2 - mean * mean)
 
 
@@ -115,7 +117,6 @@ class BatchNorm(nn.Module):
                 ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
                 ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
         dtype = self.dtype or jnp.result_type(x, scale)
-        a = scale * lax.rsqrt(var + self.epsilon)
-        if not conv.fast_paths_enabled():  # plain ops: forward-mode autodiff works (models.conv)
-            return ((x.astype(dtype) - mean.astype(dtype)) * a.astype(dtype) + bias.astype(dtype)).astype(dtype)
-        return normalize(x.astype(dtype), mean, a, bias)
+        # plain ops inside conv.xla_convolutions(): forward-mode autodiff passes there
+        apply = normalize if conv.fast_paths_enabled() else shift_scale
+        return apply(x.astype(dtype), mean, scale * lax.rsqrt(var + self.epsilon), bias)
