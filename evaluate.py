@@ -2,6 +2,8 @@
 
     python evaluate.py --config=configs/synthetic.py --workdir=runs/synthetic
     python evaluate.py --config=configs/featdepth_kitti.py:ms --workdir=runs/ms --checkpoint=runs/ms/checkpoints
+    python evaluate.py --config=configs/featdepth_kitti.py:ms --workdir=runs/authors \
+        --checkpoint=<the authors' released .pth> --config.data.root=KITTI_RAW --config.data.split_dir=SPLITS/eigen
     python evaluate.py --config=configs/synthetic.py --workdir=runs/synthetic --config.eval.refine_steps=20
     python evaluate.py --config=configs/featdepth_kitti.py:odom --workdir=runs/odom \
         --config.eval.odometry_root=<odometry dataset folder> --config.eval.odometry_poses=<poses folder>
@@ -19,14 +21,16 @@ if __name__ == "__main__":
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from fmdepth_jax import weights
 from fmdepth_jax.evaluation import run as eval_run
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
                                           lock_config=True)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Run folder (checkpoints are read from it; "
                                "results.json is written into it).")
-_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Checkpoint folder to evaluate instead of "
-                                  "<workdir>/checkpoints (its latest step).")
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Weights to evaluate instead of <workdir>'s latest "
+                                  "checkpoint: a run, checkpoint or step folder, a converted .msgpack, or "
+                                  "the authors' / Monodepth2's PyTorch weights (fmdepth_jax.weights).")
 _BASELINES = flags.DEFINE_bool("baselines", True, "Also print the constant-map and layout-prior rows.")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -35,8 +39,11 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.WARNING)
-    eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
-                                 baselines=_BASELINES.value)
+    try:
+        eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
+                                     baselines=_BASELINES.value)
+    except weights.USER_ERRORS as error:  # wrong or unreadable weights: the message, no traceback
+        raise app.UsageError(str(error)) from error
 
 
 if __name__ == "__main__":

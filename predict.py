@@ -2,10 +2,14 @@
 
     python predict.py --checkpoint=runs/synthetic photo.png more/ drive.mp4 --out=predictions
     python predict.py --checkpoint=runs/ms/checkpoints --config=configs/featdepth_kitti.py:ms frames/ --out=out
+    python predict.py --checkpoint=featdepth_authors.pth --config=configs/featdepth_kitti.py:ms frames/ --out=out
 
---checkpoint is a run folder (its latest checkpoint), its checkpoints/ folder, or one step folder
-(checkpoints/<step>). The model config is read from the run folder's config.json unless --config
-is given. Every input is resized to the config's resolution; for each image / video frame NAME the
+--checkpoint is a run folder (its latest checkpoint), its checkpoints/ folder, one step folder
+(checkpoints/<step>), a .msgpack written by `python -m fmdepth_jax.models.convert`, or original
+PyTorch weights (the authors' FeatDepth checkpoint, a Monodepth2 weights folder). The model config
+is --config when given, else the run folder's config.json, else the architecture read from the
+file (treated as monocular; --height/--width set the input size). Every input is resized to the
+config's resolution; for each image / video frame NAME the
 output folder receives NAME.npy (float32 depth [H,W]) and NAME_disp.png (colour-mapped disparity),
 plus predictions.json saying what the numbers mean: metres (predicted depth x the stereo scale,
 36 by default) for a stereo-trained (MS) model, relative depth of unknown scale otherwise.
@@ -29,68 +33,20 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".m
 # ----------------------------------------------------------------------------------------------
 # Checkpoint and config
 # ----------------------------------------------------------------------------------------------
-def resolve_checkpoint(path: str | pathlib.Path) -> tuple[pathlib.Path, int | None, pathlib.Path]:
-    """(checkpoint folder, step or None for the latest, run folder) of a --checkpoint argument."""
-    p = pathlib.Path(path)
-    if not p.is_dir():
-        raise FileNotFoundError(f"--checkpoint={path}: no such folder; pass a run folder (the --workdir of "
-                                f"train.py), its checkpoints/ folder or a checkpoints/<step> folder.")
-    if (p / "checkpoints").is_dir():
-        return p / "checkpoints", None, p
-    if p.name.isdigit() and p.parent.name == "checkpoints":
-        return p.parent, int(p.name), p.parent.parent
-    return p, None, p.parent
-
-
-def _tuples(value):
-    """JSON lists back to tuples (ConfigDict.to_json_best_effort writes tuples as lists)."""
-    if isinstance(value, list):
-        return tuple(_tuples(v) for v in value)
-    if isinstance(value, dict):
-        return {k: _tuples(v) for k, v in value.items()}
-    return value
-
-
 def config_from_json(path: str | pathlib.Path):
     """The run config saved by training (``<workdir>/config.json``) as a ConfigDict."""
-    import ml_collections
+    from fmdepth_jax import weights
 
-    path = pathlib.Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise ValueError(f"cannot read the run config {path} ({error}); pass --config=configs/<file>.py"
-                         f"[:variant] instead.") from error
-    return ml_collections.ConfigDict(_tuples(data))
-
-
-def find_run_config(run_dir: pathlib.Path, checkpoint_dir: pathlib.Path) -> pathlib.Path:
-    for candidate in (run_dir / "config.json", checkpoint_dir / "config.json"):
-        if candidate.is_file():
-            return candidate
-    raise FileNotFoundError(f"no config.json in {run_dir} (written by train.py into its --workdir); pass "
-                            f"the model's config with --config=configs/<file>.py[:variant].")
+    return weights.config_from_json(path)
 
 
 def load_model(checkpoint: str | pathlib.Path, config=None):
-    """(config, nets, params, batch_stats, step) of a trained model."""
-    from fmdepth_jax import checkpointing, training
+    """(config, nets, params, batch_stats, weights) of a trained model in any form that
+    ``fmdepth_jax.weights.read`` takes; the config is the given one, else the run's, else built
+    from the architecture the file holds."""
+    from fmdepth_jax import weights
 
-    ckpt_dir, step, run_dir = resolve_checkpoint(checkpoint)
-    if config is None:
-        config = config_from_json(find_run_config(run_dir, ckpt_dir))
-    ckpt = checkpointing.Checkpointer(ckpt_dir, async_save=False)
-    try:
-        step = ckpt.latest_step() if step is None else step
-        raw = ckpt.restore_raw(step)
-    finally:
-        ckpt.close()
-    for key in ("params", "batch_stats"):
-        if key not in raw:
-            raise ValueError(f"checkpoint {ckpt_dir}/{step} holds no '{key}' (keys {sorted(raw)}); is it "
-                             f"a training checkpoint of this project?")
-    nets = training.build_networks(config)
-    return config, nets, raw["params"], raw["batch_stats"], step
+    return weights.load_for_inference(checkpoint, config, needs=("depth",), what="--checkpoint")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -211,21 +167,28 @@ class _Progress:
 # ----------------------------------------------------------------------------------------------
 def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: str | pathlib.Path, *,
                   config=None, batch_size: int | None = None, native_size: bool = False,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, height: int | None = None, width: int | None = None) -> dict:
     """Predicts depth for every image / video frame and writes NAME.npy and NAME_disp.png into ``out``.
 
     Returns the summary also written to ``out/predictions.json``: units, scale, resolution, step and
     the list of written names.
     """
     import cv2
-    import jax
     import jax.numpy as jnp
 
-    from fmdepth_jax import compiler, training, viz
+    from fmdepth_jax import compiler, system, viz
 
     items = expand_inputs(inputs)  # fails on missing inputs before the model is loaded
-    config, nets, params, batch_stats, step = load_model(checkpoint, config)
+    config, nets, params, batch_stats, loaded = load_model(checkpoint, config)
+    step = loaded.step
+    if height is not None or width is not None:
+        config = config.copy_and_resolve_references()
+        config.data.height = int(height or config.data.height)
+        config.data.width = int(width or config.data.width)
     height, width = int(config.data.height), int(config.data.width)
+    if height % 32 or width % 32 or min(height, width) < 64:
+        raise ValueError(f"--height={height} --width={width}: the networks take sizes that are multiples "
+                         f"of 32 and at least 64")
     batch_size = int(batch_size or config.eval.batch_size)
     scale = float(config.eval.stereo_scale) if nets.stereo else 1.0
     units = (f"metres: the model is stereo-trained (MS), depth = {scale:g} x predicted depth "
@@ -234,10 +197,11 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
              "median of known depths")
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"predict: step {step} of {checkpoint}, {height}x{width}, batch {batch_size}; depth in {units}",
+    at = f"step {step} of " if step is not None else ""
+    print(f"predict: {at}{checkpoint} ({loaded.form}), {height}x{width}, batch {batch_size}; depth in {units}",
           file=sys.stderr, flush=True)
 
-    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     total = sum(1 if kind == "image" else _video_frame_count(path) for kind, path in items)
     bar = _Progress(total) if progress else None
     names: list[str] = []
@@ -284,15 +248,12 @@ def main(argv: Sequence[str]) -> None:
     from absl import app, logging
 
     logging.set_verbosity(logging.WARNING)
-    try:  # user mistakes (missing inputs, wrong folder) as a short message, not a traceback
-        expand_inputs(list(argv[1:]))
-        ckpt_dir, _, run_dir = resolve_checkpoint(_CHECKPOINT.value)
-        if _CONFIG.value is None:
-            find_run_config(run_dir, ckpt_dir)
+    try:  # user mistakes (missing inputs, wrong weights) as a short message, not a traceback
+        predict_files(_CHECKPOINT.value, list(argv[1:]), _OUT.value, config=_CONFIG.value,
+                      batch_size=_BATCH_SIZE.value, native_size=_NATIVE.value,
+                      height=_HEIGHT.value, width=_WIDTH.value)
     except (FileNotFoundError, ValueError) as error:
         raise app.UsageError(str(error)) from error
-    predict_files(_CHECKPOINT.value, list(argv[1:]), _OUT.value, config=_CONFIG.value,
-                  batch_size=_BATCH_SIZE.value, native_size=_NATIVE.value)
 
 
 if __name__ == "__main__":
@@ -302,12 +263,15 @@ if __name__ == "__main__":
     _CONFIG = config_flags.DEFINE_config_file(
         "config", None, "Model config file[:variant]; default: the run folder's config.json.",
         lock_config=True)
-    _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Run folder, its checkpoints/ folder or a "
-                                      "checkpoints/<step> folder.")
+    _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "The model: a run folder, its checkpoints/ "
+                                      "folder, a checkpoints/<step> folder, a converted .msgpack, or the "
+                                      "authors' / Monodepth2's PyTorch weights (fmdepth_jax.weights).")
     _OUT = flags.DEFINE_string("out", None, "Output folder (created).")
     _BATCH_SIZE = flags.DEFINE_integer("batch_size", None, "Images per jitted call (default: "
                                        "config.eval.batch_size).")
     _NATIVE = flags.DEFINE_bool("native_size", False, "Write depth at each input's own size (disparity "
                                 "resized bilinearly) instead of the model resolution.")
+    _HEIGHT = flags.DEFINE_integer("height", None, "Network input height (default: the config's).")
+    _WIDTH = flags.DEFINE_integer("width", None, "Network input width (default: the config's).")
     flags.mark_flags_as_required(["checkpoint", "out"])
     app.run(main)

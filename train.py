@@ -15,7 +15,7 @@ if __name__ == "__main__":
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax import training
+from fmdepth_jax import experiment, weights
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
                                           lock_config=True)
@@ -27,7 +27,10 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.WARNING)
-    training.train(_CONFIG.value, _WORKDIR.value)
+    try:
+        experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    except weights.USER_ERRORS as error:  # a wrong init / feature_init file: the message, no traceback
+        raise app.UsageError(str(error)) from error
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
-from fmdepth_jax import config_base, training  # noqa: E402
+from fmdepth_jax import config_base, experiment  # noqa: E402
 
 # Loss overrides of each setting, applied to configs/synthetic.py.
 SETTINGS = {
@@ -112,7 +112,8 @@ def main() -> None:
             print(f"[ablation] run {index + 1}/{len(todo)}: {setting} seed {seed}, ETA {eta / 60:.0f} min",
                   file=sys.stderr, flush=True)
         t = time.time()
-        result = training.train(run_config(setting, seed, args.steps), workdir / f"{setting}_seed{seed}")
+        result = experiment.train_and_evaluate(run_config(setting, seed, args.steps),
+                                               workdir / f"{setting}_seed{seed}")
         depth = result["eval"]["depth"]
         record = {"setting": setting, "seed": seed, "steps": args.steps,
                   "seconds": round(time.time() - t, 1),

@@ -7,7 +7,7 @@ Variants (the FeatureNet loss ablation of SPEC §7): :all (default), :rec, :rec_
         --config.data.root=KITTI_RAW --config.data.split_dir=SPLITS/eigen_zhou
 """
 
-from fmdepth_jax.config_base import base_config
+from fmdepth_jax.config_base import IMAGENET_RESNETS, base_config
 
 TRAIN_SAMPLES = 39_810
 
@@ -22,6 +22,7 @@ def get_config(variant: str | None = None):
     c.data.num_workers = 4
     c.model.feature_layers = 50
     c.train.feature_mode = "autoencoder"
+    c.init.feature_encoder = IMAGENET_RESNETS[c.model.feature_layers]  # docs/data.md
     c.train.batch_size = 5 * 8
     c.train.num_steps = 30 * (TRAIN_SAMPLES // c.train.batch_size)
     c.train.lr = 1e-4

@@ -16,7 +16,7 @@ FeatureNet is pre-trained with configs/autoencoder_kitti.py and frozen (pass its
         --config.train.feature_init=runs/autoencoder
 """
 
-from fmdepth_jax.config_base import base_config
+from fmdepth_jax.config_base import IMAGENET_RESNETS, base_config
 
 TRAIN_SAMPLES = 39_810  # eigen_zhou train split
 GPUS, BATCH_PER_GPU, EPOCHS = 8, 2, 40
@@ -46,6 +46,11 @@ def get_config(variant: str | None = None):
     c.train.checkpoint_every = 2000
     c.train.val_every = 2000
     c.train.feature_mode = "joint" if joint else "frozen"
+    # ImageNet starts (docs/data.md); the frozen FeatureNet comes from stage 1 (train.feature_init).
+    c.init.depth_encoder = IMAGENET_RESNETS[c.model.depth_layers]
+    c.init.pose_encoder = IMAGENET_RESNETS[c.model.pose_layers]
+    if joint:
+        c.init.feature_encoder = IMAGENET_RESNETS[c.model.feature_layers]
     c.eval.batch_size = 8
 
     stereo = variant != "m" and variant != "odom"

@@ -6,7 +6,7 @@ SSIM photometric error, no feature-metric term; 192x640, batch 12, lr 1e-4 for 2
 Variants: :m (default), :ms.
 """
 
-from fmdepth_jax.config_base import base_config
+from fmdepth_jax.config_base import IMAGENET_RESNETS, base_config
 
 TRAIN_SAMPLES = 39_810
 
@@ -23,6 +23,8 @@ def get_config(variant: str | None = None):
     c.data.num_workers = 4
     c.model.depth_layers, c.model.pose_layers = 18, 18
     c.model.depth_decoder = "monodepth2"
+    c.init.depth_encoder = IMAGENET_RESNETS[18]  # ImageNet starts (docs/data.md)
+    c.init.pose_encoder = IMAGENET_RESNETS[18]
     c.loss.automask = True  # Monodepth2 auto-masks in M and MS
     c.loss.smoothness = "monodepth2"
     c.loss.smooth_orders = (1,)

@@ -32,11 +32,15 @@ class Checkpointer:
       keep: how many of the most recent checkpoints to keep.
       keep_best: how many of the best checkpoints (lowest ``val_loss`` metric) to keep besides.
       async_save: write in a background thread (``wait()`` blocks until it is on disk).
+      read_only: only read (evaluation, prediction, weights from another run): the folder must
+        exist, and nothing in it is created, cleaned up or written.
     """
 
     def __init__(self, directory: str | pathlib.Path, *, keep: int = 3, keep_best: int = 1,
-                 async_save: bool = True):
+                 async_save: bool = True, read_only: bool = False):
         self.directory = pathlib.Path(directory).absolute()
+        if read_only and not self.directory.is_dir():
+            raise CheckpointError(f"no checkpoint folder {self.directory}")
         policies = [checkpoint_managers.LatestN(n=keep)]
         if keep_best:
             policies.append(checkpoint_managers.BestN(
@@ -46,9 +50,10 @@ class Checkpointer:
             ))
         options = ocp.CheckpointManagerOptions(
             preservation_policy=checkpoint_managers.AnyPreservationPolicy(policies),
-            enable_async_checkpointing=async_save,
-            cleanup_tmp_directories=True,
-            create=True,
+            enable_async_checkpointing=async_save and not read_only,
+            cleanup_tmp_directories=not read_only,
+            create=not read_only,
+            read_only=read_only,
         )
         self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
 

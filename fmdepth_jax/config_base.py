@@ -13,12 +13,25 @@ import pathlib
 import ml_collections
 
 
+#: torchvision's ImageNet ResNet files (IMAGENET1K_V1, as the authors' torchvision `pretrained=True`), by
+#: depth, where the KITTI configs look for them (relative to the working directory; docs/data.md).
+IMAGENET_RESNETS = {18: "pretrained/resnet18-f37072fd.pth", 50: "pretrained/resnet50-0676ba61.pth"}
+
+
 def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0
     c.distributed = False  # True: jax.distributed.initialize() (also auto-detected from cluster env vars)
     c.num_devices = 0  # 0: every device of every process; N: the first N (single-process runs)
-    c.init_from = ""  # a workdir, checkpoint folder or converted .msgpack to initialise params from
+    # Weights to start from (any form of fmdepth_jax.weights: a run folder, an orbax checkpoint, a
+    # converted .msgpack or an original PyTorch file): every network that init_from holds.
+    c.init_from = ""
+    # ImageNet starts (SPEC §4): a torchvision ResNet file (.pth / .safetensors / .npz, fc.* dropped)
+    # per encoder; the pose encoder's conv1 is tiled over its two frames and halved. Empty: random.
+    c.init = i = ml_collections.ConfigDict()
+    i.depth_encoder = ""
+    i.pose_encoder = ""
+    i.feature_encoder = ""
 
     c.data = d = ml_collections.ConfigDict()
     d.name = "synthetic"  # synthetic | kitti_raw | kitti_odom
@@ -76,7 +89,7 @@ def base_config() -> ml_collections.ConfigDict:
     t.lr_decay_factor = 0.5
     t.grad_clip = 35.0
     t.feature_mode = "frozen"  # frozen (pre-trained, BN frozen too) | joint | autoencoder (pre-training)
-    t.feature_init = ""  # pre-trained FeatureNet (a workdir or .msgpack) for feature_mode=frozen
+    t.feature_init = ""  # pre-trained FeatureNet (stage 1's run folder, or any fmdepth_jax.weights form)
     t.log_every = 10
     t.image_every = 200
     t.checkpoint_every = 500

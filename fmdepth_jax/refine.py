@@ -2,7 +2,7 @@
 
 For one test sample (target, temporal neighbours and, in MS mode, the stereo partner: a pipeline
 batch dict with leading batch 1, un-augmented) ``refine`` runs K Adam steps of
-``training.batch_objective`` — the very function the train step differentiates — on that sample
+``system.batch_objective`` — the very function the train step differentiates — on that sample
 alone and returns the refined parameters. Because parameters are a pytree and the loop is a pure
 ``lax.scan``, the same function is ``jax.vmap``ped over many test samples at once
 (``refine_batch``: each sample gets its own copy of the parameters and its own optimiser state),
@@ -54,17 +54,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fmdepth_jax import compiler, logs, training
+from fmdepth_jax import compiler, logs, system
 
 # The networks refinement updates; FeatureNet stays frozen.
 TRAINABLE = ("depth", "pose")
 
 
-def _input_keys(nets: training.Networks) -> tuple[str, ...]:
-    return tuple(k for k in training.MODEL_INPUT_KEYS if k != "stereo_T" or nets.stereo)
+def _input_keys(nets: system.Networks) -> tuple[str, ...]:
+    return tuple(k for k in system.MODEL_INPUT_KEYS if k != "stereo_T" or nets.stereo)
 
 
-def select_inputs(samples: dict, nets: training.Networks) -> dict:
+def select_inputs(samples: dict, nets: system.Networks) -> dict:
     """The model-input keys of a sample / samples dict (ground truth and bookkeeping dropped)."""
     keys = _input_keys(nets)
     missing = [k for k in keys if k not in samples]
@@ -74,11 +74,11 @@ def select_inputs(samples: dict, nets: training.Networks) -> dict:
     return {k: samples[k] for k in keys}
 
 
-def _frozen_feature(nets: training.Networks) -> training.Networks:
+def _frozen_feature(nets: system.Networks) -> system.Networks:
     return dataclasses.replace(nets, feature_mode="frozen")
 
 
-def _check_one(sample: dict, nets: training.Networks) -> dict:
+def _check_one(sample: dict, nets: system.Networks) -> dict:
     sample = select_inputs(sample, nets)
     lead = {k: v.shape[0] for k, v in sample.items()}
     if any(n != 1 for n in lead.values()):
@@ -103,13 +103,13 @@ class RefineStep(NamedTuple):
     update: Callable
 
 
-def make_refine_step(nets: training.Networks, *, lr: float = 1e-4, train: bool = False) -> RefineStep:
+def make_refine_step(nets: system.Networks, *, lr: float = 1e-4, train: bool = False) -> RefineStep:
     """The refinement objective and Adam update (module docstring), shared by every form."""
     nets_r = _frozen_feature(nets)
     tx = optax.adam(lr)
 
     def loss(trainable, feature_params, batch_stats, sample, key):
-        total, _ = training.batch_objective(nets_r, dict(trainable, feature=feature_params), batch_stats,
+        total, _ = system.batch_objective(nets_r, dict(trainable, feature=feature_params), batch_stats,
                                             sample, key, train=train)
         return total.astype(jnp.float32)
 
@@ -126,7 +126,7 @@ def make_refine_step(nets: training.Networks, *, lr: float = 1e-4, train: bool =
     return RefineStep(tx.init, loss, update)
 
 
-def refine_with_losses(nets: training.Networks, params: dict, batch_stats: dict, sample: dict, *,
+def refine_with_losses(nets: system.Networks, params: dict, batch_stats: dict, sample: dict, *,
                        steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False
                        ) -> tuple[dict, jax.Array]:
     """``refine`` that also returns the objective along the way, losses [steps + 1] float32.
@@ -155,12 +155,12 @@ def refine_with_losses(nets: training.Networks, params: dict, batch_stats: dict,
     return dict(trainable, feature=feature_params), jnp.concatenate([losses, final[None]])
 
 
-def refine(nets: training.Networks, params: dict, batch_stats: dict, sample: dict, *,
+def refine(nets: system.Networks, params: dict, batch_stats: dict, sample: dict, *,
            steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False) -> dict:
     """Refined parameters of one test sample (pure, jit-able; see the module docstring).
 
     Args:
-      nets: from ``training.build_networks``.
+      nets: from ``system.build_networks``.
       params: ``{"depth", "pose", "feature"}`` of the trained model (a state's ``params``).
       batch_stats: the matching running statistics (never modified).
       sample: model inputs with leading batch 1 (module docstring).
@@ -186,7 +186,7 @@ def _add_batch_axis(samples: dict) -> dict:
     return {k: v[:, None] for k, v in samples.items()}
 
 
-def refine_batch(nets: training.Networks, params: dict, batch_stats: dict, samples: dict, *,
+def refine_batch(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, *,
                  steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False) -> dict:
     """``refine`` of N samples at once with ``jax.vmap``, each with its own parameter copy.
 
@@ -216,7 +216,7 @@ def sample_params(batched: dict, i: int) -> dict:
                 feature=batched["feature"])
 
 
-def _refine_and_predict(nets: training.Networks, params: dict, batch_stats: dict, sample: dict,
+def _refine_and_predict(nets: system.Networks, params: dict, batch_stats: dict, sample: dict,
                         key: jax.Array, *, steps: int, lr: float, train: bool, final_loss: bool
                         ) -> tuple[jax.Array, jax.Array]:
     """One sample (batch 1): (depth [H,W] after refinement, losses [steps + 1])."""
@@ -224,13 +224,13 @@ def _refine_and_predict(nets: training.Networks, params: dict, batch_stats: dict
                                          rng=key, train=train)
     if not final_loss:  # XLA then drops the extra forward pass
         losses = losses.at[-1].set(jnp.nan)
-    depth = training.predict_depth(nets, refined, batch_stats, sample["images_aug"][:, 0])
+    depth = system.predict_depth(nets, refined, batch_stats, sample["images_aug"][:, 0])
     return depth[0], losses
 
 
 @functools.partial(compiler.jit, static_argnames=("nets", "steps", "train", "vmap_width", "final_loss"))
 def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, lr: float | jax.Array,
-                 *, nets: training.Networks, steps: int, train: bool = False,
+                 *, nets: system.Networks, steps: int, train: bool = False,
                  vmap_width: int | None = None, final_loss: bool = True
                  ) -> tuple[jax.Array, jax.Array]:
     """Refines and predicts C samples in one compiled call: (depths [C,H,W], losses [C,steps+1]).
@@ -307,14 +307,14 @@ def _host_finish(trainable, feature_params, batch_stats, group, keys, step, *, n
     def one(p, s, key, fp, bs):
         value = (fns.loss(p, fp, bs, s, jax.random.fold_in(key, step)) if final_loss
                  else jnp.float32(jnp.nan))
-        depth = training.predict_depth(nets, dict(p, feature=fp), bs, s["images_aug"][:, 0])
+        depth = system.predict_depth(nets, dict(p, feature=fp), bs, s["images_aug"][:, 0])
         return depth[0], value
 
     return _map_samples(one, (trainable, _add_batch_axis(group), keys), (feature_params, batch_stats))
 
 
 def refine_chunk_host(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array,
-                      lr: float | jax.Array, *, nets: training.Networks, steps: int,
+                      lr: float | jax.Array, *, nets: system.Networks, steps: int,
                       train: bool = False, vmap_width: int | None = None, final_loss: bool = True
                       ) -> tuple[jax.Array, jax.Array]:
     """``refine_chunk`` with the loop over steps in Python: same inputs, outputs and math.
@@ -362,7 +362,7 @@ def default_strategy(backend: str | None = None) -> tuple[str, int | None]:
     return ("host", 1) if backend == "cpu" else ("scan", None)
 
 
-def refine_split(nets: training.Networks, params: dict, batch_stats: dict, samples: dict, *,
+def refine_split(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, *,
                  chunk_size: int = 8, steps: int = 20, lr: float = 1e-4,
                  rng: jax.Array | None = None, train: bool = False, loop: str = "auto",
                  vmap_width: int | str | None = "auto", progress: bool = False,
@@ -382,7 +382,7 @@ def refine_split(nets: training.Networks, params: dict, batch_stats: dict, sampl
       progress: print a progress line with an ETA on stderr.
       with_losses: also return the objective of every sample along the way.
     Returns:
-      depths [N,H,W] float32 numpy (network resolution, as ``training.predict_depth``), and with
+      depths [N,H,W] float32 numpy (network resolution, as ``system.predict_depth``), and with
       ``with_losses`` a tuple (depths, losses [N,steps+1]) (``refine_with_losses``).
     """
     samples = {k: np.asarray(v, np.float32) for k, v in select_inputs(samples, nets).items()}

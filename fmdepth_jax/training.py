@@ -7,19 +7,18 @@ The state is an explicit pytree (DESIGN.md §4)::
 
 ``make_train_step`` returns one pure ``state, batch -> state, metrics`` function; the loop in
 ``train`` jits it once with the state replicated and the batch sharded over the ``('data',)``
-mesh, and handles logging, checkpoints, signals and the final evaluation.
+mesh, and handles logging, checkpoints and signals. The networks and the batch objective live in
+``fmdepth_jax.system`` (re-exported here); the evaluation after training is ``train.py``'s
+(``fmdepth_jax.experiment``), so this module imports nothing above it.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import json
 import math
 import pathlib
 import signal
 import time
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import jax
 import jax.flatten_util
@@ -29,219 +28,22 @@ import numpy as np
 import optax
 from absl import logging
 
-from fmdepth_jax import compiler, geometry, objective, parallel
-from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet
+from fmdepth_jax import compiler, parallel
+# The system's names stay importable from here (DESIGN.md's public API and older notebooks).
+from fmdepth_jax.system import (  # noqa: F401
+    Batch,
+    Networks,
+    batch_objective,
+    build_networks,
+    feature_maps,
+    init_variables,
+    predict_depth,
+    predict_poses,
+    MODEL_INPUT_KEYS,
+    model_inputs,
+)
 
 State = dict[str, Any]
-Batch = dict[str, jax.Array]
-
-
-# ----------------------------------------------------------------------------------------------
-# Models and the forward pass shared by training, refinement and evaluation.
-# ----------------------------------------------------------------------------------------------
-@dataclasses.dataclass(frozen=True)
-class Networks:
-    """The three Linen modules of a run plus what the forward pass needs to know of the data."""
-
-    depth: DepthNet
-    pose: PoseNet
-    feature: FeatureNet
-    frame_ids: tuple
-    objective_config: objective.ObjectiveConfig
-    feature_mode: str  # "frozen" | "joint" | "autoencoder" (FeatureNet pre-training alone)
-
-    @property
-    def temporal_ids(self) -> tuple[int, ...]:
-        return tuple(f for f in self.frame_ids[1:] if f != "s")
-
-    @property
-    def stereo(self) -> bool:
-        return "s" in self.frame_ids
-
-
-def _dtype(name: str):
-    return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[name]
-
-
-def build_networks(config: ml_collections.ConfigDict) -> Networks:
-    """Builds the modules and the objective configuration from a run config."""
-    model, loss = config.model, config.loss
-    frame_ids = tuple(config.data.frame_ids)
-    stereo = "s" in frame_ids
-    depth = DepthNet(num_layers=model.depth_layers, decoder=model.depth_decoder,
-                     dtype=_dtype(model.dtype), **dict(model.get("depth_kwargs", {})))
-    pose = PoseNet(num_layers=model.pose_layers, **dict(model.get("pose_kwargs", {})))
-    feature = FeatureNet(num_layers=model.feature_layers, **dict(model.get("feature_kwargs", {})))
-    automask = loss.automask if loss.automask is not None else not stereo
-    obj = objective.ObjectiveConfig(
-        automask=bool(automask),
-        smoothness=loss.smoothness,
-        smooth_orders=tuple(loss.smooth_orders),
-        smooth_weight=float(loss.smooth_weight),
-        fm_weight=float(loss.fm_weight),
-        use_feature_metric=bool(loss.use_feature_metric),
-        use_photometric=bool(loss.use_photometric),
-        use_robust_l1=bool(loss.use_robust_l1),
-        ssim_weight=float(loss.ssim_weight),
-        stereo=stereo,
-        alpha=float(loss.dis_weight),
-        beta=float(loss.cvt_weight),
-    )
-    return Networks(depth, pose, feature, frame_ids, obj, config.train.feature_mode)
-
-
-def init_variables(nets: Networks, rng: jax.Array, height: int, width: int,
-                   pose_height: int, pose_width: int) -> tuple[dict, dict]:
-    """Random parameters and batch statistics of the three networks: ``(params, batch_stats)``.
-
-    The initialisers draw from an 'rbg' key derived from ``rng``: XLA compiles the init of a
-    ResNet about 5x faster with it than with threefry (20 s against 95 s for the tiny config on
-    a loaded 2-core CPU), and initial values need no cross-platform bit-reproducibility.
-    """
-    bits = jax.random.bits(rng, (4,), jnp.uint32)
-    init_key = jax.random.wrap_key_data(bits, impl="rbg")
-    r_depth, r_pose, r_feat = jax.random.split(init_key, 3)
-    image = jnp.zeros((1, height, width, 3), jnp.float32)
-    pair = jnp.zeros((1, pose_height, pose_width, 6), jnp.float32)
-    variables = {
-        "depth": nets.depth.init({"params": r_depth, "dropout": r_depth}, image, train=False),
-        "pose": nets.pose.init(r_pose, pair, train=False),
-        "feature": nets.feature.init(r_feat, image, train=False),
-    }
-    params = {k: v["params"] for k, v in variables.items()}
-    batch_stats = {k: v.get("batch_stats", {}) for k, v in variables.items()}
-    return params, batch_stats
-
-
-def predict_poses(nets: Networks, params: dict, batch_stats: dict, pose_images: jax.Array, *,
-                  train: bool) -> tuple[jax.Array, dict]:
-    """Target->source transforms for every temporal source.
-
-    Args:
-      pose_images: [B,F,Hp,Wp,3] frames in ``frame_ids`` order (index 0 the target).
-    Returns:
-      (T [B,S_t,4,4] mapping target-camera points into each temporal source, new pose batch stats).
-    The pose net always sees a pair in temporal order (earlier, later); for a source before the
-    target its output maps source->target and is inverted (SPEC §1). All pairs go through the net
-    in one call (stacked along the batch axis), so they share one set of batch statistics.
-    """
-    batch = pose_images.shape[0]
-    pairs, inverts = [], []
-    for f in nets.temporal_ids:
-        source = pose_images[:, nets.frame_ids.index(f)]
-        target = pose_images[:, 0]
-        pairs.append(jnp.concatenate([source, target] if f < 0 else [target, source], axis=-1))
-        inverts.append(f < 0)
-    stacked = jnp.concatenate(pairs, axis=0)
-    variables = {"params": params["pose"], "batch_stats": batch_stats["pose"]}
-    if train:
-        (axis_angle, translation), updates = nets.pose.apply(
-            variables, stacked, train=True, mutable=["batch_stats"])
-        new_stats = updates["batch_stats"]
-    else:
-        axis_angle, translation = nets.pose.apply(variables, stacked, train=False)
-        new_stats = batch_stats["pose"]
-    transforms = []
-    for i, invert in enumerate(inverts):
-        sl = slice(i * batch, (i + 1) * batch)
-        transforms.append(geometry.pose_to_matrix(axis_angle[sl], translation[sl], invert=invert))
-    return jnp.stack(transforms, axis=1), new_stats
-
-
-def feature_maps(nets: Networks, params: dict, batch_stats: dict, images: jax.Array) -> jax.Array:
-    """phi of every frame, [B,F,H/2,W/2,C], from FeatureNet's conv1 stage in inference mode."""
-    b, f, h, w, c = images.shape
-    phi = nets.feature.apply({"params": params["feature"], "batch_stats": batch_stats["feature"]},
-                             images.reshape(b * f, h, w, c), method=FeatureNet.features)
-    return phi.reshape((b, f) + phi.shape[1:])
-
-
-def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batch, rng: jax.Array,
-                    *, train: bool) -> tuple[jax.Array, tuple[dict, dict]]:
-    """The full training objective of a batch: ``(total, (terms, new_batch_stats))``.
-
-    Shared by the train step, validation and online refinement, so the three optimise the same
-    thing. ``train`` selects batch statistics + dropout (training) or running statistics.
-    """
-    if nets.feature_mode == "autoencoder":
-        return _autoencoder_batch_objective(nets, params, batch_stats, batch, train=train)
-    r_drop, r_noise = jax.random.split(rng)
-    depth_vars = {"params": params["depth"], "batch_stats": batch_stats["depth"]}
-    target_input = batch["images_aug"][:, 0]
-    if train:
-        disparities, updates = nets.depth.apply(depth_vars, target_input, train=True,
-                                                mutable=["batch_stats"], rngs={"dropout": r_drop})
-        depth_stats = updates["batch_stats"]
-    else:
-        disparities = nets.depth.apply(depth_vars, target_input, train=False)
-        depth_stats = batch_stats["depth"]
-
-    transforms, pose_stats = predict_poses(nets, params, batch_stats, batch["pose_images_aug"], train=train)
-    if nets.stereo:
-        transforms = jnp.concatenate([transforms, batch["stereo_T"][:, None]], axis=1)
-
-    images = batch["images"]
-    phi_target = phi_sources = None
-    if nets.objective_config.use_feature_metric:
-        # The feature-metric term trains depth and pose only: FeatureNet learns from its own losses
-        # (joint mode) or not at all (frozen), never from the term it defines.
-        frozen_params = jax.lax.stop_gradient(params)
-        phi = feature_maps(nets, frozen_params, batch_stats, images)
-        phi_target, phi_sources = phi[:, 0], phi[:, 1:]
-    total, terms = objective.featdepth_objective(
-        disparities, images[:, 0], images[:, 1:], transforms, batch["K"], phi_target, phi_sources,
-        config=nets.objective_config, rng=r_noise)
-    terms = dict(terms)
-
-    feature_stats = batch_stats["feature"]
-    if nets.feature_mode == "joint":
-        feat_vars = {"params": params["feature"], "batch_stats": batch_stats["feature"]}
-        if train:
-            (features, recs), updates = nets.feature.apply(feat_vars, images[:, 0], train=True,
-                                                           mutable=["batch_stats"])
-            feature_stats = updates["batch_stats"]
-        else:
-            features, recs = nets.feature.apply(feat_vars, images[:, 0], train=False)
-        ae_total, ae_terms = objective.autoencoder_objective(recs, images[:, 0], features,
-                                                             config=nets.objective_config)
-        total = total + ae_total
-        terms.update({f"feature_{k}": v for k, v in ae_terms.items()})
-    terms["total"] = total
-    new_stats = {"depth": depth_stats, "pose": pose_stats, "feature": feature_stats}
-    return total, (terms, new_stats)
-
-
-def _autoencoder_batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batch, *,
-                                 train: bool) -> tuple[jax.Array, tuple[dict, dict]]:
-    """FeatureNet pre-training (SPEC §3, single view): L_rec + L_dis + L_cvt on every frame."""
-    images = batch["images_aug"]
-    b, f, h, w, c = images.shape
-    # Each frame of a sample is an independent training image for the auto-encoder.
-    flat = images.reshape(b * f, h, w, c)
-    feat_vars = {"params": params["feature"], "batch_stats": batch_stats["feature"]}
-    if train:
-        (features, recs), updates = nets.feature.apply(feat_vars, flat, train=True,
-                                                       mutable=["batch_stats"])
-        feature_stats = updates["batch_stats"]
-    else:
-        features, recs = nets.feature.apply(feat_vars, flat, train=False)
-        feature_stats = batch_stats["feature"]
-    total, terms = objective.autoencoder_objective(recs, flat, features, config=nets.objective_config)
-    terms = {f"feature_{k}": v for k, v in terms.items()}
-    terms["total"] = total
-    return total, (terms, dict(batch_stats, feature=feature_stats))
-
-
-def predict_depth(nets: Networks, params: dict, batch_stats: dict, images: jax.Array) -> jax.Array:
-    """Depth [B,H,W] at the input resolution (finest disparity upsampled bilinearly, half-pixel)."""
-    disparities = nets.depth.apply({"params": params["depth"], "batch_stats": batch_stats["depth"]},
-                                   images, train=False)
-    finest = disparities[0][..., 0].astype(jnp.float32)
-    b, h, w, _ = images.shape
-    finest = jax.image.resize(finest, (b, h, w), "linear", antialias=False)
-    _, depth = geometry.disp_to_depth(finest, nets.objective_config.min_depth,
-                                      nets.objective_config.max_depth)
-    return depth
 
 
 # ----------------------------------------------------------------------------------------------
@@ -424,19 +226,6 @@ def mean_metrics(history: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------------
 # The loop.
 # ----------------------------------------------------------------------------------------------
-MODEL_INPUT_KEYS = ("images", "images_aug", "pose_images_aug", "K", "stereo_T")
-
-
-def model_inputs(batch: dict, nets: Networks) -> dict:
-    """The keys of a pipeline batch that the train step consumes (ground truth stays on the host)."""
-    keys = [k for k in MODEL_INPUT_KEYS if k != "stereo_T" or nets.stereo]
-    missing = [k for k in keys if k not in batch]
-    if missing:
-        raise KeyError(f"batch lacks {missing}; it has {sorted(batch)}. Is data.frame_ids "
-                       f"{nets.frame_ids} consistent with the data source?")
-    return {k: np.asarray(batch[k], np.float32) for k in keys}
-
-
 def steps_per_epoch(num_samples: int, global_batch_size: int) -> int:
     if num_samples < global_batch_size:
         raise ValueError(f"the training split has {num_samples} samples, fewer than one batch of "
@@ -451,33 +240,82 @@ def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> No
     (workdir / "config.json").write_text(config.to_json_best_effort(indent=2, sort_keys=True))
 
 
-def _load_params_from(path: str, params: dict, batch_stats: dict) -> tuple[dict, dict]:
-    """Initialises matching networks from another run's checkpoint or a converted .msgpack file."""
-    from fmdepth_jax import checkpointing
+def initial_weight_sources(config: ml_collections.ConfigDict) -> list[tuple[str, str, list | None, tuple]]:
+    """``(field, path, targets, encoder_only_ok)`` of every configured weight source, in the order
+    they are applied (later ones overwrite earlier ones): the ImageNet encoders (``init.*``), the
+    pre-trained FeatureNet (``train.feature_init``), then ``init_from`` (every network it holds)."""
+    frozen = ("feature",) if config.train.feature_mode == "frozen" else ()
+    sources = [(f"init.{net}_encoder", config.init.get(f"{net}_encoder", ""), [(net, "encoder")], ())
+               for net in ("depth", "pose", "feature")]
+    sources.append(("train.feature_init", config.train.feature_init, [("feature",)], frozen))
+    sources.append(("init_from", config.init_from, None, frozen))
+    return [s for s in sources if s[1]]
 
-    path_obj = pathlib.Path(path)
-    if path_obj.suffix == ".msgpack":
-        from fmdepth_jax.models import convert
 
-        loaded = convert.load_variables(path_obj)
-    else:
-        directory = path_obj / "checkpoints" if (path_obj / "checkpoints").is_dir() else path_obj
-        if not directory.is_dir():
-            raise FileNotFoundError(f"init_from={path!r}: neither a .msgpack file nor a run folder")
-        loaded = checkpointing.Checkpointer(directory, async_save=False).restore_raw()
-    new_params, new_stats = dict(params), dict(batch_stats)
-    for name in params:
-        if name in loaded.get("params", {}):
-            new_params[name] = loaded["params"][name]
-            new_stats[name] = loaded.get("batch_stats", {}).get(name, batch_stats[name])
-            logging.info("init_from %s: loaded %s", path, name)
-    return new_params, new_stats
+def initial_variables(config: ml_collections.ConfigDict, nets: Networks) -> tuple[dict, dict]:
+    """The starting ``(params, batch_stats)`` of a fresh run: random (from ``config.seed``), then
+    every configured source.
+
+    Every source is read and checked against the parameter shapes (traced, not compiled) first,
+    so a missing, wrong-kind or wrong-architecture file fails before anything is compiled; each
+    print one line of what it filled (``fmdepth_jax.weights``).
+    """
+    from fmdepth_jax import weights as weights_lib
+
+    d = config.data
+
+    def init(r):
+        return init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
+
+    params, batch_stats = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    lines = []
+    for field, path, targets, encoder_only_ok in initial_weight_sources(config):
+        source = weights_lib.read(path)
+        if targets is None:
+            targets = [(n,) for n in weights_lib.NETWORKS if n in source.networks]
+            if not targets:
+                weights_lib.fill(params, batch_stats, source, [("depth",)], what=field, announce=False)
+        params, batch_stats, line = weights_lib.fill(params, batch_stats, source, targets, what=field,
+                                                     encoder_only_ok=encoder_only_ok, announce=False)
+        lines.append(line)
+    _warn_about_the_start(config, params)
+    for line in lines:
+        print(line, flush=True)
+    unfilled = [leaf for leaf in jax.tree.leaves((params, batch_stats)) if isinstance(leaf, jax.ShapeDtypeStruct)]
+    if not unfilled:
+        return params, batch_stats
+    fresh = compiler.jit(init)(jax.random.PRNGKey(config.seed))
+    return jax.tree.map(lambda mine, new: new if isinstance(mine, jax.ShapeDtypeStruct) else mine,
+                        (params, batch_stats), fresh)
+
+
+def _warn_about_the_start(config: ml_collections.ConfigDict, params: dict) -> None:
+    """One warning line for a start that is allowed but rarely meant: KITTI from scratch, or a frozen
+    FeatureNet that nothing initialised (the feature-metric term would measure random features)."""
+    def random_leaves(tree):
+        return any(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves(tree))
+
+    if config.data.name.startswith("kitti") and config.train.feature_mode != "autoencoder":
+        scratch = [n for n in ("depth", "pose") if random_leaves(params[n]["encoder"])]
+        if scratch:
+            logging.warning("%s encoder(s) start from random weights (no init.*_encoder or init_from): the "
+                            "paper starts from ImageNet ResNets (docs/data.md says where to get them).",
+                            " and ".join(scratch))
+    elif config.data.name.startswith("kitti") and random_leaves(params["feature"]["encoder"]):
+        logging.warning("FeatureNet's encoder starts from random weights (init.feature_encoder is empty): "
+                        "the paper starts it from an ImageNet ResNet-50 (docs/data.md).")
+    if (config.train.feature_mode == "frozen" and config.loss.use_feature_metric
+            and random_leaves(params["feature"]["encoder"])):
+        logging.warning("FeatureNet is frozen at its random initialisation (train.feature_init and init_from "
+                        "give none): the feature-metric term will compare random features. Pass a stage-1 "
+                        "run as --config.train.feature_init (README: 'The two stages').")
 
 
 def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
-    """Trains (resuming from ``workdir`` when it holds a checkpoint) and returns the final metrics.
+    """Trains (resuming from ``workdir`` when it holds a checkpoint) and returns the final metrics:
+    ``{"step", "stopped_by" (a signal name or None), "val" (the last validation terms or None)}``.
 
-    Also evaluates on the test split at the end when ``config.eval.at_end``.
+    The evaluation on the test split after training is ``experiment.train_and_evaluate``'s.
     """
     from fmdepth_jax import checkpointing, logs
     from fmdepth_jax.data import make_source, pipeline
@@ -486,10 +324,13 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     parallel.maybe_initialize_distributed(True if config.distributed else None)
     mesh = parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
+    nets = build_networks(config)
+    # Weight files first: a wrong one fails here, before anything is written or compiled.
+    params, batch_stats = initial_variables(config, nets)
     _save_config(config, workdir)
+    rng = jax.random.PRNGKey(config.seed)
 
     # --- Data -----------------------------------------------------------------------------
-    nets = build_networks(config)
     source = make_source(config.data, "train")
     spe = steps_per_epoch(len(source), config.train.batch_size)
     num_steps = int(config.train.num_steps)
@@ -503,13 +344,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     val_batches = _validation_batches(config, nets)
 
     # --- State: fresh, or resumed from the workdir (priority), or initialised from elsewhere ----
-    rng = jax.random.PRNGKey(config.seed)
-    params, batch_stats = compiler.jit(
-        lambda r: init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width))(rng)
-    if config.train.feature_mode == "frozen" and config.train.feature_init:
-        params, batch_stats = _load_params_from(config.train.feature_init, params, batch_stats)
-    if config.init_from:
-        params, batch_stats = _load_params_from(config.init_from, params, batch_stats)
     tx, schedule = make_optimizer(config, spe, params)
     state = jax.device_put(create_state(params, batch_stats, tx, rng, config.train.feature_mode),
                            parallel.replicated(mesh))
@@ -582,16 +416,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
               force=True)
     ckpt.close()
     writer.flush()
-    result = {"step": done, "stopped_by": stop.signal_name, "val": last_val}
-    if stop:
-        writer.close()
-        return result
-    if config.eval.at_end:
-        from fmdepth_jax.evaluation import run as eval_run
-
-        result["eval"] = eval_run.evaluate_checkpoint(config, workdir, nets=nets, state=state)
     writer.close()
-    return result
+    return {"step": done, "stopped_by": stop.signal_name, "val": last_val}
 
 
 def _validation_batches(config: ml_collections.ConfigDict, nets: Networks) -> list[dict]:

@@ -151,19 +151,15 @@ def test_clear_errors_for_missing_inputs(tmp_path):
         predict.expand_inputs([str(tmp_path / "notes.txt")])
     with pytest.raises(ValueError, match="no inputs"):
         predict.expand_inputs([])
-    with pytest.raises(FileNotFoundError, match="no such folder"):
-        predict.resolve_checkpoint(tmp_path / "missing_run")
-    with pytest.raises(FileNotFoundError, match="config.json"):
-        predict.find_run_config(tmp_path, tmp_path)
+    with pytest.raises(ValueError, match="missing_run: no such file or folder"):
+        predict.load_model(tmp_path / "missing_run")
+    with pytest.raises(ValueError, match="no checkpoints/, no numbered step folders"):
+        predict.load_model(tmp_path)
     # Folders are searched recursively and sorted; step folders are recognised.
     (tmp_path / "imgs" / "sub").mkdir(parents=True)
     _write_png(tmp_path / "imgs" / "sub" / "z.png", _frames(8, 8, 1, 0)[0])
     _write_png(tmp_path / "imgs" / "y.jpg", _frames(8, 8, 1, 0)[0])
     assert [p.name for _, p in predict.expand_inputs([str(tmp_path / "imgs")])] == ["z.png", "y.jpg"]
-    (tmp_path / "run" / "checkpoints" / "12").mkdir(parents=True)
-    assert predict.resolve_checkpoint(tmp_path / "run" / "checkpoints" / "12") == (
-        tmp_path / "run" / "checkpoints", 12, tmp_path / "run")
-    assert predict.resolve_checkpoint(tmp_path / "run")[0] == tmp_path / "run" / "checkpoints"
 
 
 def test_command_line_error_is_a_message_not_a_traceback(tmp_path):

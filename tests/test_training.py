@@ -12,23 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing, config_base, parallel, training
+from fmdepth_jax import checkpointing, parallel, training
 from fmdepth_jax.data import make_source, pipeline
 
-CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
-
-
-def tiny_config(**overrides):
-    config = config_base.load_config(f"{CONFIG_FILE}:tiny")
-    config.eval.at_end = False
-    config.num_devices = 1  # conftest provides 8 fake devices; train() would use them all
-    for key, value in overrides.items():
-        node = config
-        *path, last = key.split(".")
-        for part in path:
-            node = node[part]
-        node[last] = value
-    return config
+from tiny import CONFIG_FILE, tiny_config
 
 
 def batches(config, count, batch_size=None):

@@ -40,7 +40,7 @@ def pair_poses(nets, params: dict, batch_stats: dict, first: jax.Array, second: 
     """T [B,4,4] mapping points of camera ``first`` [B,Hp,Wp,3] into camera ``second`` (jitted).
 
     The pose net sees concat(first, second) along channels with running BN statistics and its
-    output is not inverted, as ``training.predict_poses`` does for a source after the target.
+    output is not inverted, as ``system.predict_poses`` does for a source after the target.
     ``nets`` is static (``Networks`` is hashable), so one compilation serves every call.
     """
     pair = jnp.concatenate([first, second], axis=-1)
@@ -54,7 +54,7 @@ def predict_sequence_poses(nets, params: dict, batch_stats: dict, frames: np.nda
     """Target -> next transforms [N-1,4,4] float64 of a sequence.
 
     Args:
-      nets: ``training.Networks``; params / batch_stats: ``{"depth","pose","feature"}`` trees.
+      nets: ``system.Networks``; params / batch_stats: ``{"depth","pose","feature"}`` trees.
       frames: [N,Hp,Wp,3] float in [0,1] (uint8 is divided by 255), in temporal order, at the pose
         resolution of the config (``data.pose_height`` x ``data.pose_width``).
       batch_size: pairs per jitted call (the last batch is padded, so it compiles once).

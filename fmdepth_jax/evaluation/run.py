@@ -75,7 +75,7 @@ def layout_prior(config: ml_collections.ConfigDict, shape: tuple[int, int], num:
 
 def predict_test_depths(nets, params, batch_stats, images: np.ndarray, batch_size: int) -> np.ndarray:
     """Depth [N,H,W] for target images [N,H,W,3], predicted in jitted batches (the last one padded)."""
-    from fmdepth_jax.training import predict_depth
+    from fmdepth_jax.system import predict_depth
 
     predict = compiler.jit(lambda p, s, x: predict_depth(nets, p, s, x))
     out = []
@@ -125,18 +125,18 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
 
     Depth on the test split (``eval.depth``), optionally after online refinement
     (``eval.refine_steps`` > 0, SPEC §5), and odometry on ``eval.odometry_sequences`` (SPEC §6).
-    ``state`` (a training state) is used when given, else the latest checkpoint of ``checkpoint``
-    or ``workdir``.
+    ``state`` (a training state) is used when given, else the weights of ``checkpoint`` (any form
+    of ``fmdepth_jax.weights``: a run or checkpoint folder, a converted .msgpack, the authors' or
+    Monodepth2's PyTorch files), else the latest checkpoint of ``workdir``.
     """
-    from fmdepth_jax import checkpointing, training
+    from fmdepth_jax import system, weights
 
     workdir = pathlib.Path(workdir)
-    nets = nets or training.build_networks(config)
     if state is None:
-        directory = pathlib.Path(checkpoint) if checkpoint else workdir / "checkpoints"
-        raw = checkpointing.Checkpointer(directory, async_save=False).restore_raw()
-        params, batch_stats = raw["params"], raw["batch_stats"]
+        config, nets, params, batch_stats, _ = weights.load_for_inference(
+            checkpoint or workdir, config, needs=networks_needed(config), what="--checkpoint")
     else:
+        nets = nets or system.build_networks(config)
         params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
 
     results: dict[str, Any] = {}
@@ -157,6 +157,18 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
         (workdir / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
         print(f"wrote {workdir / 'results.json'}", flush=True)
     return results
+
+
+def networks_needed(config: ml_collections.ConfigDict) -> tuple[str, ...]:
+    """The networks an evaluation runs: depth; pose for odometry; and for online refinement pose and
+    FeatureNet (its encoder, when the feature-metric term is on)."""
+    needs = ["depth"] if config.eval.depth else []
+    refining = config.eval.depth and int(config.eval.refine_steps) > 0
+    if config.eval.odometry_sequences or refining:
+        needs.append("pose")
+    if refining and config.loss.use_feature_metric:
+        needs.append("feature")
+    return tuple(needs)
 
 
 def _json_default(value):

@@ -1,0 +1,24 @@
+"""What ``train.py`` runs: training, then (``config.eval.at_end``) the evaluation of the final model.
+
+Kept apart from ``training`` so that the training loop imports nothing of the evaluation (which
+itself builds on ``system``); notebooks call ``train_and_evaluate`` for the same behaviour.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import ml_collections
+
+from fmdepth_jax import training
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
+    """``training.train``'s result, with ``"eval"`` (``evaluate_checkpoint``'s results) added when
+    ``config.eval.at_end`` and the run was not stopped by a signal."""
+    result = training.train(config, workdir)
+    if config.eval.at_end and not result["stopped_by"]:
+        from fmdepth_jax.evaluation import run as eval_run
+
+        result["eval"] = eval_run.evaluate_checkpoint(config, workdir)
+    return result
