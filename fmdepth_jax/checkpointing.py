@@ -10,11 +10,13 @@ killed in the middle of a save leaves the previous checkpoint restorable.
 
 from __future__ import annotations
 
+import contextlib
 import pathlib
 from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
+from absl import logging as absl_logging
 from orbax.checkpoint import checkpoint_managers
 
 _ITEMS = ("state", "data", "meta")
@@ -51,11 +53,13 @@ class Checkpointer:
         options = ocp.CheckpointManagerOptions(
             preservation_policy=checkpoint_managers.AnyPreservationPolicy(policies),
             enable_async_checkpointing=async_save and not read_only,
+            save_interval_steps=0 if read_only else 1,
             cleanup_tmp_directories=not read_only,
             create=not read_only,
             read_only=read_only,
         )
-        self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+        with _quiet_orbax(read_only):  # it warns that a read-only manager will not save
+            self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
 
     def latest_step(self) -> int | None:
         """The step of the newest complete checkpoint, or None when there is none."""
@@ -124,6 +128,20 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+@contextlib.contextmanager
+def _quiet_orbax(quiet: bool):
+    """absl warnings off for a moment (orbax logs through absl)."""
+    if not quiet:
+        yield
+        return
+    previous = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.ERROR)
+    try:
+        yield
+    finally:
+        absl_logging.set_verbosity(previous)
 
 
 def _abstract(x: Any) -> Any:

@@ -134,7 +134,8 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     workdir = pathlib.Path(workdir)
     if state is None:
         config, nets, params, batch_stats, _ = weights.load_for_inference(
-            checkpoint or workdir, config, needs=networks_needed(config), what="--checkpoint")
+            checkpoint or workdir, config, needs=networks_needed(config),
+            what="--checkpoint" if checkpoint else "evaluation")
     else:
         nets = nets or system.build_networks(config)
         params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
