@@ -31,3 +31,17 @@ def shared_data() -> pathlib.Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real-data folder {SHARED_DATA} is absent (set FMDEPTH_SHARED_DATA to point at it)")
     return SHARED_DATA
+
+
+# Test files that take minutes, longest first (measured with --durations on the 2-core machine). The
+# suite runs in two processes, a file in each at a time (pyproject's addopts: -n 2 --dist loadfile
+# --no-loadscope-reorder), in this order: the workers begin with the long files, so that none of
+# them is left running alone at the end while the other worker idles.
+LONG_FILES_FIRST = ("test_training.py", "test_refine.py", "test_parallel.py", "test_overfit_real.py",
+                    "test_predict.py", "test_recipe.py", "test_notebooks.py", "test_weights.py",
+                    "test_convert.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order

@@ -1,16 +1,16 @@
 """Real-data smoke test: a short overfit of the 7 real KITTI frames lowers the lidar depth error.
 
 configs/overfit_kitti_tiny.py as shipped (96x320, full ResNet-18s, 200 steps) takes about 12
-minutes here; this test runs it at 64x192 with half-width networks for 120 steps (the synthetic
+minutes here; this test runs it at 64x192 with half-width networks for 60 steps (the synthetic
 default's sizes), which keeps the real-data path (KITTI readers, calibration, lidar ground truth,
-Garg crop, stereo pairs) in CI at a fraction of the cost.
+Garg crop, stereo pairs) in CI at a fraction of the cost. Measured: abs_rel 0.438 untrained, 0.333
+after 40 steps (0.76x), 0.315 after 60 (0.72x); the test asks for below 0.8x.
 """
 
 from __future__ import annotations
 
 import pathlib
 
-import jax
 import numpy as np
 import pytest
 
@@ -29,8 +29,8 @@ def overfit_config(shared_data):
     c.model.pose_kwargs = {"width": 32, "decoder_channels": 64}
     c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
     c.num_devices = 1
-    c.train.num_steps = 120
-    c.train.val_every = c.train.checkpoint_every = 120
+    c.train.num_steps = 60
+    c.train.val_every = c.train.checkpoint_every = 60
     c.eval.at_end = False
     return c
 
@@ -39,9 +39,7 @@ def overfit_config(shared_data):
 def test_overfitting_real_frames_lowers_the_lidar_error(shared_data, tmp_path):
     config = overfit_config(shared_data)
     nets = training.build_networks(config)
-    d = config.data
-    untrained_params, untrained_stats = jax.jit(lambda r: training.init_variables(
-        nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(config.seed))
+    untrained_params, untrained_stats = training.initial_variables(config, nets)  # what train() starts from
     training.train(config, tmp_path)
     before = eval_run.evaluate_checkpoint(config, tmp_path / "untrained", nets=nets, baselines=False,
                                            state={"params": untrained_params,

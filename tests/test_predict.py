@@ -53,11 +53,10 @@ def _frames(height: int, width: int, count: int, seed: int) -> np.ndarray:
 
 
 def _env() -> dict:
-    """Subprocess environment: the repository importable, one CPU device (conftest's 8 fake
-    devices would ask train.py for a batch divisible by 8)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
-    return env
+    """Subprocess environment: the repository importable. conftest's XLA_FLAGS (8 fake devices) stay,
+    so that the subprocess's compilations share the persistent cache with the in-process tests
+    (XLA flags are part of its key); train.py is told to use one device."""
+    return dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +67,8 @@ def run(tmp_path_factory):
     # train.py runs training.train(config, workdir) with these overrides (those of tiny_config).
     proc = subprocess.run(
         [sys.executable, str(ROOT / "train.py"), f"--config={CONFIG_FILE}:tiny", f"--workdir={workdir}",
-         "--config.eval.at_end=False", "--config.train.num_steps=2", "--config.train.val_batches=0"],
+         "--config.eval.at_end=False", "--config.train.num_steps=2", "--config.train.val_batches=0",
+         "--config.num_devices=1"],
         capture_output=True, text=True, env=_env(), timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (workdir / "config.json").is_file()

@@ -30,26 +30,39 @@ def batches(config, count, batch_size=None):
 
 @pytest.fixture(scope="module")
 def setup():
-    """Networks, optimiser, a fresh state and the compiled single-device step, shared by the tests."""
+    """Networks, optimiser, a fresh state and the compiled single-device step, shared by the tests.
+
+    The initial variables and the step are compiled as ``train()`` compiles them (its init function,
+    ``jit_train_step`` on a one-device mesh), so the persistent compilation cache serves the runs of
+    ``train()`` below and in other modules from these compilations. The step donates its state:
+    pass it a copy of ``state``.
+    """
     config = tiny_config()
     nets = training.build_networks(config)
-    d = config.data
-    rng = jax.random.PRNGKey(config.seed)
-    params, stats = training.init_variables(nets, rng, d.height, d.width, d.pose_height, d.pose_width)
+    params, stats = training.initial_variables(config, nets)
     tx, schedule = training.make_optimizer(config, 32, params)
-    state = training.create_state(params, stats, tx, rng, config.train.feature_mode)
+    mesh = parallel.make_data_mesh(jax.devices()[:1])
+    # Placed as train() places them: the mesh's sharding is part of the arrays' types, so a state or
+    # batch placed otherwise would be another signature (a second trace, another program).
+    state = jax.device_put(training.create_state(params, stats, tx, jax.random.PRNGKey(config.seed),
+                                                 config.train.feature_mode), parallel.replicated(mesh))
     step_fn = training.make_train_step(nets, tx, schedule)
     traced = chex.assert_max_traces(step_fn, n=1)
-    jitted = jax.jit(traced)
+    jitted = training.jit_train_step(traced, mesh)
     data = [training.model_inputs(b, nets) for b in batches(config, 30)]
     return dict(config=config, nets=nets, state=state, jitted=jitted, data=data, tx=tx,
-                schedule=schedule, step_fn=step_fn)
+                schedule=schedule, step_fn=step_fn, mesh=mesh)
+
+
+def train_step(setup, state, batch):
+    """One step of the shared compiled step (the batch placed as train() places it)."""
+    return setup["jitted"](state, parallel.to_global(batch, setup["mesh"]))
 
 
 def run_steps(setup, state, data):
     metrics = []
     for batch in data:
-        state, m = setup["jitted"](state, batch)
+        state, m = train_step(setup, state, batch)
         metrics.append(jax.device_get(m))
     return state, metrics
 
@@ -65,6 +78,7 @@ def test_schedule_warmup_and_halving():
     np.testing.assert_allclose(schedule(3000), 2.5e-5, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_loss_goes_down_and_compiles_once(setup):
     copy = jax.tree.map(jnp.array, setup["state"])
     state, metrics = run_steps(setup, copy, setup["data"])
@@ -77,6 +91,7 @@ def test_loss_goes_down_and_compiles_once(setup):
     setup["trained_state"] = state
 
 
+@pytest.mark.slow
 def test_depth_does_not_collapse(setup):
     """The guard against the known pitfall (scale swinging by orders of magnitude): 70 steps on from
     the 30 above, the stereo-scaled depth of test images stays within the world's range and the
@@ -111,36 +126,36 @@ def test_depth_does_not_collapse(setup):
     assert abs_rel_after < abs_rel_before
 
 
-def test_frozen_feature_net_is_untouched():
-    config = tiny_config(**{"train.feature_mode": "frozen"})
-    nets = training.build_networks(config)
-    d = config.data
-    rng = jax.random.PRNGKey(1)
-    params, stats = training.init_variables(nets, rng, d.height, d.width, d.pose_height, d.pose_width)
-    tx, schedule = training.make_optimizer(config, 32, params)
-    state = training.create_state(params, stats, tx, rng, config.train.feature_mode)
-    step = jax.jit(training.make_train_step(nets, tx, schedule))
-    new_state, _ = step(state, training.model_inputs(batches(config, 1)[0], nets))
-    chex.assert_trees_all_equal(new_state["params"]["feature"], params["feature"])
-    chex.assert_trees_all_equal(new_state["batch_stats"]["feature"], stats["feature"])
-    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(jnp.any(a != b)),
-                                           new_state["params"]["depth"], params["depth"]))
+def test_frozen_feature_net_is_untouched(tmp_path):
+    """A step of train() in frozen mode changes DepthNet and leaves FeatureNet's parameters and
+    BatchNorm statistics as they started."""
+    config = tiny_config(**{"train.feature_mode": "frozen", "train.num_steps": 1, "train.val_batches": 0})
+    params, stats = training.initial_variables(config, training.build_networks(config))
+    training.train(config, tmp_path)
+    final = checkpointing.Checkpointer(tmp_path / "checkpoints", async_save=False, read_only=True).restore_raw()
+    assert int(final["step"]) == 1
+    chex.assert_trees_all_equal(final["params"]["feature"], params["feature"])
+    chex.assert_trees_all_equal(final["batch_stats"]["feature"], stats["feature"])
+    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
+                                           final["params"]["depth"], params["depth"]))
     assert any(changed)
 
 
+@pytest.mark.slow
 def test_nan_batch_is_skipped_and_counted(setup):
     state = jax.tree.map(jnp.array, setup["state"])
     bad = dict(setup["data"][0])
     bad["images"] = bad["images"].copy()
     bad["images"][0, 1, 3, 4, 0] = np.nan
-    new_state, metrics = setup["jitted"](state, bad)
+    new_state, metrics = train_step(setup, state, bad)  # donates the copy; setup["state"] is its twin
     assert float(metrics["skipped"]) == 1.0
     assert int(new_state["nonfinite"]) == 1
     assert int(new_state["step"]) == 1
-    chex.assert_trees_all_equal(new_state["params"], state["params"])
-    chex.assert_trees_all_equal(new_state["opt_state"], state["opt_state"])
+    chex.assert_trees_all_equal(new_state["params"], setup["state"]["params"])
+    chex.assert_trees_all_equal(new_state["opt_state"], setup["state"]["opt_state"])
 
 
+@pytest.mark.slow
 def test_eight_devices_match_one_device(setup):
     assert jax.device_count() >= 8, "conftest should provide 8 fake CPU devices"
     config = setup["config"]
@@ -174,6 +189,7 @@ def _train(config, workdir):
     return training.train(config, workdir)
 
 
+@pytest.mark.slow
 def test_resume_is_bit_identical(tmp_path):
     config = tiny_config(**{"train.num_steps": 8, "train.checkpoint_every": 4, "train.val_every": 4})
     straight = tmp_path / "straight"
@@ -204,6 +220,7 @@ def test_corrupted_checkpoint_names_the_folder(tmp_path):
         _train(tiny_config(**{"train.num_steps": 4}), tmp_path)
 
 
+@pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_exits(tmp_path):
     """train.py as users run it: SIGTERM after the first progress line saves that step and exits 0."""
     import os

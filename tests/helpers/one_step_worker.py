@@ -11,7 +11,10 @@ import sys
 
 out, num_processes, process_id, port, local_devices = (
     sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
-os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={local_devices}"
+# LLVM's optimisation off: each process compiles the step for one execution, and at level 0 the
+# compile takes about half as long (every process compiles, so this is most of the test's time).
+os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={local_devices} "
+                           "--xla_backend_optimization_level=0")
 os.environ["JAX_PLATFORMS"] = "cpu"
 
 import pathlib  # noqa: E402
@@ -46,7 +49,7 @@ local = {k: v[jax.process_index() * rows:(jax.process_index() + 1) * rows] for k
 
 mesh = parallel.make_data_mesh()
 rng = jax.random.PRNGKey(0)
-params, stats = training.init_variables(nets, rng, d.height, d.width, d.pose_height, d.pose_width)
+params, stats = training.initial_variables(config, nets)  # jitted, as train() does (seed 0)
 tx, schedule = training.make_optimizer(config, 32, params)
 state = jax.device_put(training.create_state(params, stats, tx, rng), parallel.replicated(mesh))
 step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
