@@ -18,6 +18,8 @@ from fmdepth_jax import hugepages
 if __name__ == "__main__":
     hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
 
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -43,7 +45,7 @@ def main(argv):
         eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
                                      baselines=_BASELINES.value)
     except weights.USER_ERRORS as error:  # wrong or unreadable weights: the message, no traceback
-        raise app.UsageError(str(error)) from error
+        sys.exit(f"error: {error}")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,8 @@ from fmdepth_jax import hugepages
 if __name__ == "__main__":
     hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
 
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
@@ -30,7 +32,7 @@ def main(argv):
     try:
         experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     except weights.USER_ERRORS as error:  # a wrong init / feature_init file: the message, no traceback
-        raise app.UsageError(str(error)) from error
+        sys.exit(f"error: {error}")
 
 
 if __name__ == "__main__":
