@@ -96,6 +96,14 @@ def init_variables(nets: Networks, rng: jax.Array, height: int, width: int,
     return params, batch_stats
 
 
+def variable_shapes(nets: Networks, data: ml_collections.ConfigDict) -> tuple[dict, dict]:
+    """``(params, batch_stats)`` of ``init_variables`` at the data config's sizes as
+    ``jax.ShapeDtypeStruct`` leaves: traced, nothing compiled or computed."""
+    return jax.eval_shape(
+        lambda r: init_variables(nets, r, data.height, data.width, data.pose_height, data.pose_width),
+        jax.ShapeDtypeStruct((2,), jnp.uint32))
+
+
 def predict_poses(nets: Networks, params: dict, batch_stats: dict, pose_images: jax.Array, *,
                   train: bool) -> tuple[jax.Array, dict]:
     """Target->source transforms for every temporal source.

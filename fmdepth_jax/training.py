@@ -39,6 +39,7 @@ from fmdepth_jax.system import (  # noqa: F401
     init_variables,
     predict_depth,
     predict_poses,
+    variable_shapes,
     MODEL_INPUT_KEYS,
     model_inputs,
 )
@@ -267,22 +268,17 @@ def initial_variables(config: ml_collections.ConfigDict, nets: Networks) -> tupl
     def init(r):
         return init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
 
-    params, batch_stats = jax.eval_shape(init, jax.ShapeDtypeStruct((2,), jnp.uint32))
+    params, batch_stats = variable_shapes(nets, d)
     lines = []
     for field, path, targets, encoder_only_ok in initial_weight_sources(config):
-        source = weights_lib.read(path)
-        if targets is None:
-            targets = [(n,) for n in weights_lib.NETWORKS if n in source.networks]
-            if not targets:
-                weights_lib.fill(params, batch_stats, source, [("depth",)], what=field, announce=False)
-        params, batch_stats, line = weights_lib.fill(params, batch_stats, source, targets, what=field,
-                                                     encoder_only_ok=encoder_only_ok, announce=False)
+        params, batch_stats, line = weights_lib.fill(params, batch_stats, weights_lib.read(path), targets,
+                                                     what=field, encoder_only_ok=encoder_only_ok,
+                                                     announce=False)
         lines.append(line)
     _warn_about_the_start(config, params)
     for line in lines:
         print(line, flush=True)
-    unfilled = [leaf for leaf in jax.tree.leaves((params, batch_stats)) if isinstance(leaf, jax.ShapeDtypeStruct)]
-    if not unfilled:
+    if not any(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves((params, batch_stats))):
         return params, batch_stats
     fresh = compiler.jit(init)(jax.random.PRNGKey(config.seed))
     return jax.tree.map(lambda mine, new: new if isinstance(mine, jax.ShapeDtypeStruct) else mine,

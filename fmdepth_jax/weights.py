@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from fmdepth_jax import checkpointing
 from fmdepth_jax.models import convert
 
 NETWORKS = ("depth", "pose", "feature")
@@ -45,14 +46,8 @@ class WeightsError(ValueError):
     """Weights that cannot be read, or that do not fit the sub-tree they are asked to fill."""
 
 
-def _user_errors() -> tuple[type[Exception], ...]:
-    from fmdepth_jax import checkpointing
-
-    return (WeightsError, convert.ConversionError, checkpointing.CheckpointError)
-
-
 #: What the entry points print as a message rather than a traceback when loading weights fails.
-USER_ERRORS = _user_errors()
+USER_ERRORS = (WeightsError, convert.ConversionError, checkpointing.CheckpointError)
 
 
 @dataclasses.dataclass
@@ -124,8 +119,6 @@ def _read_folder(p: pathlib.Path) -> Weights:
 
 
 def _read_orbax(directory: pathlib.Path, step: int | None, run_dir: pathlib.Path, form: str) -> Weights:
-    from fmdepth_jax import checkpointing
-
     ckpt = checkpointing.Checkpointer(directory, async_save=False, read_only=True)
     try:
         step = ckpt.latest_step() if step is None else step
@@ -275,7 +268,6 @@ def architecture(weights: Weights) -> dict[str, Any]:
     """Config fields (``"model.depth_layers"`` ...) that build the networks a file holds, for files
     that carry no config of their own (PyTorch checkpoints, converted files)."""
     fields: dict[str, Any] = {}
-    prefix = {"depth": "depth", "pose": "pose", "feature": "feature"}
     for name, variables in weights.networks.items():
         params = variables["params"]
         if "encoder" not in params:
@@ -284,7 +276,7 @@ def architecture(weights: Weights) -> dict[str, Any]:
         if layout.num_layers is None:
             raise WeightsError(f"{weights.source}: the {name} encoder is {layout.describe()}; pass a "
                                f"--config that builds it.")
-        fields[f"model.{prefix[name]}_layers"] = layout.num_layers
+        fields[f"model.{name}_layers"] = layout.num_layers
         if name == "depth" and "decoder" in params:
             fields["model.depth_decoder"] = "monodepth2" if "dispconv_0" in params["decoder"] else "featdepth"
     return fields
@@ -371,14 +363,15 @@ def _mismatch(weights: Weights, target: Target, source: Variables, template: Var
 
 
 def fill(params: Mapping[str, Any], batch_stats: Mapping[str, Any], weights: Weights,
-         targets: Sequence[Target], *, what: str, encoder_only_ok: Sequence[str] = (),
+         targets: Sequence[Target] | None, *, what: str, encoder_only_ok: Sequence[str] = (),
          announce: bool = True) -> tuple[dict, dict, str]:
     """Puts ``weights`` into the ``targets`` sub-trees of a run's variables.
 
     Args:
       params, batch_stats: ``{"depth","pose","feature"}`` trees (arrays or ShapeDtypeStructs): the
         template whose structure and shapes every filled sub-tree must match exactly.
-      targets: e.g. ``[("depth",), ("pose",)]`` or ``[("pose", "encoder")]``.
+      targets: e.g. ``[("depth",), ("pose",)]`` or ``[("pose", "encoder")]``; None: every network of
+        the run that the file holds (at least one).
       what: the config field or flag, for the messages (``"init_from"``, ``"--checkpoint"``).
       encoder_only_ok: networks that may be filled from an encoder-only source (the authors'
         mono_fm keeps only FeatureNet's encoder; a frozen FeatureNet uses nothing else).
@@ -387,6 +380,13 @@ def fill(params: Mapping[str, Any], batch_stats: Mapping[str, Any], weights: Wei
     Raises:
       WeightsError: a target the file does not hold, or one whose leaves or shapes differ.
     """
+    if targets is None:
+        targets = [(n,) for n in NETWORKS if n in weights.networks and n in params]
+        if not targets and weights.encoder is not None:
+            _source_for(weights, ("depth",), {})  # raises: a bare encoder fills init.*, not a network
+        if not targets:
+            raise WeightsError(f"{what}={weights.source}: holds none of this run's networks "
+                               f"({weights.describe()}).")
     new_params = {k: dict(v) if isinstance(v, Mapping) else v for k, v in params.items()}
     new_stats = {k: dict(v) if isinstance(v, Mapping) else v for k, v in batch_stats.items()}
     filled = []
@@ -434,14 +434,8 @@ def _numpy(tree: Any) -> Any:
 def load(params: Mapping[str, Any], batch_stats: Mapping[str, Any], path: str | pathlib.Path,
          targets: Sequence[Target] | None, *, what: str, encoder_only_ok: Sequence[str] = ()
          ) -> tuple[dict, dict, Weights]:
-    """``read`` then ``fill``; ``targets=None`` fills every network of the run that the file holds
-    (at least one, else WeightsError)."""
+    """``read`` then ``fill``."""
     weights = read(path)
-    if targets is None:
-        targets = [(n,) for n in NETWORKS if n in weights.networks and n in params]
-        if not targets:
-            _source_for(weights, ("depth",), {})  # raises with what the file holds instead
-            raise WeightsError(f"{what}={path}: holds none of this run's networks ({weights.describe()}).")
     params, batch_stats, _ = fill(params, batch_stats, weights, targets, what=what,
                                   encoder_only_ok=encoder_only_ok)
     return params, batch_stats, weights
@@ -482,10 +476,7 @@ def load_for_inference(path: str | pathlib.Path, config=None, *, needs: Sequence
     weights = read(path)
     config = config_for(weights, config)
     nets = system.build_networks(config)
-    d = config.data
-    params, batch_stats = jax.eval_shape(
-        lambda r: system.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width),
-        jax.random.PRNGKey(0))
+    params, batch_stats = system.variable_shapes(nets, config.data)
     params, batch_stats, _ = fill(params, batch_stats, weights, [(n,) for n in needs], what=what,
                                   encoder_only_ok=("feature",))
     params, batch_stats = jax.tree.map(

@@ -5,6 +5,7 @@ pointed at a missing or wrong-kind stage-1 file stopping before anything is comp
 from __future__ import annotations
 
 import chex
+import jax
 import numpy as np
 import pytest
 from jax import monitoring
@@ -48,7 +49,7 @@ def test_pretrain_then_frozen_feature_net_then_evaluate(tmp_path, capsys):
     # ... and it was trained in stage 1 (not a fresh random one that both happened to share).
     fresh, _ = training.initial_variables(_stage1(), training.build_networks(_stage1()))
     assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in
-               zip(_leaves(first["params"]["feature"]), _leaves(fresh["feature"])))
+               zip(jax.tree.leaves(first["params"]["feature"]), jax.tree.leaves(fresh["feature"])))
     results = eval_run.evaluate_checkpoint(_stage2(stage1), stage2, baselines=False)
     depth = results["depth"]["model (median scaling)"]
     assert results["num_test_images"] == 8 and 0.0 < depth["abs_rel"] < 1.0
@@ -62,12 +63,6 @@ def _torchvision_resnet18_state_dict() -> dict[str, np.ndarray]:
     shapes = C._flatten(template)
     return {key: rs.rand(*C._torch_shape(tuple(shapes[t.path].shape), t.transform)).astype(np.float32)
             for key, t in C.mapping_for(template, {"": ("", C.resnet_module_name)}).items()}
-
-
-def _leaves(tree):
-    import jax
-
-    return jax.tree.leaves(tree)
 
 
 def test_stage2_with_a_missing_or_wrong_kind_stage1_stops_before_compiling(tmp_path):

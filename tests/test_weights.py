@@ -45,10 +45,7 @@ def _config(depth=18, pose=18, feature=18, decoder="featdepth", frame_ids=(0, -1
 
 def _template(config):
     """Parameter and batch-statistic shapes of a config's networks (traced, nothing compiled)."""
-    nets = system.build_networks(config)
-    d = config.data
-    return jax.eval_shape(lambda r: system.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width),
-                          jax.ShapeDtypeStruct((2,), np.uint32))
+    return system.variable_shapes(system.build_networks(config), config.data)
 
 
 def _flat(tree, prefix=()):
