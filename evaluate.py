@@ -18,13 +18,10 @@ from fmdepth_jax import hugepages
 if __name__ == "__main__":
     hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
 
-import sys
-
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax import weights
-from fmdepth_jax.evaluation import run as eval_run
+from fmdepth_jax import cli, config_base, files
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
                                           lock_config=True)
@@ -41,12 +38,13 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.WARNING)
-    try:
-        eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
-                                     baselines=_BASELINES.value)
-    except weights.USER_ERRORS as error:  # wrong or unreadable weights: the message, no traceback
-        sys.exit(f"error: {error}")
+    config_base.check(_CONFIG.value)  # before jax is imported: a wrong number fails at once
+    files.check_run_folder(_WORKDIR.value, "--workdir")
+    from fmdepth_jax.evaluation import run as eval_run
+
+    eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
+                                 baselines=_BASELINES.value)
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)  # user errors as one line (fmdepth_jax.cli)

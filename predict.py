@@ -19,12 +19,19 @@ Folders are searched recursively for .png/.jpg/.jpeg; video frames are named VID
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import sys
 import time
 from collections.abc import Iterator, Sequence
 
 import numpy as np
+
+from fmdepth_jax import files
+from fmdepth_jax.errors import DataError, UsageError
+
+# FFmpeg's own log lines ("moov atom not found") would precede the error that names the file.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
@@ -55,7 +62,7 @@ def load_model(checkpoint: str | pathlib.Path, config=None):
 def expand_inputs(inputs: Sequence[str]) -> list[tuple[str, pathlib.Path]]:
     """[(kind "image" | "video", path)] of the command-line inputs (folders expanded, sorted)."""
     if not inputs:
-        raise ValueError("no inputs: pass image files, folders of images or video files after the flags")
+        raise UsageError("no inputs: pass image files, folders of images or video files after the flags")
     items = []
     for raw in inputs:
         p = pathlib.Path(raw)
@@ -70,23 +77,11 @@ def expand_inputs(inputs: Sequence[str]) -> list[tuple[str, pathlib.Path]]:
             elif p.suffix.lower() in VIDEO_EXTENSIONS:
                 items.append(("video", p))
             else:
-                raise ValueError(f"{p}: unknown file type {p.suffix!r}; images must be "
+                raise UsageError(f"{p}: unknown file type {p.suffix!r}; images must be "
                                  f"{'/'.join(IMAGE_EXTENSIONS)}, videos {'/'.join(VIDEO_EXTENSIONS)}")
         else:
             raise FileNotFoundError(f"input {p} does not exist")
     return items
-
-
-def _video_frame_count(path: pathlib.Path) -> int:
-    import cv2
-
-    cap = cv2.VideoCapture(str(path))
-    try:
-        if not cap.isOpened():
-            raise ValueError(f"cannot open video {path} (OpenCV found no decoder for it)")
-        return max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
-    finally:
-        cap.release()
 
 
 def iterate_frames(items: Sequence[tuple[str, pathlib.Path]]) -> Iterator[tuple[str, np.ndarray]]:
@@ -104,12 +99,12 @@ def iterate_frames(items: Sequence[tuple[str, pathlib.Path]]) -> Iterator[tuple[
         if kind == "image":
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
-                raise ValueError(f"cannot read image {path} (corrupt or not an image)")
+                raise DataError(f"cannot read image {path} (corrupt or not an image)")
             yield unique(path.stem), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             continue
         cap = cv2.VideoCapture(str(path))
         if not cap.isOpened():
-            raise ValueError(f"cannot open video {path} (OpenCV found no decoder for it)")
+            raise DataError(f"cannot open video {path} (OpenCV found no decoder for it)")
         try:
             index = 0
             while True:
@@ -121,7 +116,35 @@ def iterate_frames(items: Sequence[tuple[str, pathlib.Path]]) -> Iterator[tuple[
         finally:
             cap.release()
         if index == 0:
-            raise ValueError(f"video {path} has no readable frame")
+            raise DataError(f"video {path} has no readable frame")
+
+
+def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = True) -> int:
+    """Decodes every image and the first frame of every video once, before anything is written;
+    returns the number of frames to predict. Raises DataError naming the first input that fails."""
+    import cv2
+
+    start, total = time.time(), 0
+    for i, (kind, path) in enumerate(items):
+        if kind == "image":
+            if cv2.imread(str(path), cv2.IMREAD_COLOR) is None:
+                raise DataError(f"cannot read image {path} (corrupt, truncated or not an image); nothing "
+                                f"was written: remove it or fix it")
+            total += 1
+        else:
+            cap = cv2.VideoCapture(str(path))
+            try:
+                if not cap.isOpened() or not cap.read()[0]:
+                    raise DataError(f"cannot read video {path} (OpenCV found no decoder for it, or it "
+                                    f"has no readable frame); nothing was written")
+                total += max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 1)
+            finally:
+                cap.release()
+        if progress and len(items) > 200 and ((i + 1) % 200 == 0 or i + 1 == len(items)):
+            from fmdepth_jax import logs
+
+            logs.print_progress("predict: checking inputs", i + 1, len(items), start, "files")
+    return total
 
 
 def _resize_rgb(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -179,6 +202,10 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
     from fmdepth_jax import compiler, system, viz
 
     items = expand_inputs(inputs)  # fails on missing inputs before the model is loaded
+    out = pathlib.Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file; pass a folder (it is created when missing)")
+    total = check_inputs(items, progress)
     config, nets, params, batch_stats, loaded = load_model(checkpoint, config)
     step = loaded.step
     if height is not None or width is not None:
@@ -187,7 +214,7 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         config.data.width = int(width or config.data.width)
     height, width = int(config.data.height), int(config.data.width)
     if height % 32 or width % 32 or min(height, width) < 64:
-        raise ValueError(f"--height={height} --width={width}: the networks take sizes that are multiples "
+        raise UsageError(f"--height={height} --width={width}: the networks take sizes that are multiples "
                          f"of 32 and at least 64")
     batch_size = int(batch_size or config.eval.batch_size)
     scale = float(config.eval.stereo_scale) if nets.stereo else 1.0
@@ -195,14 +222,12 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
              f"(nominal baseline 0.015)" if nets.stereo else
              "relative depth of unknown scale: the model is monocular (M); scale it, e.g. by the "
              "median of known depths")
-    out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     at = f"step {step} of " if step is not None else ""
     print(f"predict: {at}{checkpoint} ({loaded.form}), {height}x{width}, batch {batch_size}; depth in {units}",
           file=sys.stderr, flush=True)
 
     predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
-    total = sum(1 if kind == "image" else _video_frame_count(path) for kind, path in items)
     bar = _Progress(total) if progress else None
     names: list[str] = []
     pending: list[tuple[str, tuple[int, int], np.ndarray]] = []
@@ -216,49 +241,63 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         for (name, native_hw, _), depth in zip(pending, depths):
             if native_size:
                 depth = _resize_depth(depth, *native_hw)
-            np.save(out / f"{name}.npy", depth.astype(np.float32))
+            with files.replaced_when_done(out / f"{name}.npy") as tmp:
+                np.save(tmp, depth.astype(np.float32))
             disp = viz.colorize_disparity(1.0 / depth)
-            cv2.imwrite(str(out / f"{name}_disp.png"),
-                        cv2.cvtColor((np.clip(disp, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR))
+            with files.replaced_when_done(out / f"{name}_disp.png") as tmp:
+                cv2.imwrite(str(tmp), cv2.cvtColor((np.clip(disp, 0, 1) * 255).round().astype(np.uint8),
+                                                   cv2.COLOR_RGB2BGR))
             names.append(name)
         pending.clear()
         if bar:
             bar.update(count)
 
-    for name, rgb in iterate_frames(items):
-        pending.append((name, rgb.shape[:2], _resize_rgb(rgb, height, width)))
-        if len(pending) == batch_size:
+    def summary(error: str | None = None) -> dict:
+        written = {
+            "checkpoint": str(checkpoint), "step": None if step is None else int(step),
+            "stereo": nets.stereo, "scale": scale, "units": units,
+            "resolution": "native input size" if native_size else [height, width],
+            "files": {n: {"depth": f"{n}.npy", "disparity_png": f"{n}_disp.png"} for n in names},
+        }
+        if error:  # what was written before a frame failed, so that the folder is still described
+            written["incomplete"] = error
+        files.write_text(out / "predictions.json", json.dumps(written, indent=2))
+        return written
+
+    try:
+        for name, rgb in iterate_frames(items):
+            pending.append((name, rgb.shape[:2], _resize_rgb(rgb, height, width)))
+            if len(pending) == batch_size:
+                flush()
+        if pending:
             flush()
-    if pending:
-        flush()
+    except DataError as error:
+        if bar:
+            bar.close()
+        summary(f"stopped after {len(names)} frames: {error}")
+        raise DataError(f"{error}; the {len(names)} depth maps before it are in {out} "
+                        f"(predictions.json says so)") from error
     if bar:
         bar.close()
-    summary = {
-        "checkpoint": str(checkpoint), "step": None if step is None else int(step),
-        "stereo": nets.stereo, "scale": scale, "units": units,
-        "resolution": "native input size" if native_size else [height, width],
-        "files": {n: {"depth": f"{n}.npy", "disparity_png": f"{n}_disp.png"} for n in names},
-    }
-    (out / "predictions.json").write_text(json.dumps(summary, indent=2))
+    result = summary()
     print(f"predict: wrote {len(names)} depth maps to {out} ({units})", file=sys.stderr, flush=True)
-    return summary
+    return result
 
 
 def main(argv: Sequence[str]) -> None:
-    from absl import app, logging
+    from absl import logging
 
     logging.set_verbosity(logging.WARNING)
-    try:  # user mistakes (missing inputs, wrong weights) as a short message, not a traceback
-        predict_files(_CHECKPOINT.value, list(argv[1:]), _OUT.value, config=_CONFIG.value,
-                      batch_size=_BATCH_SIZE.value, native_size=_NATIVE.value,
-                      height=_HEIGHT.value, width=_WIDTH.value)
-    except (FileNotFoundError, ValueError) as error:
-        raise app.UsageError(str(error)) from error
+    predict_files(_CHECKPOINT.value, list(argv[1:]), _OUT.value, config=_CONFIG.value,
+                  batch_size=_BATCH_SIZE.value, native_size=_NATIVE.value,
+                  height=_HEIGHT.value, width=_WIDTH.value)
 
 
 if __name__ == "__main__":
-    from absl import app, flags
+    from absl import flags
     from ml_collections import config_flags
+
+    from fmdepth_jax import cli
 
     _CONFIG = config_flags.DEFINE_config_file(
         "config", None, "Model config file[:variant]; default: the run folder's config.json.",
@@ -274,4 +313,4 @@ if __name__ == "__main__":
     _HEIGHT = flags.DEFINE_integer("height", None, "Network input height (default: the config's).")
     _WIDTH = flags.DEFINE_integer("width", None, "Network input width (default: the config's).")
     flags.mark_flags_as_required(["checkpoint", "out"])
-    app.run(main)
+    cli.run(main)  # user errors as one line (fmdepth_jax.cli)

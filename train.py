@@ -4,7 +4,10 @@
     python train.py --config=configs/featdepth_kitti.py:ms --config.data.root=KITTI --workdir=runs/ms
 
 Any config field can be overridden with --config.a.b=value; an unknown field is an error.
-Re-running with the same --workdir resumes from its latest checkpoint.
+Re-running with the same --workdir resumes from its latest checkpoint (a finished run says so and,
+if its results.json is missing, evaluates). Exit status: 0 done, 1 an error (one line; --debug for
+the traceback), 143 / 130 stopped by SIGTERM / SIGINT after saving a checkpoint (run the same
+command to go on).
 """
 
 from fmdepth_jax import hugepages
@@ -17,7 +20,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax import experiment, weights
+from fmdepth_jax import cli, config_base, files
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
                                           lock_config=True)
@@ -29,11 +32,16 @@ def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments: {argv[1:]}")
     logging.set_verbosity(logging.WARNING)
-    try:
-        experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
-    except weights.USER_ERRORS as error:  # a wrong init / feature_init file: the message, no traceback
-        sys.exit(f"error: {error}")
+    config_base.check(_CONFIG.value)  # before jax is imported: a wrong number fails at once
+    files.check_run_folder(_WORKDIR.value, "--workdir")
+    from fmdepth_jax import experiment
+
+    result = experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+    if result["stopped_by"]:  # preempted, not done: a scheduler can tell the two apart
+        print(f"stopped by {result['stopped_by']} at step {result['step']}; run the same command to go on",
+              file=sys.stderr, flush=True)
+        sys.exit(cli.exit_status_for_signal(result["stopped_by"]))
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run(main)

@@ -5,6 +5,9 @@ scaling, Garg crop) falls clearly below the untrained model's.
 
     python train.py --config=configs/overfit_kitti_tiny.py:ms --workdir=runs/overfit \\
         --config.data.root=../shared/data/kitti_raw_tiny
+
+``:tiny`` (tests of the data paths: missing and corrupt frames) puts these frames through the
+networks, sizes and schedule of ``configs/synthetic.py:tiny``, so both compile the same programs.
 """
 
 import os
@@ -16,8 +19,8 @@ DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
 
 def get_config(variant: str | None = None):
     variant = variant or "ms"
-    if variant not in ("m", "ms"):
-        raise ValueError(f"unknown variant {variant!r} of configs/overfit_kitti_tiny.py; use m or ms")
+    if variant not in ("m", "ms", "tiny"):
+        raise ValueError(f"unknown variant {variant!r} of configs/overfit_kitti_tiny.py; use m, ms or tiny")
     c = base_config()
     c.data.name = "kitti_raw"
     c.data.root = os.path.join(os.environ.get("FMDEPTH_SHARED_DATA", "../shared/data"), "kitti_raw_tiny")
@@ -27,7 +30,7 @@ def get_config(variant: str | None = None):
     c.data.test_lines = tuple(f"{DRIVE} {i} l" for i in range(1, 6))
     c.data.height, c.data.width = 96, 320
     c.data.pose_height, c.data.pose_width = 96, 320
-    c.data.frame_ids = (0, -1, 1, "s") if variant == "ms" else (0, -1, 1)
+    c.data.frame_ids = (0, -1, 1) if variant == "m" else (0, -1, 1, "s")
     c.data.augment = False
     c.model.depth_layers, c.model.pose_layers, c.model.feature_layers = 18, 18, 18
     c.train.feature_mode = "joint"
@@ -42,4 +45,16 @@ def get_config(variant: str | None = None):
     c.train.checkpoint_every = 100
     c.train.image_every = 100000
     c.eval.batch_size = 5
+    if variant == "tiny":  # every field that shapes a compiled program taken from synthetic.py:tiny
+        from fmdepth_jax.config_base import load_config
+
+        tiny = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "synthetic.py:tiny"))
+        c.model = tiny.model
+        for field in ("height", "width", "pose_height", "pose_width"):
+            c.data[field] = tiny.data[field]
+        for field in ("batch_size", "lr", "warmup_steps", "lr_decay_epochs", "async_checkpoints"):
+            c.train[field] = tiny.train[field]
+        c.eval.batch_size = tiny.eval.batch_size
+        c.train.num_steps, c.train.val_batches = 4, 1
+        c.train.log_every = c.train.val_every = c.train.checkpoint_every = 2
     return c

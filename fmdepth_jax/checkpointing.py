@@ -11,7 +11,9 @@ killed in the middle of a save leaves the previous checkpoint restorable.
 from __future__ import annotations
 
 import contextlib
+import logging
 import pathlib
+import sys
 from typing import Any
 
 import jax
@@ -19,10 +21,12 @@ import orbax.checkpoint as ocp
 from absl import logging as absl_logging
 from orbax.checkpoint import checkpoint_managers
 
+from fmdepth_jax import errors
+
 _ITEMS = ("state", "data", "meta")
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(errors.UserError, RuntimeError):
     """A checkpoint directory exists but cannot be read back."""
 
 
@@ -41,6 +45,8 @@ class Checkpointer:
     def __init__(self, directory: str | pathlib.Path, *, keep: int = 3, keep_best: int = 1,
                  async_save: bool = True, read_only: bool = False):
         self.directory = pathlib.Path(directory).absolute()
+        self.unreadable_steps: list[int] = []  # what the last restore passed over
+        self.restored_step: int | None = None  # the step the last restore read
         if read_only and not self.directory.is_dir():
             raise CheckpointError(f"no checkpoint folder {self.directory}")
         policies = [checkpoint_managers.LatestN(n=keep)]
@@ -83,43 +89,52 @@ class Checkpointer:
         return self._manager.save(int(step), args=args, metrics=metrics, force=force)
 
     def restore(self, state_template: Any, step: int | None = None) -> tuple[Any, dict, dict]:
-        """Restores ``(state, data_state, meta)`` of ``step`` (default: the latest).
+        """Restores ``(state, data_state, meta)`` of ``step``, or of the newest step that can be read.
 
         ``state_template`` is a pytree of arrays (or ``jax.ShapeDtypeStruct`` with shardings) with
-        the structure of the saved state; restored arrays take its shardings.
+        the structure of the saved state; restored arrays take its shardings. Without ``step``, an
+        unreadable newest checkpoint (truncated, corrupted) is reported in one stderr line and the
+        one before it is tried; ``unreadable_steps`` then lists the steps passed over.
         Raises:
-          CheckpointError: naming the folder, when there is no checkpoint or it cannot be read.
+          CheckpointError: naming the folder and step, when no checkpoint can be restored.
         """
-        step = self.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"no checkpoint found in {self.directory}")
         abstract = jax.tree.map(_abstract, state_template)
-        try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(abstract),
-                data=ocp.args.JsonRestore(),
-                meta=ocp.args.JsonRestore(),
-            ))
-        except Exception as error:  # orbax raises many types; the user needs the folder and step.
-            raise CheckpointError(
-                f"checkpoint {self.directory / str(step)} could not be restored ({type(error).__name__}: "
-                f"{error}). It may be corrupted or from a different model/config: delete that step "
-                f"folder to fall back to an earlier one, or start a fresh --workdir."
-            ) from error
+        args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(),
+                                  meta=ocp.args.JsonRestore())
+        restored = self._restore_newest(step, args, "restored")
         return restored["state"], dict(restored["data"] or {}), dict(restored["meta"] or {})
 
     def restore_raw(self, step: int | None = None) -> dict:
-        """The saved state as host arrays without a template (to take params from another run)."""
-        step = self.latest_step() if step is None else step
-        if step is None:
+        """The saved state as host arrays without a template (to take params from another run);
+        falls back to older steps as ``restore`` does."""
+        return self._restore_newest(step, ocp.args.Composite(state=ocp.args.StandardRestore()), "read")["state"]
+
+    def _restore_newest(self, step: int | None, args: Any, verb: str) -> Any:
+        steps = [int(step)] if step is not None else sorted(self.all_steps(), reverse=True)
+        if not steps:
             raise CheckpointError(f"no checkpoint found in {self.directory}")
-        try:
-            restored = self._manager.restore(step, args=ocp.args.Composite(
-                state=ocp.args.StandardRestore()))
-        except Exception as error:
-            raise CheckpointError(f"checkpoint {self.directory / str(step)} could not be read "
-                                  f"({type(error).__name__}: {error})") from error
-        return restored["state"]
+        failures: list[tuple[int, Exception]] = []
+        for candidate in steps:
+            try:
+                restored = self._manager.restore(candidate, args=args)
+            except Exception as error:  # orbax and TensorStore raise many types
+                failures.append((candidate, error))
+                _quiet_after_failed_read()
+                continue
+            self.unreadable_steps = [s for s, _ in failures]
+            self.restored_step = candidate
+            if failures:
+                bad = ", ".join(f"{self.directory / str(s)} ({_reason(e)})" for s, e in failures)
+                print(f"checkpoint {bad} could not be {verb}; using step {candidate}, the newest that could.",
+                      file=sys.stderr, flush=True)
+            return restored
+        newest, error = failures[0]
+        others = "" if len(failures) == 1 else f" (nor could the {len(failures) - 1} older step(s))"
+        raise CheckpointError(
+            f"checkpoint {self.directory / str(newest)} could not be {verb}{others}: "
+            f"{_reason(error)}. It is truncated or corrupted, or was written for other "
+            f"networks (another model config): start a fresh --workdir, or point at the right run."
+        ) from error
 
     def wait(self) -> None:
         """Blocks until every started save is complete on disk."""
@@ -128,6 +143,38 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+def _reason(error: Exception) -> str:
+    """The first line of an orbax / TensorStore error without the store's JSON spec."""
+    return errors.first_line(error, 400).split(". See full TensorStore details")[0][:200]
+
+
+_QUIETED = False
+
+
+def _quiet_after_failed_read() -> None:
+    """After a restore fails, TensorStore completes the other reads of that restore on its own
+    threads, after orbax has closed the event loop waiting for them: each reports "Event loop is
+    closed" through ``sys.unraisablehook`` (thousands of traceback lines) and asyncio logs "Future
+    exception was never retrieved". They are the aftermath of an error already reported; from
+    then on they are dropped (other unraisable exceptions still reach the previous hook)."""
+    global _QUIETED
+    if _QUIETED:
+        return
+    _QUIETED = True
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        closed_loop = (isinstance(unraisable.exc_value, RuntimeError)
+                       and str(unraisable.exc_value) == "Event loop is closed")
+        code = getattr(unraisable.object, "cr_code", None)  # an orbax read coroutine left unfinished
+        if closed_loop or (code is not None and "orbax" in code.co_filename):
+            return
+        previous(unraisable)
+
+    sys.unraisablehook = hook
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
 
 
 @contextlib.contextmanager

@@ -99,6 +99,10 @@ def base_config() -> ml_collections.ConfigDict:
     t.keep_best = 1
     t.max_consecutive_nonfinite = 20
     t.async_checkpoints = True
+    # Resuming a workdir whose config.json differs in fields that shape the run (networks, data,
+    # losses, optimiser) stops with the differing fields named; True resumes with the new values
+    # (config.json is replaced, the old one kept as config.before_step_<N>.json).
+    t.allow_config_change = False
 
     c.eval = e = ml_collections.ConfigDict()
     e.at_end = True  # train.py evaluates the final model on the test split
@@ -118,6 +122,93 @@ def base_config() -> ml_collections.ConfigDict:
     e.odometry_frames = 0  # first N frames only (synthetic: drive length; 0 = 100)
     e.odometry_lengths = ()  # segment lengths in m; () = KITTI's 100..800 (synthetic: 10..80)
     return c
+
+
+# ----------------------------------------------------------------------------------------------
+# Rules of the numbers (checked where a run starts: training.train, evaluation.run)
+# ----------------------------------------------------------------------------------------------
+_AT_LEAST_ONE = ("train.num_steps", "train.batch_size", "train.log_every", "train.image_every",
+                 "train.checkpoint_every", "train.val_every", "train.keep_checkpoints",
+                 "train.max_consecutive_nonfinite", "eval.batch_size", "eval.refine_chunk")
+_AT_LEAST_ZERO = ("seed", "num_devices", "train.warmup_steps", "train.val_batches", "train.keep_best",
+                  "data.num_workers", "eval.refine_steps", "eval.odometry_frames")
+_POSITIVE = ("train.lr", "train.grad_clip", "eval.stereo_scale", "eval.refine_lr")
+_NON_NEGATIVE = ("loss.smooth_weight", "loss.fm_weight", "loss.dis_weight", "loss.cvt_weight")
+_NETWORK_SIZES = ("data.height", "data.width", "data.pose_height", "data.pose_width")
+
+
+def _get(config: ml_collections.ConfigDict, dotted: str):
+    node = config
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+def config_problems(config: ml_collections.ConfigDict) -> list[str]:
+    """Every rule that a config's numbers break, as ``"field=value: rule"`` strings (empty: fine)."""
+    import math
+
+    problems = []
+
+    def number(field):
+        value = _get(config, field)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            problems.append(f"{field}={value!r}: must be a number")
+            return None
+        return value
+
+    def integer(field, lowest):
+        value = number(field)
+        if value is None:
+            return
+        if not math.isfinite(value) or value != int(value):
+            problems.append(f"{field}={value!r}: must be a whole number")
+        elif value < lowest:
+            problems.append(f"{field}={value!r}: must be at least {lowest}")
+
+    for field in _AT_LEAST_ONE:
+        integer(field, 1)
+    for field in _AT_LEAST_ZERO:
+        integer(field, 0)
+    for field in _POSITIVE + _NON_NEGATIVE:
+        value = number(field)
+        if value is None:
+            continue
+        if not math.isfinite(value):
+            problems.append(f"{field}={value!r}: must be a finite number")
+        elif field in _POSITIVE and value <= 0:
+            problems.append(f"{field}={value!r}: must be greater than 0")
+        elif value < 0:
+            problems.append(f"{field}={value!r}: must be 0 (term off) or more")
+    value = number("loss.ssim_weight")
+    if value is not None and not 0 <= value <= 1:
+        problems.append(f"loss.ssim_weight={value!r}: must lie in [0, 1] (the SSIM share of the photometric error)")
+    value = number("train.lr_decay_factor")
+    if value is not None and not 0 < value <= 1:
+        problems.append(f"train.lr_decay_factor={value!r}: must lie in (0, 1]")
+    epochs = tuple(config.train.lr_decay_epochs)
+    if any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e < 0
+           for e in epochs):
+        problems.append(f"train.lr_decay_epochs={epochs!r}: must be epochs >= 0")
+    for field in _NETWORK_SIZES:
+        value = number(field)
+        if value is not None and (not math.isfinite(value) or value != int(value) or value < 64
+                                  or int(value) % 32):
+            problems.append(f"{field}={value!r}: the networks take multiples of 32, at least 64")
+    if config.data.name == "synthetic":
+        for field in ("data.num_train", "data.num_test"):
+            integer(field, 1)
+        integer("data.num_val", 0)
+    return problems
+
+
+def check(config: ml_collections.ConfigDict) -> None:
+    """Raises ``errors.ConfigError`` naming every field whose value breaks its rule."""
+    from fmdepth_jax import errors
+
+    problems = config_problems(config)
+    if problems:
+        raise errors.ConfigError("config: " + "; ".join(problems))
 
 
 def load_config(spec: str | os.PathLike) -> ml_collections.ConfigDict:

@@ -15,8 +15,17 @@ from fmdepth_jax import training
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
     """``training.train``'s result, with ``"eval"`` (``evaluate_checkpoint``'s results) added when
-    ``config.eval.at_end`` and the run was not stopped by a signal."""
+    ``config.eval.at_end`` and the run was not stopped by a signal.
+
+    Re-running a finished run trains nothing; it evaluates only when ``results.json`` is missing
+    (a run stopped during its final evaluation)."""
     result = training.train(config, workdir)
+    results_file = pathlib.Path(workdir) / "results.json"
+    if result["finished_before"] and config.eval.at_end:
+        if results_file.is_file():
+            print(f"Its evaluation is in {results_file}.", flush=True)
+            return result
+        print(f"{results_file} is missing: evaluating the final checkpoint.", flush=True)
     if config.eval.at_end and not result["stopped_by"]:
         from fmdepth_jax.evaluation import run as eval_run
 

@@ -18,9 +18,14 @@ import numpy as np
 
 
 class MetricWriter:
-    """Writes ``<workdir>/metrics.jsonl`` and TensorBoard events under ``<workdir>/tensorboard``."""
+    """Writes ``<workdir>/metrics.jsonl`` and TensorBoard events under ``<workdir>/tensorboard``.
 
-    def __init__(self, workdir: str | pathlib.Path, *, tensorboard: bool = True):
+    ``resume_step``: the step training continues from. Records of later steps (written after that
+    checkpoint by a run that was then killed) are dropped first, so that the file holds one record
+    per step and kind however often a run is resumed.
+    """
+
+    def __init__(self, workdir: str | pathlib.Path, *, tensorboard: bool = True, resume_step: int = 0):
         self.active = jax.process_index() == 0
         self._tb = None
         self._jsonl = None
@@ -28,6 +33,7 @@ class MetricWriter:
             return
         workdir = pathlib.Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
+        drop_records_after(workdir / "metrics.jsonl", resume_step)
         # Line-buffered append: a crash loses at most the line being written, a resume continues.
         self._jsonl = open(workdir / "metrics.jsonl", "a", buffering=1)
         if tensorboard:
@@ -63,6 +69,29 @@ class MetricWriter:
             self._jsonl.close()
         if self._tb is not None:
             self._tb.close()
+
+
+def drop_records_after(path: pathlib.Path, step: int) -> int:
+    """Rewrites a metrics.jsonl without its records of steps after ``step`` (and any line a crash
+    cut short); returns how many were dropped. The rewrite is atomic (a new file renamed over)."""
+    if not path.is_file():
+        return 0
+    kept, dropped = [], 0
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+            keep = int(record["step"]) <= step
+        except (ValueError, KeyError, TypeError):
+            keep = False
+        if keep:
+            kept.append(line)
+        else:
+            dropped += 1
+    if dropped:
+        from fmdepth_jax import files
+
+        files.write_text(path, "".join(f"{line}\n" for line in kept))
+    return dropped
 
 
 def print_progress(what: str, done: int, total: int, start: float, unit: str) -> None:

@@ -28,7 +28,8 @@ import numpy as np
 import optax
 from absl import logging
 
-from fmdepth_jax import compiler, parallel
+from fmdepth_jax import compiler, files, parallel
+from fmdepth_jax.errors import ConfigError, DataError, UserError
 # The system's names stay importable from here (DESIGN.md's public API and older notebooks).
 from fmdepth_jax.system import (  # noqa: F401
     Batch,
@@ -70,7 +71,7 @@ FROZEN_NETWORKS = {"frozen": ("feature",), "joint": (), "autoencoder": ("depth",
 def trainable_names(feature_mode: str) -> tuple[str, ...]:
     """The networks that the optimiser updates in a feature mode (the others stay fixed)."""
     if feature_mode not in FROZEN_NETWORKS:
-        raise ValueError(f"train.feature_mode={feature_mode!r}; use one of {sorted(FROZEN_NETWORKS)}")
+        raise ConfigError(f"train.feature_mode={feature_mode!r}; use one of {sorted(FROZEN_NETWORKS)}")
     return tuple(n for n in ("depth", "pose", "feature") if n not in FROZEN_NETWORKS[feature_mode])
 
 
@@ -176,7 +177,7 @@ def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh) -> Callable:
 # ----------------------------------------------------------------------------------------------
 # Host-side helpers of the loop.
 # ----------------------------------------------------------------------------------------------
-class NonFiniteError(RuntimeError):
+class NonFiniteError(UserError, RuntimeError):
     """Raised when too many consecutive steps had a non-finite loss or gradient."""
 
 
@@ -229,16 +230,86 @@ def mean_metrics(history: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------------
 def steps_per_epoch(num_samples: int, global_batch_size: int) -> int:
     if num_samples < global_batch_size:
-        raise ValueError(f"the training split has {num_samples} samples, fewer than one batch of "
-                         f"{global_batch_size}; lower train.batch_size or add data.")
+        raise ConfigError(f"the training split has {num_samples} samples, fewer than one batch of "
+                          f"{global_batch_size}; lower train.batch_size or add data.")
     return num_samples // global_batch_size
 
 
-def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> None:
+#: Config fields that may differ when a run is resumed: how long and how often, where the data
+#: lives, what is evaluated, how many devices, and the starting weights (only read by a fresh run).
+RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.image_every", "train.checkpoint_every",
+                     "train.val_every", "train.val_batches", "train.keep_checkpoints", "train.keep_best",
+                     "train.async_checkpoints", "train.max_consecutive_nonfinite",
+                     "train.allow_config_change", "train.feature_init", "init_from", "init.", "eval.",
+                     "data.root", "data.split_dir", "data.num_workers", "data.skip_unreadable",
+                     "data.num_val", "data.num_test", "data.val_split", "data.val_lines",
+                     "data.test_split", "data.test_lines", "num_devices", "distributed")
+
+
+def _flat_json(tree: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(tree, dict):
+        out = {}
+        for key, value in tree.items():
+            out.update(_flat_json(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: tree}
+
+
+def config_changes(saved: dict, config: ml_collections.ConfigDict) -> list[tuple[str, Any, Any]]:
+    """``(field, saved value, new value)`` of every field outside ``RESUMABLE_CHANGES`` in which a
+    run's saved ``config.json`` (parsed) and ``config`` differ. Fields the saved file lacks (an
+    older version's run) are not compared."""
+    import json
+
+    old = _flat_json(saved)
+    new = _flat_json(json.loads(config.to_json_best_effort()))
+    return [(key, old[key], value) for key, value in sorted(new.items())
+            if key in old and old[key] != value
+            and not any(key == f or (f.endswith(".") and key.startswith(f)) for f in RESUMABLE_CHANGES)]
+
+
+def _check_resume(config: ml_collections.ConfigDict, workdir: pathlib.Path, step: int) -> None:
+    """Stops before anything is written when the run in ``workdir`` was made with another config."""
+    import json
+
+    saved_file = workdir / "config.json"
+    if not saved_file.is_file() or config.train.allow_config_change:
+        return
+    try:
+        saved = json.loads(saved_file.read_text())
+    except (OSError, ValueError) as error:
+        raise ConfigError(f"{saved_file} cannot be read ({error}); it describes the checkpoints of "
+                          f"this run: restore it, or pass --config.train.allow_config_change=True to "
+                          f"replace it with this config") from error
+    changes = config_changes(saved, config)
+    if changes:
+        shown = "; ".join(f"{k}: {v_old!r} there, {v_new!r} here" for k, v_old, v_new in changes[:6])
+        more = f"; and {len(changes) - 6} more" if len(changes) > 6 else ""
+        raise ConfigError(
+            f"--workdir {workdir} holds a run (checkpoint at step {step}) made with another config: "
+            f"{shown}{more}. Nothing was changed. Start a fresh run with another --workdir, or resume "
+            f"with the new values on purpose with --config.train.allow_config_change=True.")
+
+
+def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path, resumed_step: int | None) -> None:
+    """Writes ``config.json`` atomically; a resumed run that changed fields outside
+    ``RESUMABLE_CHANGES`` (``train.allow_config_change``) keeps the old one beside it."""
+    import json
+
     if jax.process_index() != 0:
         return
+    target = workdir / "config.json"
+    try:
+        changed = bool(config_changes(json.loads(target.read_text()), config)) if target.is_file() else False
+    except ValueError:  # unreadable: allow_config_change was needed to get here; keep it too
+        changed = True
     workdir.mkdir(parents=True, exist_ok=True)
-    (workdir / "config.json").write_text(config.to_json_best_effort(indent=2, sort_keys=True))
+    text = config.to_json_best_effort(indent=2, sort_keys=True)
+    if target.is_file() and resumed_step is not None and changed:
+        kept = workdir / f"config.before_step_{resumed_step}.json"
+        kept.write_text(target.read_text())
+        print(f"config.json replaced (train.allow_config_change); the previous one is {kept}", flush=True)
+    files.write_text(target, text)
 
 
 def initial_weight_sources(config: ml_collections.ConfigDict) -> list[tuple[str, str, list | None, tuple]]:
@@ -253,9 +324,10 @@ def initial_weight_sources(config: ml_collections.ConfigDict) -> list[tuple[str,
     return [s for s in sources if s[1]]
 
 
-def initial_variables(config: ml_collections.ConfigDict, nets: Networks) -> tuple[dict, dict]:
+def initial_variables(config: ml_collections.ConfigDict, nets: Networks, *, sources: bool = True
+                      ) -> tuple[dict, dict]:
     """The starting ``(params, batch_stats)`` of a fresh run: random (from ``config.seed``), then
-    every configured source.
+    every configured source (``sources=False``: random only, the template a resumed run restores into).
 
     Every source is read and checked against the parameter shapes (traced, not compiled) first,
     so a missing, wrong-kind or wrong-architecture file fails before anything is compiled; each
@@ -270,12 +342,13 @@ def initial_variables(config: ml_collections.ConfigDict, nets: Networks) -> tupl
 
     params, batch_stats = variable_shapes(nets, d)
     lines = []
-    for field, path, targets, encoder_only_ok in initial_weight_sources(config):
+    for field, path, targets, encoder_only_ok in initial_weight_sources(config) if sources else ():
         params, batch_stats, line = weights_lib.fill(params, batch_stats, weights_lib.read(path), targets,
                                                      what=field, encoder_only_ok=encoder_only_ok,
                                                      announce=False)
         lines.append(line)
-    _warn_about_the_start(config, params)
+    if sources:
+        _warn_about_the_start(config, params)
     for line in lines:
         print(line, flush=True)
     if not any(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves((params, batch_stats))):
@@ -308,130 +381,217 @@ def _warn_about_the_start(config: ml_collections.ConfigDict, params: dict) -> No
 
 
 def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
-    """Trains (resuming from ``workdir`` when it holds a checkpoint) and returns the final metrics:
-    ``{"step", "stopped_by" (a signal name or None), "val" (the last validation terms or None)}``.
+    """Trains (resuming from ``workdir`` when it holds a checkpoint) and returns
+    ``{"step", "stopped_by" (a signal name or None), "val" (the last validation terms or None),
+    "finished_before" (True when the workdir's run had already reached train.num_steps)}``.
 
+    Nothing in ``workdir`` is written before the config has been checked (its numbers, and against
+    the run's saved ``config.json``), every file of the training split has been found and the
+    checkpoint has been restored; a signal at any moment leaves a run that the same call finishes.
     The evaluation on the test split after training is ``experiment.train_and_evaluate``'s.
     """
-    from fmdepth_jax import checkpointing, logs
-    from fmdepth_jax.data import make_source, pipeline
+    from fmdepth_jax import checkpointing, config_base, logs
+    from fmdepth_jax.data import check_files, make_source, pipeline
 
     workdir = pathlib.Path(workdir)
+    files.check_run_folder(workdir, "--workdir")
+    config_base.check(config)
     parallel.maybe_initialize_distributed(True if config.distributed else None)
+    if config.num_devices > len(jax.devices()):
+        raise ConfigError(f"num_devices={config.num_devices}, but there are {len(jax.devices())} "
+                          f"device(s); use 0 (all of them) or at most {len(jax.devices())}")
     mesh = parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
+    num_steps = int(config.train.num_steps)
+    saved_step = latest_saved_step(workdir)
+    if saved_step is not None:
+        _check_resume(config, workdir, saved_step)
+        if saved_step >= num_steps:
+            print(f"The run in {workdir} is already trained: its latest checkpoint is step {saved_step} "
+                  f"and train.num_steps={num_steps}; nothing to train (raise train.num_steps to go on).",
+                  flush=True)
+            return {"step": saved_step, "stopped_by": None, "val": None, "finished_before": True}
+    # Every file the splits name, then the weight files (a fresh run only), before any compile.
+    d = config.data
+    source = make_source(d, "train")
+    check_files(source, "train", skip_unreadable=d.skip_unreadable)
+    spe = steps_per_epoch(len(source), config.train.batch_size)
+    val_source = _validation_source(config)
+    if val_source is not None:
+        check_files(val_source, "val", skip_unreadable=d.skip_unreadable)
     nets = build_networks(config)
-    # Weight files first: a wrong one fails here, before anything is written or compiled.
-    params, batch_stats = initial_variables(config, nets)
-    _save_config(config, workdir)
+    params, batch_stats = initial_variables(config, nets, sources=saved_step is None)
     rng = jax.random.PRNGKey(config.seed)
 
     # --- Data -----------------------------------------------------------------------------
-    source = make_source(config.data, "train")
-    spe = steps_per_epoch(len(source), config.train.batch_size)
-    num_steps = int(config.train.num_steps)
-    d = config.data
     dataset = pipeline.make_dataset(
         source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
         batch_size=local_batch, seed=config.seed, shuffle=True, repeat=True, augment=d.augment,
         process_index=jax.process_index(), process_count=jax.process_count(),
         num_workers=d.num_workers, skip_unreadable=d.skip_unreadable)
     data_iter = iter(dataset)
-    val_batches = _validation_batches(config, nets)
+    val_batches = _validation_batches(config, nets, val_source)
 
-    # --- State: fresh, or resumed from the workdir (priority), or initialised from elsewhere ----
+    # --- State: fresh, or restored from the workdir ------------------------------------------
     tx, schedule = make_optimizer(config, spe, params)
     state = jax.device_put(create_state(params, batch_stats, tx, rng, config.train.feature_mode),
                            parallel.replicated(mesh))
-
-    ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,
-                                      keep_best=config.train.keep_best,
-                                      async_save=config.train.async_checkpoints)
-    if ckpt.latest_step() is not None:
-        state, data_state, meta = ckpt.restore(state)
+    history: list[dict] = []
+    resumed_step = None
+    if saved_step is not None:
+        state, data_state, meta, unreadable = _restore(checkpointing, workdir, state)
+        resumed_step = int(state["step"])
+        history = list(meta.get("partial_history") or [])  # the steps since the last progress line
         if data_state:
             data_iter.set_state(data_state)
-        logging.info("resumed from %s at step %d", ckpt.directory, int(state["step"]))
-        print(f"Resumed from {ckpt.directory} at step {int(state['step'])}.", flush=True)
+        _set_aside(workdir, unreadable)
+        print(f"Resumed from {workdir / 'checkpoints'} at step {resumed_step}.", flush=True)
+    _save_config(config, workdir, resumed_step)
 
     train_step = jit_train_step(make_train_step(nets, tx, schedule), mesh)
     eval_step = parallel.compile_then_sync(compiler.jit(make_eval_step(nets)), "eval step")
-    writer = logs.MetricWriter(workdir)
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     print(f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "
           f"global batch {config.train.batch_size} on {mesh.devices.size} device(s), "
           f"{n_params / 1e6:.1f} M parameters; workdir {workdir}", flush=True)
 
     # --- Loop -------------------------------------------------------------------------------
+    ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,
+                                      keep_best=config.train.keep_best,
+                                      async_save=config.train.async_checkpoints)
+    writer = logs.MetricWriter(workdir, resume_step=resumed_step or 0)
     start_step = int(state["step"])
-    history: list[dict] = []
+    last_saved = resumed_step
+    last_val = None
     consecutive_nonfinite = 0
     t_last, step_last = time.time(), start_step
-    step = start_step
-    last_val = None
+
+    def save(step: int, data_state: dict, force: bool = False) -> None:
+        nonlocal last_saved
+        meta = {"partial_history": [{k: float(v) for k, v in h.items()} for h in history]}
+        ckpt.save(step, state, data_state, val_loss=last_val["total"] if last_val else None, meta=meta,
+                  force=force)
+        last_saved = step
+
     with StopRequested() as stop:
-        for step in range(start_step, num_steps):
-            batch = next(data_iter)
-            state, metrics = train_step(state, parallel.to_global(model_inputs(batch, nets), mesh))
-            metrics = jax.device_get(metrics)
-            history.append(metrics)
-            consecutive_nonfinite = consecutive_nonfinite + 1 if metrics["skipped"] else 0
-            if consecutive_nonfinite >= config.train.max_consecutive_nonfinite:
-                ckpt.close()
-                raise NonFiniteError(
-                    f"{consecutive_nonfinite} consecutive steps (up to step {step + 1}) had a non-finite "
-                    f"loss or gradient; the updates were skipped ({int(state['nonfinite'])} in all). "
-                    f"Lower train.lr, check the data for NaNs, or raise "
-                    f"train.max_consecutive_nonfinite.")
-            done = step + 1
-            if done % config.train.log_every == 0 or done == num_steps:
-                now = time.time()
-                rate = (done - step_last) / max(now - t_last, 1e-9)
-                means = mean_metrics(history)
-                means["nonfinite_total"] = float(int(state["nonfinite"]))
-                print(format_progress(done, num_steps, means, rate, rate * config.train.batch_size),
-                      flush=True)
-                writer.scalars(done, means)
-                history, t_last, step_last = [], now, done
-            if val_batches and (done % config.train.val_every == 0 or done == num_steps):
-                last_val = _validate(eval_step, state, val_batches)
-                writer.scalars(done, last_val, prefix="val")
-            if done % config.train.image_every == 0:
-                writer.images(done, _picture_row(nets, state, batch))
-            if done % config.train.checkpoint_every == 0 and done != num_steps:
-                ckpt.save(done, state, data_iter.get_state(),
-                          val_loss=last_val["total"] if last_val else None)
-            if stop:
-                print(f"{stop.signal_name} received: saving a checkpoint at step {done} and stopping.",
-                      flush=True)
-                break
-        else:
-            done = num_steps
-    done = int(state["step"])
-    ckpt.save(done, state, data_iter.get_state(), val_loss=last_val["total"] if last_val else None,
-              force=True)
-    ckpt.close()
-    writer.flush()
-    writer.close()
-    return {"step": done, "stopped_by": stop.signal_name, "val": last_val}
+        try:
+            for step in range(start_step, num_steps):
+                data_state = data_iter.get_state()
+                try:
+                    batch = next(data_iter)
+                except (DataError, OSError, ValueError) as error:
+                    if last_saved != step:
+                        save(step, data_state, force=True)
+                    raise DataError(
+                        f"reading the batch of step {step + 1} failed: {error}. A checkpoint of step "
+                        f"{step} is saved: fix or remove that file (or set data.skip_unreadable=True) "
+                        f"and run the same command to go on.") from error
+                state, metrics = train_step(state, parallel.to_global(model_inputs(batch, nets), mesh))
+                metrics = jax.device_get(metrics)
+                history.append(metrics)
+                consecutive_nonfinite = consecutive_nonfinite + 1 if metrics["skipped"] else 0
+                if consecutive_nonfinite >= config.train.max_consecutive_nonfinite:
+                    raise NonFiniteError(
+                        f"{consecutive_nonfinite} consecutive steps (up to step {step + 1}) had a "
+                        f"non-finite loss or gradient; the updates were skipped "
+                        f"({int(state['nonfinite'])} in all). Lower train.lr, check the data for "
+                        f"NaNs, or raise train.max_consecutive_nonfinite.")
+                done = step + 1
+                if done % config.train.log_every == 0 or done == num_steps:
+                    now = time.time()
+                    rate = (done - step_last) / max(now - t_last, 1e-9)
+                    means = mean_metrics(history)
+                    means["nonfinite_total"] = float(int(state["nonfinite"]))
+                    print(format_progress(done, num_steps, means, rate, rate * config.train.batch_size),
+                          flush=True)
+                    writer.scalars(done, means)
+                    history, t_last, step_last = [], now, done
+                if val_batches and (done % config.train.val_every == 0 or done == num_steps):
+                    last_val = _validate(eval_step, state, val_batches)
+                    writer.scalars(done, last_val, prefix="val")
+                if done % config.train.image_every == 0:
+                    writer.images(done, _picture_row(nets, state, batch))
+                if done % config.train.checkpoint_every == 0 and done != num_steps:
+                    save(done, data_iter.get_state())
+                if stop:
+                    print(f"{stop.signal_name} received: saving a checkpoint at step {done} and "
+                          f"stopping; run the same command to go on.", flush=True)
+                    break
+            done = int(state["step"])
+            if last_saved != done:  # a signal during the periodic save of this step: it is saved
+                save(done, data_iter.get_state(), force=True)
+        finally:
+            ckpt.close()  # waits for an asynchronous save to be on disk
+            writer.close()
+    return {"step": done, "stopped_by": stop.signal_name, "val": last_val, "finished_before": False}
 
 
-def _validation_batches(config: ml_collections.ConfigDict, nets: Networks) -> list[dict]:
-    """A fixed, un-augmented set of validation batches (empty when there is no validation split)."""
-    from fmdepth_jax.data import make_source, pipeline
+def latest_saved_step(workdir: pathlib.Path) -> int | None:
+    """The newest complete checkpoint step of a run folder, or None (read-only: nothing is created)."""
+    from fmdepth_jax import checkpointing
+
+    directory = workdir / "checkpoints"
+    if not directory.is_dir():
+        return None
+    reader = checkpointing.Checkpointer(directory, read_only=True)
+    try:
+        return reader.latest_step()
+    finally:
+        reader.close()
+
+
+def _restore(checkpointing, workdir: pathlib.Path, state: State) -> tuple[State, dict, dict, list[int]]:
+    """The run's newest readable checkpoint (``Checkpointer.restore``), read without writing."""
+    reader = checkpointing.Checkpointer(workdir / "checkpoints", read_only=True)
+    try:
+        restored = reader.restore(state)
+    finally:
+        reader.close()
+    return (*restored, reader.unreadable_steps)
+
+
+def _set_aside(workdir: pathlib.Path, steps: list[int]) -> None:
+    """Moves unreadable step folders to ``<workdir>/unreadable_checkpoints/`` (kept, not deleted),
+    so that training can write those steps again."""
+    if not steps or jax.process_index() != 0:
+        return
+    aside = workdir / "unreadable_checkpoints"
+    aside.mkdir(exist_ok=True)
+    for step in steps:
+        target = aside / str(step)
+        suffix = 1
+        while target.exists():
+            target, suffix = aside / f"{step}_{suffix}", suffix + 1
+        (workdir / "checkpoints" / str(step)).rename(target)
+        print(f"moved the unreadable checkpoint of step {step} to {target}", flush=True)
+
+
+def _validation_source(config: ml_collections.ConfigDict):
+    """The validation split's source, or None (validation off, or no split: a warning says so)."""
+    from fmdepth_jax.data import make_source
 
     if config.train.val_batches <= 0:
-        return []
+        return None
     try:
-        source = make_source(config.data, "val")
+        return make_source(config.data, "val")
     except FileNotFoundError as error:
         logging.warning("no validation split (%s): best-checkpoint tracking is off", error)
+        return None
+
+
+def _validation_batches(config: ml_collections.ConfigDict, nets: Networks, source) -> list[dict]:
+    """A fixed, un-augmented set of validation batches of ``source`` (``_validation_source``;
+    empty when that is None)."""
+    from fmdepth_jax.data import pipeline
+
+    if source is None:
         return []
     d = config.data
     bs = min(config.train.batch_size, len(source))
     dataset = pipeline.make_dataset(
         source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=bs, seed=config.seed, shuffle=False, repeat=False, augment=False)
+        batch_size=bs, seed=config.seed, shuffle=False, repeat=False, augment=False,
+        skip_unreadable=d.skip_unreadable)
     batches = []
     for batch in dataset:
         batches.append(model_inputs(batch, nets))

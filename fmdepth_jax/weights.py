@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from fmdepth_jax import checkpointing
+from fmdepth_jax import checkpointing, errors
 from fmdepth_jax.models import convert
 
 NETWORKS = ("depth", "pose", "feature")
@@ -42,12 +42,12 @@ Variables = dict[str, Any]  # {"params": tree, "batch_stats": tree}
 Target = tuple[str, ...]  # ("depth",), ("pose", "encoder"), ...
 
 
-class WeightsError(ValueError):
+class WeightsError(errors.UserError, ValueError):
     """Weights that cannot be read, or that do not fit the sub-tree they are asked to fill."""
 
 
-#: What the entry points print as a message rather than a traceback when loading weights fails.
-USER_ERRORS = (WeightsError, convert.ConversionError, checkpointing.CheckpointError)
+#: What the entry points print as a message rather than a traceback (all are ``errors.USER_ERRORS``).
+USER_ERRORS = errors.USER_ERRORS
 
 
 @dataclasses.dataclass
@@ -121,11 +121,11 @@ def _read_folder(p: pathlib.Path) -> Weights:
 def _read_orbax(directory: pathlib.Path, step: int | None, run_dir: pathlib.Path, form: str) -> Weights:
     ckpt = checkpointing.Checkpointer(directory, async_save=False, read_only=True)
     try:
-        step = ckpt.latest_step() if step is None else step
-        if step is None:
+        if ckpt.latest_step() is None:
             raise WeightsError(f"{directory}: no complete checkpoint in it (an interrupted first save "
                                f"leaves none); train longer, or pass another run.")
-        raw = ckpt.restore_raw(step)
+        raw = ckpt.restore_raw(step)  # without a step: the newest that can be read
+        step = ckpt.restored_step
     finally:
         ckpt.close()
     params, stats = raw.get("params"), raw.get("batch_stats", {}) or {}

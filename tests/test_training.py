@@ -222,7 +222,8 @@ def test_corrupted_checkpoint_names_the_folder(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_saves_a_checkpoint_and_exits(tmp_path):
-    """train.py as users run it: SIGTERM after the first progress line saves that step and exits 0."""
+    """train.py as users run it: SIGTERM after the first progress line (between checkpoints) saves
+    that step and exits with 143, preempted rather than done."""
     import os
     import signal
     import subprocess
@@ -246,7 +247,7 @@ def test_sigterm_saves_a_checkpoint_and_exits(tmp_path):
             proc.send_signal(signal.SIGTERM)
             break
     out = "".join(lines) + proc.communicate(timeout=600)[0]
-    assert proc.returncode == 0, out[-3000:]
+    assert proc.returncode == 143, out[-3000:]
     assert "SIGTERM received: saving a checkpoint" in out, out[-3000:]
     saved = checkpointing.Checkpointer(tmp_path / "checkpoints", async_save=False).latest_step()
     assert saved is not None and 2 <= saved < 100000, (saved, out[-2000:])

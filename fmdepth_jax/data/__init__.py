@@ -18,6 +18,8 @@ _SYNTHETIC_WORLDS = {"train": ("train", 0), "val": ("test", 1), "test": ("test",
 
 def make_source(data: ml_collections.ConfigDict, split: str):
     """The source of ``split`` ("train" | "val" | "test") for the config's ``data`` block."""
+    from fmdepth_jax.errors import ConfigError
+
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     frame_ids = tuple(data.frame_ids)
@@ -33,14 +35,14 @@ def make_source(data: ml_collections.ConfigDict, split: str):
                                frames_per_world=per_world)
     if data.name in ("kitti_raw", "kitti_odom"):
         if not data.root:
-            raise ValueError(f"data.name={data.name!r} needs --config.data.root=<KITTI folder> "
+            raise ConfigError(f"data.name={data.name!r} needs --config.data.root=<KITTI folder> "
                              f"(see docs/data.md)")
         inline = tuple(data.get(f"{split}_lines", ()))
         if inline:
             split_file = list(inline)
         else:
             if not data.split_dir:
-                raise ValueError(f"data.name={data.name!r} needs --config.data.split_dir=<folder with "
+                raise ConfigError(f"data.name={data.name!r} needs --config.data.split_dir=<folder with "
                                  f"the split files> (see docs/data.md)")
             split_file = pathlib.Path(data.split_dir) / data[f"{split}_split"]
             if not split_file.is_file():
@@ -52,4 +54,49 @@ def make_source(data: ml_collections.ConfigDict, split: str):
                                         image_ext=data.image_ext, skip_unreadable=data.skip_unreadable)
         return kitti.KittiOdometrySource(data.root, split_file, frame_ids=frame_ids,
                                          image_ext=data.image_ext, skip_unreadable=data.skip_unreadable)
-    raise ValueError(f"unknown data.name {data.name!r}; use synthetic, kitti_raw or kitti_odom")
+    raise ConfigError(f"unknown data.name {data.name!r}; use synthetic, kitti_raw or kitti_odom")
+
+
+def check_files(source, split: str, *, skip_unreadable: bool = False, progress_over: int = 2000) -> list[str]:
+    """Checks, before anything is trained on it, that every image a split's lines name exists.
+
+    One pass over the source's records (no decoding); a progress line on stderr for splits of more
+    than ``progress_over`` samples. Sources without files (the synthetic world) pass at once.
+    Returns the problems (``"file, line N ('split line'): why"``) when ``skip_unreadable`` (the
+    pipeline then replaces those samples); otherwise raises ``errors.DataError`` naming the first
+    and how many there are.
+    """
+    import os
+    import time
+
+    from fmdepth_jax import errors, logs
+
+    entries = getattr(source, "entries", None)
+    if entries is None:
+        return []
+    problems: list[str] = []
+    start = time.time()
+    total = len(source)
+    for index in range(total):
+        entry = entries[index]
+        origin = f"data.{split}_lines" if entry.source == "<lines>" else entry.source
+        where = f"{origin}, line {entry.line} ({entry.text()!r})" if entry.line else f"{entry.text()!r}"
+        try:
+            record = source[index]
+        except (errors.DataError, OSError) as error:  # e.g. the drive's calibration files
+            problems.append(f"{where}: {error}")
+        else:
+            absent = [p for p in record.get("image_paths", ()) if not os.path.isfile(p)]
+            if absent:
+                problems.append(f"{where}: image {absent[0]} does not exist")
+        if total > progress_over and ((index + 1) % 1000 == 0 or index + 1 == total):
+            logs.print_progress(f"checking the {split} split's files", index + 1, total, start, "samples")
+    if problems and not skip_unreadable:
+        more = f" (and {len(problems) - 1} more of the {total} samples)" if len(problems) > 1 else ""
+        raise errors.DataError(f"the {split} split: {problems[0]}{more}. Check data.root and "
+                               f"data.image_ext, fix the split, or set data.skip_unreadable=True to "
+                               f"skip such samples.")
+    if problems:
+        print(f"{split} split: {len(problems)} of {total} samples name missing files and will be "
+              f"skipped (data.skip_unreadable); the first: {problems[0]}", flush=True)
+    return problems

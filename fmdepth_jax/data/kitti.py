@@ -28,6 +28,8 @@ from typing import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from fmdepth_jax import errors
+
 _log = logging.getLogger(__name__)
 
 PathLike = str | os.PathLike
@@ -43,7 +45,7 @@ RAW_SIDE_TO_CAMERA = {"l": 2, "r": 3}
 _OTHER_SIDE = {"l": "r", "r": "l"}
 
 
-class KittiDataError(ValueError):
+class KittiDataError(errors.DataError):
     """A KITTI file exists but its content cannot be used (parse error, missing key, bad decode)."""
 
 

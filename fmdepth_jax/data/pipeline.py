@@ -294,10 +294,18 @@ class LoadAndResize(grain.transforms.Map):
     pose_width: int
     keep_gt_native: bool = False
     skip_unreadable: bool = False
+    drop_unreadable: bool = False
 
     def map(self, position: int) -> dict[str, Any]:
         frame_ids = tuple(self.source.frame_ids)
-        sample, num_replaced = load_sample(self.source, int(position), skip_unreadable=self.skip_unreadable)
+        if self.drop_unreadable:
+            sample, why = load_or_why(self.source, int(position))
+            if sample is None:  # evaluation leaves it out (and counts it) rather than substituting
+                return {"unreadable": np.array(why), "index": np.int64(position)}
+            num_replaced = 0
+        else:
+            sample, num_replaced = load_sample(self.source, int(position),
+                                               skip_unreadable=self.skip_unreadable)
         _check_sample(sample, len(frame_ids), position)
         native = np.asarray(sample["images"])
         out = {
@@ -318,6 +326,18 @@ class LoadAndResize(grain.transforms.Map):
         if "s" in frame_ids:
             out["has_stereo"] = True
         return out
+
+
+def load_or_why(source: Any, position: int) -> tuple[dict[str, Any] | None, str]:
+    """``(sample, "")``, or ``(None, why)`` when the sample at ``position`` cannot be read."""
+    record = source[position]
+    try:
+        sample = source.load(record)
+    except (OSError, ValueError) as error:
+        return None, str(error)
+    if sample is None:
+        return None, getattr(source, "last_skip_message", None) or f"source.load({record!r}) returned None"
+    return sample, ""
 
 
 def finalize_sample(element: dict[str, Any], flip: bool, jitter: JitterParams | None) -> dict[str, Any]:
@@ -366,10 +386,11 @@ class Augment(grain.transforms.RandomMap):
 
 
 class NoAugment(grain.transforms.Map):
-    """Evaluation path: the same batch entry without flip or jitter."""
+    """Evaluation path: the same batch entry without flip or jitter (an unreadable-sample marker of
+    ``drop_unreadable`` passes through)."""
 
     def map(self, element: dict[str, Any]) -> dict[str, Any]:
-        return finalize_sample(element, False, None)
+        return element if "unreadable" in element else finalize_sample(element, False, None)
 
 
 def stack_batch(samples: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
@@ -415,12 +436,15 @@ def make_map_dataset(
     keep_gt_native: bool = False,
     flip_prob: float = 0.5,
     jitter_prob: float = 0.5,
+    drop_unreadable: bool = False,
 ) -> grain.MapDataset:
     """Random-access dataset of batches (element i = batch i of this process); see ``make_dataset``."""
     if not 0 <= process_index < process_count:
         raise ValueError(f"process_index={process_index} must lie in [0, process_count={process_count}).")
     if batch_size < 1:
         raise ValueError(f"batch_size={batch_size} must be positive (it is the per-process batch size).")
+    if drop_unreadable and (batch_size != 1 or augment):
+        raise ValueError("drop_unreadable (evaluation) needs batch_size=1 and augment=False")
     local = len(range(process_index, len(source), process_count))
     if local == 0:
         raise ValueError(
@@ -446,6 +470,7 @@ def make_map_dataset(
             pose_width=pose_width,
             keep_gt_native=keep_gt_native,
             skip_unreadable=skip_unreadable,
+            drop_unreadable=drop_unreadable,
         )
     )
     ds = ds.random_map(Augment(flip_prob, jitter_prob)) if augment else ds.map(NoAugment())
@@ -480,6 +505,7 @@ def make_dataset(
     jitter_prob: float = 0.5,
     read_threads: int = 2,
     prefetch_batches: int = 4,
+    drop_unreadable: bool = False,
 ) -> grain.IterDataset:
     """Iterable dataset of batch dicts (module docstring) for one process.
 
@@ -496,6 +522,8 @@ def make_dataset(
       skip_unreadable: replace unreadable samples by the next readable ones (counted in
         ``num_unreadable``) instead of failing.
       keep_gt_native: keep ``depth_gt``/``textureless`` at the source's size (evaluation).
+      drop_unreadable: (evaluation, batch_size=1, no augmentation) an unreadable sample becomes the
+        batch ``{"unreadable": [why], "index": [position]}`` instead of an error or a substitute.
       read_threads, prefetch_batches: threads and batch buffer of each reading process.
     Returns:
       A ``grain.IterDataset``; ``iter(ds)`` has ``get_state()``/``set_state(state)``, and a restored
@@ -519,6 +547,7 @@ def make_dataset(
         keep_gt_native=keep_gt_native,
         flip_prob=flip_prob,
         jitter_prob=jitter_prob,
+        drop_unreadable=drop_unreadable,
     )
     it_ds = ds.to_iter_dataset(
         grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=max(prefetch_batches, read_threads))

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax import compiler, logs
+from fmdepth_jax import compiler, files, logs
 from fmdepth_jax.evaluation import depth as depth_eval
 
 # Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
@@ -24,16 +24,26 @@ MAX_EVAL_DEPTH = 80.0
 
 
 def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> dict[str, np.ndarray]:
-    """Loads the whole test split once (un-augmented): network inputs and native ground truth."""
-    from fmdepth_jax.data import make_source, pipeline
+    """Loads the whole test split once (un-augmented): network inputs and native ground truth.
+
+    With ``data.skip_unreadable``, samples that cannot be read are left out (not replaced: the
+    metrics are over the readable ones), named in one line and counted in ``"num_unreadable"``.
+    """
+    from fmdepth_jax.data import check_files, make_source, pipeline
 
     source = make_source(config.data, split)
     d = config.data
+    check_files(source, split, skip_unreadable=d.skip_unreadable)
     dataset = pipeline.make_dataset(
         source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=1, seed=0, shuffle=False, repeat=False, augment=False, keep_gt_native=True)
+        batch_size=1, seed=0, shuffle=False, repeat=False, augment=False, keep_gt_native=True,
+        drop_unreadable=d.skip_unreadable)
     rows: dict[str, list] = {}
+    unreadable: list[str] = []
     for batch in dataset:
+        if "unreadable" in batch:
+            unreadable.append(str(batch["unreadable"][0]))
+            continue
         for key in ("images", "depth_gt", "textureless", "K", "pose_images_aug", "images_aug",
                     "stereo_T"):
             if key in batch:
@@ -42,7 +52,10 @@ def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> 
         raise FileNotFoundError(
             f"the {split} split of data.name={d.name!r} has no ground-truth depth; for KITTI export "
             f"it first (fmdepth_jax.data.kitti.export_eigen_gt) or point data.root at lidar data.")
-    return {k: np.stack(v) for k, v in rows.items()}
+    if unreadable:
+        print(f"{split} split: {len(unreadable)} of {len(source)} samples unreadable and left out of the "
+              f"metrics (data.skip_unreadable); the first: {unreadable[0]}", flush=True)
+    return {**{k: np.stack(v) for k, v in rows.items()}, "num_unreadable": np.int64(len(unreadable))}
 
 
 def layout_prior(config: ml_collections.ConfigDict, shape: tuple[int, int], num: int = 256) -> np.ndarray:
@@ -129,9 +142,12 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     of ``fmdepth_jax.weights``: a run or checkpoint folder, a converted .msgpack, the authors' or
     Monodepth2's PyTorch files), else the latest checkpoint of ``workdir``.
     """
-    from fmdepth_jax import system, weights
+    from fmdepth_jax import config_base, system, weights
 
     workdir = pathlib.Path(workdir)
+    if config is not None:
+        config_base.check(config)
+    files.check_run_folder(workdir, "--workdir")
     if state is None:
         config, nets, params, batch_stats, _ = weights.load_for_inference(
             checkpoint or workdir, config, needs=networks_needed(config),
@@ -155,7 +171,7 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
         raise ValueError("nothing to evaluate: eval.depth is False and eval.odometry_sequences is empty")
     if jax.process_index() == 0:
         workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "results.json").write_text(json.dumps(results, indent=2, default=_json_default))
+        files.write_text(workdir / "results.json", json.dumps(results, indent=2, default=_json_default))
         print(f"wrote {workdir / 'results.json'}", flush=True)
     return results
 
@@ -226,7 +242,8 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
         print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
     _write_pictures(workdir, target_images, preds, gts)
-    return {"depth": settings, "num_test_images": int(len(gts))}
+    return {"depth": settings, "num_test_images": int(len(gts)),
+            "num_unreadable_skipped": int(test["num_unreadable"])}
 
 
 def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray, gts: np.ndarray,

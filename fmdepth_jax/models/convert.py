@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from fmdepth_jax import errors
+
 log = logging.getLogger(__name__)
 
 StateDict = dict[str, np.ndarray]
@@ -54,7 +56,7 @@ FORMAT_NAME = "fmdepth_jax.variables"
 FORMAT_VERSION = 1
 
 
-class ConversionError(ValueError):
+class ConversionError(errors.UserError, ValueError):
     """A checkpoint does not fit the network it is converted into (message says which key, why)."""
 
 
