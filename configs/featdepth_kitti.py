@@ -3,7 +3,8 @@
 Variants:
   :ms (default)   monocular + stereo, frames (0, -1, 1, 's'), no auto-masking
   :m              monocular only, frames (0, -1, 1), auto-masking
-  :odom           trained on KITTI odometry sequences 00-08 (splits/odom) for the odometry table
+  :odom           trained on KITTI odometry sequences 00-08 (splits/odom) for the odometry table, MS
+                  on the greyscale cameras as the authors' cfg_odom_fm.py
   ablations of SPEC §7 (MS):
   :ms_ph_smooth   photometric + first and second order smoothness, no feature-metric term
   :ms_ph_fm       photometric + feature-metric, no smoothness
@@ -53,12 +54,19 @@ def get_config(variant: str | None = None):
         c.init.feature_encoder = IMAGENET_RESNETS[c.model.feature_layers]
     c.eval.batch_size = 8
 
-    stereo = variant != "m" and variant != "odom"
+    stereo = variant != "m"
     c.data.frame_ids = (0, -1, 1, "s") if stereo else (0, -1, 1)
     if variant in ("ms", "m"):
         pass
     elif variant == "odom":
+        # As the authors' config/cfg_odom_fm.py: MS on the greyscale cameras (image_0 / image_1), lr
+        # halved at epochs 25 and 30, the scale fitted as their toolkit does (Umeyama). Their frame list
+        # is [0, 1, -1, 's']: the same frames (the per-pixel minimum over sources ignores the order).
         c.data.name = "kitti_odom"
+        c.data.cameras = "gray"
+        c.train.lr_decay_epochs = (25, 30)
+        c.eval.odometry_camera = "image_0"
+        c.eval.odometry_alignment = "umeyama"
         c.data.train_split, c.data.val_split = "train_files.txt", "val_files.txt"
         c.data.test_split = "test_files_09.txt"
         # Odometry has no depth ground truth: evaluate the pose network on the devkit's sequences.

@@ -32,6 +32,9 @@ def get_config(variant: str | None = None):
     c.data.pose_height, c.data.pose_width = 96, 320
     c.data.frame_ids = (0, -1, 1) if variant == "m" else (0, -1, 1, "s")
     c.data.augment = False
+    # The true K of this drive (its calibration files); the recipe configs use the authors' fixed K.
+    # tests/test_overfit_real.py's threshold was measured with this one.
+    c.data.intrinsics = "calibrated"
     c.model.depth_layers, c.model.pose_layers, c.model.feature_layers = 18, 18, 18
     c.train.feature_mode = "joint"
     c.train.batch_size = 2

@@ -14,6 +14,7 @@ import contextlib
 import logging
 import pathlib
 import sys
+import warnings
 from typing import Any
 
 import jax
@@ -114,12 +115,12 @@ class Checkpointer:
         if not steps:
             raise CheckpointError(f"no checkpoint found in {self.directory}")
         failures: list[tuple[int, Exception]] = []
+        _drop_failed_read_aftermath()  # before the read: TensorStore reports from its threads at once
         for candidate in steps:
             try:
                 restored = self._manager.restore(candidate, args=args)
             except Exception as error:  # orbax and TensorStore raise many types
                 failures.append((candidate, error))
-                _quiet_after_failed_read()
                 continue
             self.unreadable_steps = [s for s, _ in failures]
             self.restored_step = candidate
@@ -153,12 +154,14 @@ def _reason(error: Exception) -> str:
 _QUIETED = False
 
 
-def _quiet_after_failed_read() -> None:
-    """After a restore fails, TensorStore completes the other reads of that restore on its own
+def _drop_failed_read_aftermath() -> None:
+    """When a restore fails, TensorStore completes the other reads of that restore on its own
     threads, after orbax has closed the event loop waiting for them: each reports "Event loop is
     closed" through ``sys.unraisablehook`` (thousands of traceback lines) and asyncio logs "Future
-    exception was never retrieved". They are the aftermath of an error already reported; from
-    then on they are dropped (other unraisable exceptions still reach the previous hook)."""
+    exception was never retrieved"; the read coroutines left behind warn that they were never
+    awaited. They are the aftermath of an error that the restore reports itself, so they are
+    dropped for the rest of the process (other unraisable exceptions still reach the previous hook).
+    Installed before the first restore: the threads report while orbax is still raising."""
     global _QUIETED
     if _QUIETED:
         return
@@ -175,6 +178,8 @@ def _quiet_after_failed_read() -> None:
 
     sys.unraisablehook = hook
     logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+    # The read coroutines that the failure left behind, when they are collected.
+    warnings.filterwarnings("ignore", message=r"coroutine '.*' was never awaited", category=RuntimeWarning)
 
 
 @contextlib.contextmanager

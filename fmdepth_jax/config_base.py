@@ -56,6 +56,10 @@ def base_config() -> ml_collections.ConfigDict:
     d.num_workers = 0
     d.augment = True
     d.skip_unreadable = False
+    # KITTI intrinsics: "fixed" (the authors' and Monodepth2's fx/W 0.58, fy/H 1.92, cx = cy = 0.5 for
+    # every image, SPEC §1) or "calibrated" (each date's true K from its calibration files).
+    d.intrinsics = "fixed"
+    d.cameras = "auto"  # kitti_odom: "gray" (image_0/1, the authors'), "color" (image_2/3), auto: colour if present
 
     c.model = m = ml_collections.ConfigDict()
     m.depth_layers = 50
@@ -109,6 +113,12 @@ def base_config() -> ml_collections.ConfigDict:
     e.batch_size = 8
     e.stereo_scale = 36.0  # metric depth = 36 x predicted with the nominal 0.015 baseline
     e.median_scaling = True
+    # KITTI test depth: "velodyne" (the Eigen protocol of the paper: the raw scan projected as in
+    # SPEC §6, or a projection of it in proj_depth/velodyne) or "improved" (the depth benchmark's
+    # proj_depth/groundtruth maps, with the 652-frame eigen_benchmark split). Never one for the other.
+    e.ground_truth = "velodyne"
+    # Also the flip-averaged prediction (Monodepth2's --post_process) as rows of their own.
+    e.post_process = False
     e.depth = True  # depth metrics on the test split (False for splits without depth, e.g. odometry)
     # Online refinement (SPEC §5): Adam steps of the objective per test sample; 0 = off, paper 20.
     e.refine_steps = 0
@@ -121,6 +131,9 @@ def base_config() -> ml_collections.ConfigDict:
     e.odometry_camera = "auto"  # image_2 (colour), image_0 (grey); auto: image_2 when present
     e.odometry_frames = 0  # first N frames only (synthetic: drive length; 0 = 100)
     e.odometry_lengths = ()  # segment lengths in m; () = KITTI's 100..800 (synthetic: 10..80)
+    # The one global scale of a trajectory: "least_squares" about the first camera, or "umeyama"
+    # (the best similarity transform's scale, as the authors' toolkit; evaluation.align_scale).
+    e.odometry_alignment = "least_squares"
     return c
 
 
@@ -195,6 +208,11 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
         if value is not None and (not math.isfinite(value) or value != int(value) or value < 64
                                   or int(value) % 32):
             problems.append(f"{field}={value!r}: the networks take multiples of 32, at least 64")
+    for field, allowed in (("data.intrinsics", ("fixed", "calibrated")), ("data.cameras", ("auto", "color", "gray")),
+                           ("eval.ground_truth", ("velodyne", "improved")),
+                           ("eval.odometry_alignment", ("least_squares", "umeyama"))):
+        if _get(config, field) not in allowed:
+            problems.append(f"{field}={_get(config, field)!r}: must be one of {', '.join(allowed)}")
     if config.data.name == "synthetic":
         for field in ("data.num_train", "data.num_test"):
             integer(field, 1)

@@ -456,10 +456,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
           f"{n_params / 1e6:.1f} M parameters; workdir {workdir}", flush=True)
 
     # --- Loop -------------------------------------------------------------------------------
-    ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,
-                                      keep_best=config.train.keep_best,
-                                      async_save=config.train.async_checkpoints)
-    writer = logs.MetricWriter(workdir, resume_step=resumed_step or 0)
     start_step = int(state["step"])
     last_saved = resumed_step
     last_val = None
@@ -473,7 +469,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                   force=force)
         last_saved = step
 
-    with StopRequested() as stop:
+    with StopRequested() as stop:  # from here a signal saves a checkpoint and stops the loop
+        ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,
+                                          keep_best=config.train.keep_best,
+                                          async_save=config.train.async_checkpoints)
+        writer = logs.MetricWriter(workdir, resume_step=resumed_step or 0)
         try:
             for step in range(start_step, num_steps):
                 data_state = data_iter.get_state()

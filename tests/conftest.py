@@ -37,7 +37,9 @@ def shared_data() -> pathlib.Path:
 # suite runs in two processes, a file in each at a time (pyproject's addopts: -n 2 --dist loadfile
 # --no-loadscope-reorder), in this order: the workers begin with the long files, so that none of
 # them is left running alone at the end while the other worker idles.
-LONG_FILES_FIRST = ("test_training.py", "test_failure_paths.py", "test_refine.py", "test_parallel.py", "test_overfit_real.py",
+LONG_FILES_FIRST = ("test_training.py", "test_refine.py", "test_parallel.py", "test_overfit_real.py",
+                    # after test_training, whose tiny programs its train.py runs then load from the cache
+                    "test_failure_paths.py",
                     "test_predict.py", "test_recipe.py", "test_notebooks.py", "test_weights.py",
                     "test_convert.py")
 

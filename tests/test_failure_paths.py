@@ -272,10 +272,10 @@ def test_9_ctrl_c_during_start_up_is_one_line(tmp_path):
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=300)
     lines = [line for line in err.splitlines() if line.strip()]
-    if "Training " in out:  # the start-up was quicker than the wait: the loop saved and stopped
-        assert proc.returncode == 130 and "SIGINT received" in out, (out, err)
-        return
     assert proc.returncode == 130, (proc.returncode, err[-3000:])
+    if "SIGINT received" in out:  # the start-up was quicker than the wait: the loop saved and stopped
+        assert len(lines) == 1 and lines[0].startswith("stopped by SIGINT at step "), err
+        return
     assert len(lines) == 1 and lines[0].startswith("error: interrupted (Ctrl-C)"), err[-3000:]
 
 

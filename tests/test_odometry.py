@@ -304,6 +304,49 @@ def test_align_scale_is_least_squares(gt09):
     assert scale == pytest.approx(float(solution[0]), rel=1e-6)
 
 
+def _horn_rotation(p_c: np.ndarray, g_c: np.ndarray) -> np.ndarray:
+    """The rotation R minimising sum |g_c - R p_c|^2 by Horn's quaternion method (1987): the unit
+    eigenvector of the largest eigenvalue of the symmetric 4x4 matrix built from M = sum p_c g_c^T."""
+    M = p_c.T @ g_c
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = M
+    N = np.array([[sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+                  [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+                  [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+                  [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz]])
+    w, x, y, z = np.linalg.eigh(N)[1][:, -1]
+    return np.array([[w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z]])
+
+
+def test_umeyama_scale_against_the_closed_form_of_a_similarity_fit(gt09):
+    """A drifting prediction at a known wrong scale (0.4, rotated by a slow yaw drift and offset):
+    the Umeyama scale equals the independent closed form (rotation by Horn's quaternion method,
+    then the scale minimising sum |s R p_c - g_c|^2: sum g_c . R p_c / sum |p_c|^2), recovers 1/0.4
+    without the drift, and differs from the least-squares scale about the first camera with it."""
+    g = gt09[:, :3, 3] - gt09[0, :3, 3]
+    n = len(g)
+    yaw = np.linspace(0.0, 0.15, n)  # radians of heading drift along the sequence
+    drift = np.stack([np.cos(yaw), np.zeros(n), np.sin(yaw)], 1), np.stack([-np.sin(yaw), np.zeros(n), np.cos(yaw)], 1)
+    drifted = np.stack([np.sum(g * drift[0], 1), g[:, 1], np.sum(g * drift[1], 1)], 1)
+    pred = gt09.copy()
+    pred[:, :3, 3] = 0.4 * drifted + np.array([3.0, -1.0, 2.0])
+    pred[0, :3, 3] = np.array([3.0, -1.0, 2.0])
+    p = (np.linalg.inv(pred[0]) @ pred)[:, :3, 3]
+    p_c, g_c = p - p.mean(0), g - g.mean(0)
+    R = _horn_rotation(p_c, g_c)
+    expected = float(np.sum(g_c * (p_c @ R.T)) / np.sum(p_c * p_c))
+    _, scale = align_scale(pred, gt09, method="umeyama")
+    assert scale == pytest.approx(expected, rel=1e-9)
+    _, least_squares = align_scale(pred, gt09)
+    assert abs(least_squares - scale) > 0.01 * scale  # the two fits differ on a drifting trajectory
+    exact = gt09.copy()
+    exact[:, :3, 3] = 0.4 * g
+    assert align_scale(exact, gt09, method="umeyama")[1] == pytest.approx(2.5, rel=1e-9)
+    with pytest.raises(ValueError, match="method='median'"):
+        align_scale(exact, gt09, method="median")
+
+
 # ---------------------------------------------------------------------------------------------
 # Snippet ATE
 # ---------------------------------------------------------------------------------------------

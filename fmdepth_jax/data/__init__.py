@@ -16,8 +16,16 @@ SPLITS = ("train", "val", "test")
 _SYNTHETIC_WORLDS = {"train": ("train", 0), "val": ("test", 1), "test": ("test", 0)}
 
 
-def make_source(data: ml_collections.ConfigDict, split: str):
-    """The source of ``split`` ("train" | "val" | "test") for the config's ``data`` block."""
+#: ``data.intrinsics`` -> the KITTI sources' ``intrinsics``; ``eval.ground_truth`` -> their ``depth``.
+KITTI_INTRINSICS = {"fixed": "monodepth2", "calibrated": "calibration"}
+KITTI_GROUND_TRUTH = {"velodyne": "eigen", "improved": "improved"}
+
+
+def make_source(data: ml_collections.ConfigDict, split: str, *, ground_truth: str | None = None):
+    """The source of ``split`` ("train" | "val" | "test") for the config's ``data`` block.
+
+    ``ground_truth`` (``eval.ground_truth``: "velodyne" | "improved") pins where a KITTI raw source
+    takes depth from; None: wherever it is (training's layout prior)."""
     from fmdepth_jax.errors import ConfigError
 
     if split not in SPLITS:
@@ -49,11 +57,15 @@ def make_source(data: ml_collections.ConfigDict, split: str):
                 raise FileNotFoundError(f"split file {split_file} (data.{split}_split) does not exist")
         from fmdepth_jax.data import kitti
 
+        intrinsics = KITTI_INTRINSICS[data.get("intrinsics", "fixed")]
         if data.name == "kitti_raw":
-            return kitti.KittiRawSource(data.root, split_file, frame_ids=frame_ids,
-                                        image_ext=data.image_ext, skip_unreadable=data.skip_unreadable)
-        return kitti.KittiOdometrySource(data.root, split_file, frame_ids=frame_ids,
-                                         image_ext=data.image_ext, skip_unreadable=data.skip_unreadable)
+            depth = KITTI_GROUND_TRUTH[ground_truth] if ground_truth else "auto"
+            return kitti.KittiRawSource(data.root, split_file, frame_ids=frame_ids, image_ext=data.image_ext,
+                                        intrinsics=intrinsics, depth=depth,
+                                        skip_unreadable=data.skip_unreadable)
+        return kitti.KittiOdometrySource(data.root, split_file, frame_ids=frame_ids, image_ext=data.image_ext,
+                                         cameras=data.get("cameras", "auto"), intrinsics=intrinsics,
+                                         skip_unreadable=data.skip_unreadable)
     raise ConfigError(f"unknown data.name {data.name!r}; use synthetic, kitti_raw or kitti_odom")
 
 
@@ -75,6 +87,7 @@ def check_files(source, split: str, *, skip_unreadable: bool = False, progress_o
     if entries is None:
         return []
     problems: list[str] = []
+    first_is_an_image = False  # the advice of the message depends on what the first problem is
     start = time.time()
     total = len(source)
     for index in range(total):
@@ -83,19 +96,20 @@ def check_files(source, split: str, *, skip_unreadable: bool = False, progress_o
         where = f"{origin}, line {entry.line} ({entry.text()!r})" if entry.line else f"{entry.text()!r}"
         try:
             record = source[index]
-        except (errors.DataError, OSError) as error:  # e.g. the drive's calibration files
+        except (errors.DataError, OSError) as error:  # the calibration, a pinned ground truth: it says what to do
             problems.append(f"{where}: {error}")
         else:
             absent = [p for p in record.get("image_paths", ()) if not os.path.isfile(p)]
             if absent:
+                first_is_an_image = first_is_an_image or len(problems) == 0
                 problems.append(f"{where}: image {absent[0]} does not exist")
         if total > progress_over and ((index + 1) % 1000 == 0 or index + 1 == total):
             logs.print_progress(f"checking the {split} split's files", index + 1, total, start, "samples")
     if problems and not skip_unreadable:
-        more = f" (and {len(problems) - 1} more of the {total} samples)" if len(problems) > 1 else ""
-        raise errors.DataError(f"the {split} split: {problems[0]}{more}. Check data.root and "
-                               f"data.image_ext, fix the split, or set data.skip_unreadable=True to "
-                               f"skip such samples.")
+        more = f" ({len(problems) - 1} more of the {total} samples too)" if len(problems) > 1 else ""
+        advice = (" Check data.root and data.image_ext, fix the split, or set data.skip_unreadable=True "
+                  "to skip such samples." if first_is_an_image else "")
+        raise errors.DataError(f"the {split} split: {problems[0]}{more}.{advice}")
     if problems:
         print(f"{split} split: {len(problems)} of {total} samples name missing files and will be "
               f"skipped (data.skip_unreadable); the first: {problems[0]}", flush=True)

@@ -45,6 +45,27 @@ RAW_SIDE_TO_CAMERA = {"l": 2, "r": 3}
 _OTHER_SIDE = {"l": "r", "r": "l"}
 
 
+#: The two ground truths of the KITTI depth evaluation, by the name ``eval.ground_truth`` uses
+#: ('velodyne' is 'eigen' here), with the files that hold each (relative to the drive folder, in
+#: the order looked for) and what to do when a frame has none. Never one in place of the other.
+GROUND_TRUTHS = {
+    "eigen": {
+        "name": "Velodyne ground truth (Eigen protocol)",
+        "files": (("velodyne_points/data", "bin"), ("proj_depth/velodyne/image_0{cam}", "npz"),
+                  ("proj_depth/velodyne/image_0{cam}", "png")),
+        "otherwise": "Keep the Velodyne scans of the test drives (docs/data.md); the depth benchmark's "
+                     "improved maps are eval.ground_truth='improved' with the eigen_benchmark split.",
+    },
+    "improved": {
+        "name": "improved ground truth (KITTI depth benchmark)",
+        "files": (("proj_depth/groundtruth/image_0{cam}", "png"),),
+        "otherwise": "Copy the depth benchmark's groundtruth maps into the drive folders (docs/data.md) "
+                     "and use the eigen_benchmark split (652 frames that have them), or evaluate against "
+                     "the Velodyne scans with eval.ground_truth='velodyne'.",
+    },
+}
+
+
 class KittiDataError(errors.DataError):
     """A KITTI file exists but its content cannot be used (parse error, missing key, bad decode)."""
 
@@ -671,7 +692,10 @@ class KittiRawSource(_SkippingSource):
       (the 0.58/1.92/0.5/0.5 constants).
     depth: 'auto' (projected ``proj_depth/velodyne/image_0k/*.npz``, then ``proj_depth/groundtruth``
       or ``proj_depth/velodyne`` 16-bit png, then the Velodyne scan through generate_depth_map),
-      'projected' (files only), 'velodyne' (scan only) or 'none'. Projected files hold camera-z depth;
+      'projected' (files only), 'velodyne' (scan only), 'none', or one ground truth pinned for
+      evaluation (``GROUND_TRUTHS``; a frame without it is an error naming what was looked for):
+      'eigen' (the Velodyne scan, else a projection of it in ``proj_depth/velodyne``) or 'improved'
+      (the depth benchmark's ``proj_depth/groundtruth`` maps). Projected files hold camera-z depth;
       the scan gives the Eigen-benchmark forward-x depth.
     poses: add ``poses_gt`` (target->source for frame_ids[1:], OXTS for temporal frames, the true
       stereo transform for 's') when the OXTS packets and IMU calibration exist.
@@ -686,8 +710,9 @@ class KittiRawSource(_SkippingSource):
             raise ValueError(f"image_ext must be 'auto', 'png' or 'jpg', got {image_ext!r}")
         if intrinsics not in ("calibration", "monodepth2"):
             raise ValueError(f"intrinsics must be 'calibration' or 'monodepth2', got {intrinsics!r}")
-        if depth not in ("auto", "projected", "velodyne", "none"):
-            raise ValueError(f"depth must be 'auto', 'projected', 'velodyne' or 'none', got {depth!r}")
+        if depth not in ("auto", "projected", "velodyne", "none", *GROUND_TRUTHS):
+            raise ValueError(f"depth must be 'auto', 'projected', 'velodyne', 'none', 'eigen' or 'improved', "
+                             f"got {depth!r}")
         self.data_root = pathlib.Path(data_root)
         if not self.data_root.is_dir():
             raise FileNotFoundError(f"KITTI raw root {self.data_root} does not exist (see docs/data.md)")
@@ -714,6 +739,15 @@ class KittiRawSource(_SkippingSource):
     def _depth_source(self, drive: pathlib.Path, entry: SplitEntry, cam: int) -> tuple[str | None, str | None]:
         if self.depth == "none":
             return None, None
+        if self.depth in GROUND_TRUTHS:
+            candidates = [drive / sub.format(cam=cam) / f"{entry.frame:010d}.{ext}"
+                          for sub, ext in GROUND_TRUTHS[self.depth]["files"]]
+            for path in candidates:
+                if path.is_file():
+                    return ("velodyne" if path.suffix == ".bin" else "projected"), str(path)
+            raise KittiDataError(
+                f"no {GROUND_TRUTHS[self.depth]['name']} for {entry.text()}: looked for "
+                f"{' and '.join(str(p) for p in candidates)}. {GROUND_TRUTHS[self.depth]['otherwise']}")
         if self.depth in ("auto", "projected"):
             for sub, ext in (("velodyne", "npz"), ("groundtruth", "png"), ("velodyne", "png")):
                 path = drive / "proj_depth" / sub / f"image_0{cam}" / f"{entry.frame:010d}.{ext}"

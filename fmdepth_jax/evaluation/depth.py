@@ -210,6 +210,25 @@ def evaluate_depth(gts: Sequence[np.ndarray], preds: Sequence[np.ndarray], *,
     return results
 
 
+def post_process_disparity(disp: np.ndarray, disp_of_flipped: np.ndarray) -> np.ndarray:
+    """Monodepth2's flip post-processing: [N,H,W] disparity of the images and of their mirror
+    images -> [N,H,W] blended disparity.
+
+    ``disp_of_flipped`` is the prediction for the mirrored image, mirrored back. Each border
+    strip takes the prediction that saw it away from the image edge: the left 5 % of columns the
+    mirrored one's, the right 5 % the plain one's, with linear ramps over the next 5 %; in between
+    the two are averaged. With u = column / (W-1): weight of the mirrored prediction
+    ``clip(1 - 20 (u - 0.05), 0, 1)``, of the plain one the same mirrored, of the mean the rest.
+    """
+    disp = np.asarray(disp, np.float32)
+    other = np.asarray(disp_of_flipped, np.float32)
+    width = disp.shape[-1]
+    u = np.linspace(0.0, 1.0, width, dtype=np.float32)
+    left = np.clip(1.0 - 20.0 * (u - 0.05), 0.0, 1.0)  # where the mirrored prediction is trusted
+    right = left[::-1]
+    return right * disp + left * other + (1.0 - left - right) * 0.5 * (disp + other)
+
+
 def format_depth_table(results_by_setting: Mapping[str, Mapping[str, float]], digits: int = 3) -> str:
     """Markdown table in the layout of SPEC §7, one row per setting (insertion order).
 

@@ -144,22 +144,55 @@ def _with_scaled_translation(poses: np.ndarray, scale: float) -> np.ndarray:
     return poses[0] @ local
 
 
-def align_scale(pred_poses: np.ndarray, gt_poses: np.ndarray) -> tuple[np.ndarray, float]:
-    """One global least-squares scale for a monocular trajectory.
+#: The scale fits of ``align_scale``.
+ALIGNMENTS = ("least_squares", "umeyama")
+
+
+def umeyama_scale(p: np.ndarray, g: np.ndarray) -> float:
+    """The scale of the similarity transform ``g ~ s R p + t`` that best fits positions [N,3]
+    (Umeyama 1991): after centring both, with the SVD ``U D V^T`` of the cross-covariance
+    ``mean(g_c p_c^T)`` and ``S = diag(1, 1, sign(det U det V))``, ``s = tr(D S) / mean(|p_c|^2)``.
+    Only the scale is used by the authors' toolkit (evo's ``correct_only_scale``)."""
+    p_c = p - p.mean(axis=0)
+    g_c = g - g.mean(axis=0)
+    variance = float(np.mean(np.sum(p_c * p_c, axis=1)))
+    if variance == 0.0:
+        raise ValueError("pred_poses never move; no scale can be fitted")
+    U, D, Vt = np.linalg.svd(g_c.T @ p_c / p.shape[0])
+    signs = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        signs[2] = -1.0
+    return float(np.sum(D * signs)) / variance
+
+
+def align_scale(pred_poses: np.ndarray, gt_poses: np.ndarray, method: str = "least_squares"
+                ) -> tuple[np.ndarray, float]:
+    """One global scale for a monocular trajectory.
 
     Both trajectories [N,4,4]/[N,3,4] are taken relative to their own first camera (a no-op when both
     start at the identity, as KITTI ground truth and `chain_relative_poses` do), positions p (pred)
-    and g (gt) are stacked, and s = sum(g . p) / sum(p . p) minimises sum |s p - g|^2.
+    and g (gt) are stacked, and
+    - ``method="least_squares"``: s = sum(g . p) / sum(p . p) minimises sum |s p - g|^2 (the
+      trajectories are compared as they start, at the first camera);
+    - ``method="umeyama"``: the scale of the best similarity transform (``umeyama_scale``:
+      rotation and offset fitted too, only the scale kept), as the authors' evaluation does.
+    They differ on drifting trajectories: least squares about the first camera weighs the far end's
+    drift, Umeyama compares shapes after the best rotation.
 
     Returns (scaled_pred [N,4,4], s): pred with every position offset from its first camera scaled
     by s (rotations untouched, first pose unchanged).
     """
+    if method not in ALIGNMENTS:
+        raise ValueError(f"align_scale method={method!r}; use one of {ALIGNMENTS}")
     pred = _trajectory(pred_poses, "pred_poses")
     gt = _trajectory(gt_poses, "gt_poses")
     if pred.shape != gt.shape:
         raise ValueError(f"pred_poses {pred.shape} and gt_poses {gt.shape} must have the same number of frames")
     p = (np.linalg.inv(pred[0]) @ pred)[:, :3, 3]
     g = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
+    if method == "umeyama":
+        scale = umeyama_scale(p, g)
+        return _with_scaled_translation(pred, scale), scale
     denominator = float(np.sum(p * p))
     if denominator == 0.0:
         raise ValueError("pred_poses never move away from the first camera; no scale can be fitted")

@@ -84,7 +84,8 @@ def _rotation_angles_deg(R: np.ndarray) -> np.ndarray:
 def evaluate_transforms(target_to_next: np.ndarray, gt_poses: np.ndarray, *,
                         out_dir: str | pathlib.Path | None = None, name: str = "sequence",
                         lengths: Sequence[float] = odometry.KITTI_LENGTHS,
-                        step_size: int = odometry.KITTI_STEP_SIZE, snippet_length: int = 5) -> dict:
+                        step_size: int = odometry.KITTI_STEP_SIZE, snippet_length: int = 5,
+                        alignment: str = "least_squares") -> dict:
     """Odometry metrics of predicted target -> next transforms against a ground-truth trajectory.
 
     Args:
@@ -96,8 +97,9 @@ def evaluate_transforms(target_to_next: np.ndarray, gt_poses: np.ndarray, *,
         shorter lengths for short sequences). When the ground truth is shorter than every length,
         t_err / r_err are NaN, num_segments 0 and ``note`` says why.
       snippet_length: frames per snippet of the ATE (Monodepth2: 5).
+      alignment: how the one global scale is fitted (``odometry.align_scale``'s ``method``).
     Returns:
-      dict: name, num_frames, path_length_m, scale (global alignment factor), t_err (%), r_err
+      dict: name, num_frames, path_length_m, scale (global alignment factor), alignment, t_err (%), r_err
       (deg/100 m), num_segments, per_length, ate_mean, ate_std (metres, per-snippet scaling),
       rot_err_deg (mean rotation error of a step, scale-free), and the written file paths.
     """
@@ -107,9 +109,10 @@ def evaluate_transforms(target_to_next: np.ndarray, gt_poses: np.ndarray, *,
         raise ValueError(f"target_to_next {T.shape} must hold one transform per consecutive pair of the "
                          f"{gt.shape} ground-truth poses (N-1 = {gt.shape[0] - 1 if gt.ndim == 3 else '?'})")
     pred = odometry.trajectory_from_target_to_next(T, initial=gt[0])
-    aligned, scale = odometry.align_scale(pred, gt)
+    aligned, scale = odometry.align_scale(pred, gt, method=alignment)
     result = {"name": name, "num_frames": int(gt.shape[0]),
-              "path_length_m": float(odometry.trajectory_distances(gt)[-1]), "scale": float(scale)}
+              "path_length_m": float(odometry.trajectory_distances(gt)[-1]), "scale": float(scale),
+              "alignment": alignment}
     try:
         errors = odometry.kitti_odometry_errors(aligned, gt, lengths=lengths, step_size=step_size)
         result.update(t_err=errors["t_err"], r_err=errors["r_err"], num_segments=errors["num_segments"],
@@ -142,7 +145,7 @@ def evaluate_odometry(nets, params: dict, batch_stats: dict, frames: np.ndarray,
                       *, out_dir: str | pathlib.Path | None = None, name: str = "sequence",
                       batch_size: int = 16, lengths: Sequence[float] = odometry.KITTI_LENGTHS,
                       step_size: int = odometry.KITTI_STEP_SIZE, snippet_length: int = 5,
-                      progress: bool = False) -> dict:
+                      progress: bool = False, alignment: str = "least_squares") -> dict:
     """``predict_sequence_poses`` then ``evaluate_transforms`` (see both for the arguments)."""
     gt = odometry.to_homogeneous(gt_poses)
     if np.shape(frames)[0] != gt.shape[0]:
@@ -150,7 +153,7 @@ def evaluate_odometry(nets, params: dict, batch_stats: dict, frames: np.ndarray,
                          "they must correspond one to one")
     T = predict_sequence_poses(nets, params, batch_stats, frames, batch_size=batch_size, progress=progress)
     return evaluate_transforms(T, gt, out_dir=out_dir, name=name, lengths=lengths, step_size=step_size,
-                               snippet_length=snippet_length)
+                               snippet_length=snippet_length, alignment=alignment)
 
 
 def read_sequence_frames(paths: Sequence[str | pathlib.Path], height: int, width: int) -> np.ndarray:
@@ -258,7 +261,7 @@ def evaluate_config_sequences(config, nets, params: dict, batch_stats: dict,
         frames, gt = load_sequence(config, name)
         results[name] = evaluate_odometry(nets, params, batch_stats, frames, gt, out_dir=out_dir,
                                           name=name, batch_size=e.batch_size, lengths=lengths,
-                                          progress=True)
+                                          progress=True, alignment=e.odometry_alignment)
     return results
 
 

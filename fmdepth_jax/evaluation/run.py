@@ -31,7 +31,7 @@ def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> 
     """
     from fmdepth_jax.data import check_files, make_source, pipeline
 
-    source = make_source(config.data, split)
+    source = make_source(config.data, split, ground_truth=config.eval.ground_truth if split == "test" else None)
     d = config.data
     check_files(source, split, skip_unreadable=d.skip_unreadable)
     dataset = pipeline.make_dataset(
@@ -55,7 +55,29 @@ def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> 
     if unreadable:
         print(f"{split} split: {len(unreadable)} of {len(source)} samples unreadable and left out of the "
               f"metrics (data.skip_unreadable); the first: {unreadable[0]}", flush=True)
-    return {**{k: np.stack(v) for k, v in rows.items()}, "num_unreadable": np.int64(len(unreadable))}
+    return {**{k: np.stack(v) for k, v in rows.items()}, "num_unreadable": np.int64(len(unreadable)),
+            "ground_truth": ground_truth_description(config, source, split)}
+
+
+def ground_truth_description(config: ml_collections.ConfigDict, source, split: str = "test") -> dict:
+    """What the metrics are measured against: ``{"ground_truth", "split", "files"}``, where
+    ``files`` counts the samples by the kind of file their depth came from (KITTI)."""
+    d = config.data
+    if d.name == "synthetic":
+        return {"ground_truth": "rendered (exact depth of the synthetic world)",
+                "split": f"synthetic {split}, {len(source)} samples", "files": {}}
+    inline = tuple(d.get(f"{split}_lines", ()))
+    where = f"data.{split}_lines ({len(inline)} lines)" if inline else str(
+        pathlib.Path(d.split_dir) / d[f"{split}_split"])
+    files: dict[str, int] = {}
+    for index in range(len(source)):
+        path = source[index].get("depth_path") or ""
+        kind = ("Velodyne scan" if path.endswith(".bin") else
+                "proj_depth/groundtruth" if "groundtruth" in path else
+                "proj_depth/velodyne" if path else "none")
+        files[kind] = files.get(kind, 0) + 1
+    return {"ground_truth": config.eval.ground_truth if d.name == "kitti_raw" else "none",
+            "split": where, "files": files}
 
 
 def layout_prior(config: ml_collections.ConfigDict, shape: tuple[int, int], num: int = 256) -> np.ndarray:
@@ -164,8 +186,8 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
 
         odo = odometry_run.evaluate_config_sequences(config, nets, params, batch_stats,
                                                      workdir / "odometry")
-        print("\nOdometry (one global scale per sequence)\n" + odometry_run.format_odometry_table(odo),
-              flush=True)
+        print(f"\nOdometry (one global scale per sequence, fitted by {config.eval.odometry_alignment})\n"
+              + odometry_run.format_odometry_table(odo), flush=True)
         results["odometry"] = odo
     if not results:
         raise ValueError("nothing to evaluate: eval.depth is False and eval.odometry_sequences is empty")
@@ -209,11 +231,23 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     settings: dict[str, dict] = {}
     model_results = depth_results(gts, preds, textureless=textureless, stereo_scale=stereo_scale,
                                   crop=crop)
+    post = None
+    if config.eval.post_process:
+        mirrored = predict_test_depths(nets, params, batch_stats, np.ascontiguousarray(target_images[:, :, ::-1]),
+                                       config.eval.batch_size)[:, :, ::-1]
+        post = 1.0 / depth_eval.post_process_disparity(1.0 / preds, 1.0 / mirrored)
     settings["model (median scaling)"] = model_results["median"]
     if "stereo_scale" in model_results:
         settings[f"model (x{stereo_scale:g} stereo scale)"] = model_results["stereo_scale"]
     if "median_textureless" in model_results:
         settings["model, textureless pixels"] = model_results["median_textureless"]
+    if post is not None:
+        post_results = depth_results(gts, post, textureless=textureless, stereo_scale=stereo_scale, crop=crop)
+        settings["model + flip post-processing (median scaling)"] = post_results["median"]
+        if "stereo_scale" in post_results:
+            settings[f"model + post-processing (x{stereo_scale:g} stereo scale)"] = post_results["stereo_scale"]
+        if "median_textureless" in post_results:
+            settings["model + post-processing, textureless pixels"] = post_results["median_textureless"]
     steps = int(config.eval.refine_steps)
     if steps > 0:
         from fmdepth_jax import refine
@@ -236,13 +270,16 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         except ValueError:
             pass
     table = depth_eval.format_depth_table(settings)
-    print("\nDepth on the test split (%d images)\n%s" % (len(gts), table), flush=True)
+    truth = test["ground_truth"]
+    files = ", ".join(f"{kind}: {count}" for kind, count in truth["files"].items())
+    print(f"\nDepth on the test split ({len(gts)} images of {truth['split']}; ground truth: "
+          f"{truth['ground_truth']}{f' ({files})' if files else ''})\n{table}", flush=True)
     abs_model = settings["model (median scaling)"]["abs_rel"]
     if "constant depth (median scaling)" in settings:
         ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
         print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
     _write_pictures(workdir, target_images, preds, gts)
-    return {"depth": settings, "num_test_images": int(len(gts)),
+    return {"depth": settings, "num_test_images": int(len(gts)), "ground_truth": truth,
             "num_unreadable_skipped": int(test["num_unreadable"])}
 
 
