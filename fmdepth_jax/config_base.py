@@ -124,6 +124,11 @@ def base_config() -> ml_collections.ConfigDict:
     e.refine_steps = 0
     e.refine_lr = 1e-4
     e.refine_chunk = 8  # samples refined per compiled call (parameter copies held at once)
+    # "sample" (the paper's text, SPEC §5: each test sample alone, eval.refine_steps steps) or "split"
+    # (the authors' code: the model keeps training on the whole test split for eval.refine_epochs
+    # epochs, augmentation and train-mode BatchNorm on, Adam resumed, lr restarted and halved half way).
+    e.refine_mode = "sample"
+    e.refine_epochs = 20
     # Odometry (SPEC §6): KITTI sequence names ("09", "10") or synthetic drive numbers ("0").
     e.odometry_sequences = ()
     e.odometry_root = ""  # folder with sequences/NN/ (or NN/) image folders; default data.root
@@ -144,7 +149,7 @@ _AT_LEAST_ONE = ("train.num_steps", "train.batch_size", "train.log_every", "trai
                  "train.checkpoint_every", "train.val_every", "train.keep_checkpoints",
                  "train.max_consecutive_nonfinite", "eval.batch_size", "eval.refine_chunk")
 _AT_LEAST_ZERO = ("seed", "num_devices", "train.warmup_steps", "train.val_batches", "train.keep_best",
-                  "data.num_workers", "eval.refine_steps", "eval.odometry_frames")
+                  "data.num_workers", "eval.refine_steps", "eval.refine_epochs", "eval.odometry_frames")
 _POSITIVE = ("train.lr", "train.grad_clip", "eval.stereo_scale", "eval.refine_lr")
 _NON_NEGATIVE = ("loss.smooth_weight", "loss.fm_weight", "loss.dis_weight", "loss.cvt_weight")
 _NETWORK_SIZES = ("data.height", "data.width", "data.pose_height", "data.pose_width")
@@ -210,7 +215,8 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
             problems.append(f"{field}={value!r}: the networks take multiples of 32, at least 64")
     for field, allowed in (("data.intrinsics", ("fixed", "calibrated")), ("data.cameras", ("auto", "color", "gray")),
                            ("eval.ground_truth", ("velodyne", "improved")),
-                           ("eval.odometry_alignment", ("least_squares", "umeyama"))):
+                           ("eval.odometry_alignment", ("least_squares", "umeyama")),
+                           ("eval.refine_mode", ("sample", "split"))):
         if _get(config, field) not in allowed:
             problems.append(f"{field}={_get(config, field)!r}: must be one of {', '.join(allowed)}")
     if config.data.name == "synthetic":

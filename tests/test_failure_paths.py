@@ -193,7 +193,7 @@ def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(ki
     workdir = tmp_path / "run"
     command = [KITTI_TINY, f"--config.data.root={kitti_copy}", f"--workdir={workdir}",
                "--config.num_devices=1", "--config.train.num_steps=6", "--config.train.checkpoint_every=100",
-               "--config.eval.at_end=False"]
+               "--config.train.log_every=4", "--config.eval.at_end=False"]
     missing = images / "image_02" / "data" / "0000000002.png"
     kept = missing.read_bytes()
     missing.unlink()
@@ -212,11 +212,16 @@ def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(ki
     line = assert_one_line_error(proc, "0000000006.png cannot be decoded", "A checkpoint of step")
     saved = checkpointing.Checkpointer(workdir / "checkpoints", read_only=True).latest_step()
     assert saved is not None and f"A checkpoint of step {saved} is saved" in line, line
+    # The steps since the last progress line (every 4) travel in the checkpoint, for the next mean.
+    meta = json.loads((workdir / "checkpoints" / str(saved) / "meta" / "metadata").read_text())
+    assert len(meta["partial_history"]) == saved % 4 and all("total" in h for h in meta["partial_history"])
     broken.write_bytes(good)
     proc = run("train.py", *command)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"at step {saved}." in proc.stdout
     assert checkpointing.Checkpointer(workdir / "checkpoints", read_only=True).latest_step() == 6
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if "train/total" in r] == [4, 6]
 
 
 # ----------------------------------------------------------------------------------------------

@@ -124,3 +124,39 @@ def test_post_processing_adds_its_own_rows(tmp_path):
                          "model + post-processing (x36 stereo scale)"}
     assert rows["model + flip post-processing (median scaling)"]["abs_rel"] != rows["model (median scaling)"]["abs_rel"]
     assert results["ground_truth"]["ground_truth"].startswith("rendered")
+
+
+@pytest.mark.slow
+def test_split_refinement_continues_training_with_adam_resumed_and_the_lr_restarted():
+    """eval.refine_mode='split' (the authors' procedure): train steps on the test split, the lr back at
+    its base and halved half way, Adam's moments and count carried on, the schedule's count fresh."""
+    import jax
+    import optax
+
+    from fmdepth_jax import split_refinement, system, training
+
+    from tiny import tiny_config
+
+    config = tiny_config()  # 8 test samples, batch 2: 4 steps an epoch
+    nets = system.build_networks(config)
+    d = config.data
+    params, batch_stats = system.init_variables(nets, jax.random.PRNGKey(0), d.height, d.width,
+                                                d.pose_height, d.pose_width)
+    tx, _ = training.make_optimizer(config, 1)
+    clip, (adam, schedule) = training.create_state(params, batch_stats, tx, jax.random.PRNGKey(0),
+                                                   nets.feature_mode)["opt_state"]
+    assert isinstance(adam, optax.ScaleByAdamState) and isinstance(schedule, optax.ScaleByScheduleState)
+    # As after 600 training steps: Adam has moved on, and so has the training schedule's count.
+    trained = (clip, (adam._replace(count=adam.count + 600, mu=adam.mu + 1e-3, nu=adam.nu + 1e-6),
+                      schedule._replace(count=schedule.count + 600)))
+
+    new_params, _, info = split_refinement.continue_training(config, nets, params, batch_stats, epochs=1,
+                                                             opt_state=trained, progress=False)
+    assert info["steps"] == 4 and info["samples"] == 8 and info["resumed_optimizer"]
+    base = config.train.lr
+    np.testing.assert_allclose(info["lr"], [base, base, base / 2, base / 2], rtol=1e-6)  # halved at epoch 0.5
+    _, (adam_after, schedule_after) = info["opt_state"]
+    assert int(adam_after.count) == 604 and int(schedule_after.count) == 4
+    moved = [bool(np.any(np.asarray(a) != np.asarray(b)))
+             for a, b in zip(jax.tree.leaves(params["depth"]), jax.tree.leaves(new_params["depth"]))]
+    assert np.mean(moved) > 0.9, np.mean(moved)

@@ -199,7 +199,7 @@ def test_evaluate_adds_refined_rows(setup, tmp_path):
     state = {"params": setup["params"], "batch_stats": setup["stats"]}
     depth = eval_run.evaluate_checkpoint(config, tmp_path, nets=setup["nets"], state=state,
                                          baselines=False)["depth"]
-    refined_row = depth["model + 3-step online refinement (median scaling)"]
+    refined_row = depth["model + 3-step online refinement per sample (median scaling)"]
     # The same refinement called directly on the test samples gives the row's numbers.
     test = eval_run.collect_test_set(config)
     direct = refine.refine_split(setup["nets"], setup["params"], setup["stats"], test, chunk_size=1,

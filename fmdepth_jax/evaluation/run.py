@@ -65,7 +65,7 @@ def ground_truth_description(config: ml_collections.ConfigDict, source, split: s
     d = config.data
     if d.name == "synthetic":
         return {"ground_truth": "rendered (exact depth of the synthetic world)",
-                "split": f"synthetic {split}, {len(source)} samples", "files": {}}
+                "split": f"the synthetic {split} world", "files": {}}
     inline = tuple(d.get(f"{split}_lines", ()))
     where = f"data.{split}_lines ({len(inline)} lines)" if inline else str(
         pathlib.Path(d.split_dir) / d[f"{split}_split"])
@@ -170,17 +170,24 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     if config is not None:
         config_base.check(config)
     files.check_run_folder(workdir, "--workdir")
+    opt_state = None
     if state is None:
+        source = checkpoint or workdir
         config, nets, params, batch_stats, _ = weights.load_for_inference(
-            checkpoint or workdir, config, needs=networks_needed(config),
+            source, config, needs=networks_needed(config),
             what="--checkpoint" if checkpoint else "evaluation")
+        if _split_refinement(config):
+            from fmdepth_jax import split_refinement
+
+            opt_state = split_refinement.saved_optimizer_state(config, nets, params, batch_stats, source)
     else:
         nets = nets or system.build_networks(config)
         params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
+        opt_state = state.get("opt_state")
 
     results: dict[str, Any] = {}
     if config.eval.depth:
-        results.update(_evaluate_depth(config, nets, params, batch_stats, workdir, baselines))
+        results.update(_evaluate_depth(config, nets, params, batch_stats, workdir, baselines, opt_state))
     if config.eval.odometry_sequences:
         from fmdepth_jax.evaluation import odometry_run
 
@@ -202,12 +209,20 @@ def networks_needed(config: ml_collections.ConfigDict) -> tuple[str, ...]:
     """The networks an evaluation runs: depth; pose for odometry; and for online refinement pose and
     FeatureNet (its encoder, when the feature-metric term is on)."""
     needs = ["depth"] if config.eval.depth else []
-    refining = config.eval.depth and int(config.eval.refine_steps) > 0
+    refining = config.eval.depth and (_sample_refinement(config) or _split_refinement(config))
     if config.eval.odometry_sequences or refining:
         needs.append("pose")
     if refining and config.loss.use_feature_metric:
         needs.append("feature")
     return tuple(needs)
+
+
+def _sample_refinement(config: ml_collections.ConfigDict) -> bool:
+    return config.eval.get("refine_mode", "sample") == "sample" and int(config.eval.refine_steps) > 0
+
+
+def _split_refinement(config: ml_collections.ConfigDict) -> bool:
+    return config.eval.get("refine_mode", "sample") == "split" and int(config.eval.get("refine_epochs", 0)) > 0
 
 
 def _json_default(value):
@@ -218,7 +233,8 @@ def _json_default(value):
     raise TypeError(f"results.json: cannot write {type(value).__name__}")
 
 
-def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool) -> dict:
+def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool,
+                    opt_state=None) -> dict:
     """Depth rows of the test split (model, refined model, baselines) and the example picture."""
     test = collect_test_set(config, "test")
     gts = test["depth_gt"]
@@ -249,16 +265,37 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         if "median_textureless" in post_results:
             settings["model + post-processing, textureless pixels"] = post_results["median_textureless"]
     steps = int(config.eval.refine_steps)
-    if steps > 0:
+    refinement = {}
+    if _split_refinement(config):
+        from fmdepth_jax import split_refinement
+
+        epochs = int(config.eval.refine_epochs)
+        print(f"Refining on the test split as the authors' code does: {epochs} epochs, Adam "
+              f"{'resumed from the checkpoint' if opt_state is not None else 'fresh (the weights hold no optimiser state)'}",
+              flush=True)
+        refined_params, refined_stats, info = split_refinement.continue_training(
+            config, nets, params, batch_stats, epochs=epochs, opt_state=opt_state)
+        refined = predict_test_depths(nets, refined_params, refined_stats, target_images, config.eval.batch_size)
+        refined_results = depth_results(gts, refined, textureless=textureless, stereo_scale=stereo_scale,
+                                        crop=crop)
+        name = f"model + {epochs}-epoch split refinement"
+        settings[f"{name} (median scaling)"] = refined_results["median"]
+        if "stereo_scale" in refined_results:
+            settings[f"{name} (x{stereo_scale:g} stereo scale)"] = refined_results["stereo_scale"]
+        if "median_textureless" in refined_results:
+            settings[f"{name}, textureless pixels"] = refined_results["median_textureless"]
+        refinement = {"mode": "split", "epochs": epochs, "steps": info["steps"],
+                      "resumed_optimizer": info["resumed_optimizer"], "seconds": info["seconds"]}
+    if _sample_refinement(config):
         from fmdepth_jax import refine
 
         refined = refine.refine_split(nets, params, batch_stats, test, chunk_size=config.eval.refine_chunk,
                                       steps=steps, lr=config.eval.refine_lr,
                                       rng=jax.random.PRNGKey(config.seed), progress=True)
         refined_results = depth_results(gts, refined, stereo_scale=stereo_scale, crop=crop)
-        settings[f"model + {steps}-step online refinement (median scaling)"] = refined_results["median"]
+        settings[f"model + {steps}-step online refinement per sample (median scaling)"] = refined_results["median"]
         if "stereo_scale" in refined_results:
-            settings[f"model + {steps}-step refinement (x{stereo_scale:g} stereo scale)"] = (
+            settings[f"model + {steps}-step refinement per sample (x{stereo_scale:g} stereo scale)"] = (
                 refined_results["stereo_scale"])
     if baselines:
         constant = np.ones_like(gts)
@@ -279,7 +316,10 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
         print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
     _write_pictures(workdir, target_images, preds, gts)
+    if _sample_refinement(config):
+        refinement = {"mode": "sample", "steps": steps}
     return {"depth": settings, "num_test_images": int(len(gts)), "ground_truth": truth,
+            **({"refinement": refinement} if refinement else {}),
             "num_unreadable_skipped": int(test["num_unreadable"])}
 
 
