@@ -245,8 +245,9 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
                 np.save(tmp, depth.astype(np.float32))
             disp = viz.colorize_disparity(1.0 / depth)
             with files.replaced_when_done(out / f"{name}_disp.png") as tmp:
-                cv2.imwrite(str(tmp), cv2.cvtColor((np.clip(disp, 0, 1) * 255).round().astype(np.uint8),
-                                                   cv2.COLOR_RGB2BGR))
+                if not cv2.imwrite(str(tmp), cv2.cvtColor((np.clip(disp, 0, 1) * 255).round().astype(np.uint8),
+                                                          cv2.COLOR_RGB2BGR)):
+                    raise DataError(f"cannot write {out / f'{name}_disp.png'} (disk full or not writable?)")
             names.append(name)
         pending.clear()
         if bar:
@@ -271,12 +272,14 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
                 flush()
         if pending:
             flush()
-    except DataError as error:
+    except BaseException as error:  # a bad frame, a full disk, Ctrl-C: the folder still says what it holds
         if bar:
             bar.close()
-        summary(f"stopped after {len(names)} frames: {error}")
-        raise DataError(f"{error}; the {len(names)} depth maps before it are in {out} "
-                        f"(predictions.json says so)") from error
+        summary(f"stopped after {len(names)} frames: {type(error).__name__}: {error}")
+        if isinstance(error, DataError):
+            raise DataError(f"{error}; the {len(names)} depth maps before it are in {out} "
+                            f"(predictions.json says so)") from error
+        raise
     if bar:
         bar.close()
     result = summary()

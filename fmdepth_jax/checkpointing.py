@@ -120,6 +120,8 @@ class Checkpointer:
             try:
                 restored = self._manager.restore(candidate, args=args)
             except Exception as error:  # orbax and TensorStore raise many types
+                if isinstance(error, MemoryError) or "RESOURCE_EXHAUSTED" in str(error):
+                    raise  # not the checkpoint's fault: an older one would not fit either
                 failures.append((candidate, error))
                 continue
             self.unreadable_steps = [s for s, _ in failures]

@@ -37,8 +37,8 @@ def exit_status_for_signal(signal_name: str) -> int:
 
 
 def debug_requested(argv: Sequence[str]) -> bool:
-    return os.environ.get("FMDEPTH_DEBUG", "") not in ("", "0") or any(
-        a in ("--debug", "--debug=true", "--debug=True", "--debug=1") for a in argv)
+    return os.environ.get("FMDEPTH_DEBUG", "").strip().lower() not in ("", "0", "false", "no", "off") or any(
+        a.lstrip("-") in ("debug", "debug=true", "debug=True", "debug=1", "debug=t", "debug=yes") for a in argv)
 
 
 def run(main: Callable[[list[str]], None], argv: Sequence[str] | None = None) -> None:

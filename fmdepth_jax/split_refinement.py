@@ -116,6 +116,10 @@ def saved_optimizer_state(config: ml_collections.ConfigDict, nets: system.Networ
     reader = checkpointing.Checkpointer(directory, read_only=True)
     try:
         state, _, _ = reader.restore(template, step)
+    except checkpointing.CheckpointError as error:  # e.g. saved by another feature_mode's optimiser
+        print(f"split refinement: the optimiser state of {directory} does not fit this config "
+              f"({str(error)[:200]}); Adam starts fresh", flush=True)
+        return None
     finally:
         reader.close()
     return state["opt_state"]

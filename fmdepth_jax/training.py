@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import pathlib
+import shutil
 import signal
 import time
 from typing import Any, Callable
@@ -237,11 +238,12 @@ def steps_per_epoch(num_samples: int, global_batch_size: int) -> int:
 
 #: Config fields that may differ when a run is resumed: how long and how often, where the data
 #: lives, what is evaluated, how many devices, and the starting weights (only read by a fresh run).
+#: Not data.num_workers: the saved data-iterator state has the shape of the worker count.
 RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.image_every", "train.checkpoint_every",
                      "train.val_every", "train.val_batches", "train.keep_checkpoints", "train.keep_best",
                      "train.async_checkpoints", "train.max_consecutive_nonfinite",
                      "train.allow_config_change", "train.feature_init", "init_from", "init.", "eval.",
-                     "data.root", "data.split_dir", "data.num_workers", "data.skip_unreadable",
+                     "data.root", "data.split_dir", "data.skip_unreadable",
                      "data.num_val", "data.num_test", "data.val_split", "data.val_lines",
                      "data.test_split", "data.test_lines", "num_devices", "distributed")
 
@@ -301,13 +303,15 @@ def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path, resum
     target = workdir / "config.json"
     try:
         changed = bool(config_changes(json.loads(target.read_text()), config)) if target.is_file() else False
-    except ValueError:  # unreadable: allow_config_change was needed to get here; keep it too
+    except ValueError:  # unreadable (UnicodeDecodeError too): allow_config_change was needed; keep it
         changed = True
     workdir.mkdir(parents=True, exist_ok=True)
     text = config.to_json_best_effort(indent=2, sort_keys=True)
     if target.is_file() and resumed_step is not None and changed:
-        kept = workdir / f"config.before_step_{resumed_step}.json"
-        kept.write_text(target.read_text())
+        kept, suffix = workdir / f"config.before_step_{resumed_step}.json", 1
+        while kept.exists():  # a second change at the same step keeps the first copy too
+            kept, suffix = workdir / f"config.before_step_{resumed_step}_{suffix}.json", suffix + 1
+        shutil.copy2(target, kept)
         print(f"config.json replaced (train.allow_config_change); the previous one is {kept}", flush=True)
     files.write_text(target, text)
 
@@ -406,11 +410,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     saved_step = latest_saved_step(workdir)
     if saved_step is not None:
         _check_resume(config, workdir, saved_step)
-        if saved_step >= num_steps:
-            print(f"The run in {workdir} is already trained: its latest checkpoint is step {saved_step} "
-                  f"and train.num_steps={num_steps}; nothing to train (raise train.num_steps to go on).",
-                  flush=True)
-            return {"step": saved_step, "stopped_by": None, "val": None, "finished_before": True}
     # Every file the splits name, then the weight files (a fresh run only), before any compile.
     d = config.data
     source = make_source(d, "train")
@@ -441,6 +440,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     if saved_step is not None:
         state, data_state, meta, unreadable = _restore(checkpointing, workdir, state)
         resumed_step = int(state["step"])
+        if resumed_step >= num_steps:  # the newest *readable* checkpoint: an unreadable last one trains on
+            print(f"The run in {workdir} is already trained: its latest checkpoint is step {resumed_step} "
+                  f"and train.num_steps={num_steps}; nothing to train (raise train.num_steps to go on).",
+                  flush=True)
+            return {"step": resumed_step, "stopped_by": None, "val": None, "finished_before": True}
         history = list(meta.get("partial_history") or [])  # the steps since the last progress line
         if data_state:
             data_iter.set_state(data_state)
@@ -465,9 +469,9 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     def save(step: int, data_state: dict, force: bool = False) -> None:
         nonlocal last_saved
         meta = {"partial_history": [{k: float(v) for k, v in h.items()} for h in history]}
-        ckpt.save(step, state, data_state, val_loss=last_val["total"] if last_val else None, meta=meta,
-                  force=force)
-        last_saved = step
+        if ckpt.save(step, state, data_state, val_loss=last_val["total"] if last_val else None, meta=meta,
+                     force=force):
+            last_saved = step
 
     with StopRequested() as stop:  # from here a signal saves a checkpoint and stops the loop
         ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,

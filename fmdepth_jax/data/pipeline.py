@@ -37,6 +37,8 @@ import grain
 import numpy as np
 from absl import logging
 
+from fmdepth_jax import errors
+
 # Nominal stereo baseline of the reference (SPEC §1): metric depth = 36 x predicted depth.
 STEREO_BASELINE = 0.015
 
@@ -247,6 +249,10 @@ def _check_sample(sample: dict[str, Any], num_frames: int, record: Any) -> None:
         )
 
 
+class TooManyUnreadable(errors.DataError, RuntimeError):
+    """A run of unreadable samples longer than substitution may bridge."""
+
+
 def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[dict[str, Any], int]:
     """Loads the sample at ``position``; returns (sample, number of unreadable samples replaced).
 
@@ -257,11 +263,12 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
     n = len(source)
     for attempt in range(_MAX_SUBSTITUTIONS if skip_unreadable else 1):
         pos = (position + attempt) % n
-        record = source[pos]
+        record = pos
         try:
+            record = source[pos]  # building the record reads calibration and pinned ground truth
             sample = source.load(record)
             error = None
-        except OSError as e:  # missing or truncated file
+        except (OSError, errors.DataError) as e:  # missing or truncated file
             if not skip_unreadable:
                 raise
             sample, error = None, e
@@ -277,7 +284,7 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
         logging.warning(
             "pipeline: unreadable sample at position %d (%r): %s", pos, record, error or "load returned None"
         )
-    raise RuntimeError(
+    raise TooManyUnreadable(
         f"{_MAX_SUBSTITUTIONS} consecutive samples from position {position} of the source are unreadable; "
         "the data folder is probably incomplete or the source points at the wrong place."
     )
@@ -330,8 +337,9 @@ class LoadAndResize(grain.transforms.Map):
 
 def load_or_why(source: Any, position: int) -> tuple[dict[str, Any] | None, str]:
     """``(sample, "")``, or ``(None, why)`` when the sample at ``position`` cannot be read."""
-    record = source[position]
+    record = position
     try:
+        record = source[position]
         sample = source.load(record)
     except (OSError, ValueError) as error:
         return None, str(error)

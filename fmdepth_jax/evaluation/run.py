@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax import compiler, files, logs
+from fmdepth_jax import compiler, errors, files, logs
 from fmdepth_jax.evaluation import depth as depth_eval
 
 # Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
@@ -71,7 +71,11 @@ def ground_truth_description(config: ml_collections.ConfigDict, source, split: s
         pathlib.Path(d.split_dir) / d[f"{split}_split"])
     files: dict[str, int] = {}
     for index in range(len(source)):
-        path = source[index].get("depth_path") or ""
+        try:
+            path = source[index].get("depth_path") or ""
+        except (errors.DataError, OSError):  # left out with data.skip_unreadable
+            files["unreadable"] = files.get("unreadable", 0) + 1
+            continue
         kind = ("Velodyne scan" if path.endswith(".bin") else
                 "proj_depth/groundtruth" if "groundtruth" in path else
                 "proj_depth/velodyne" if path else "none")
