@@ -57,11 +57,10 @@ def continue_training(config: ml_collections.ConfigDict, nets: system.Networks, 
       ``(params, batch_stats, info)``; ``info``: ``steps``, ``epochs``, ``samples``, ``lr`` (the
       rate of each step), ``resumed_optimizer``, ``seconds`` and ``opt_state`` (the final one).
     """
-    from fmdepth_jax.data import make_source, pipeline
+    from fmdepth_jax.data import make_source
 
-    d = config.data
-    source = make_source(d, "test")  # images and neighbours only: wherever depth is does not matter
-    mesh = parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
+    source = make_source(config.data, "test")  # images and neighbours only: wherever depth is does not matter
+    mesh = training.data_mesh(config)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
     spe = training.steps_per_epoch(len(source), config.train.batch_size)
     steps = int(epochs) * spe
@@ -73,13 +72,8 @@ def continue_training(config: ml_collections.ConfigDict, nets: system.Networks, 
     if opt_state is not None:
         state["opt_state"] = with_resumed_adam(state["opt_state"], jax.tree.map(np.array, jax.device_get(opt_state)))
     state = jax.device_put(state, parallel.replicated(mesh))
-    dataset = pipeline.make_dataset(
-        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=local_batch, seed=config.seed + 1, shuffle=True, repeat=True, augment=d.augment,
-        process_index=jax.process_index(), process_count=jax.process_count(),
-        num_workers=d.num_workers, skip_unreadable=d.skip_unreadable)
     train_step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
-    data_iter = iter(dataset)
+    data_iter = iter(training.training_dataset(config, source, local_batch, config.seed + 1))
     rates = []
     start = time.time()
     for step in range(steps):

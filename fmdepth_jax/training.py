@@ -270,41 +270,41 @@ def config_changes(saved: dict, config: ml_collections.ConfigDict) -> list[tuple
             and not any(key == f or (f.endswith(".") and key.startswith(f)) for f in RESUMABLE_CHANGES)]
 
 
-def _check_resume(config: ml_collections.ConfigDict, workdir: pathlib.Path, step: int) -> None:
-    """Stops before anything is written when the run in ``workdir`` was made with another config."""
+def _check_resume(config: ml_collections.ConfigDict, workdir: pathlib.Path, step: int
+                  ) -> list[tuple[str, Any, Any]]:
+    """Stops before anything is written when the run in ``workdir`` was made with another config;
+    returns the changes that ``train.allow_config_change`` lets through (``config_changes``)."""
     import json
 
     saved_file = workdir / "config.json"
-    if not saved_file.is_file() or config.train.allow_config_change:
-        return
+    if not saved_file.is_file():
+        return []
     try:
         saved = json.loads(saved_file.read_text())
     except (OSError, ValueError) as error:
+        if config.train.allow_config_change:
+            return [("config.json", "unreadable", "replaced")]
         raise ConfigError(f"{saved_file} cannot be read ({error}); it describes the checkpoints of "
                           f"this run: restore it, or pass --config.train.allow_config_change=True to "
                           f"replace it with this config") from error
     changes = config_changes(saved, config)
-    if changes:
+    if changes and not config.train.allow_config_change:
         shown = "; ".join(f"{k}: {v_old!r} there, {v_new!r} here" for k, v_old, v_new in changes[:6])
         more = f"; and {len(changes) - 6} more" if len(changes) > 6 else ""
         raise ConfigError(
             f"--workdir {workdir} holds a run (checkpoint at step {step}) made with another config: "
             f"{shown}{more}. Nothing was changed. Start a fresh run with another --workdir, or resume "
             f"with the new values on purpose with --config.train.allow_config_change=True.")
+    return changes
 
 
-def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path, resumed_step: int | None) -> None:
-    """Writes ``config.json`` atomically; a resumed run that changed fields outside
+def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path, resumed_step: int | None,
+                 changed: bool) -> None:
+    """Writes ``config.json`` atomically; a resumed run that ``changed`` fields outside
     ``RESUMABLE_CHANGES`` (``train.allow_config_change``) keeps the old one beside it."""
-    import json
-
     if jax.process_index() != 0:
         return
     target = workdir / "config.json"
-    try:
-        changed = bool(config_changes(json.loads(target.read_text()), config)) if target.is_file() else False
-    except ValueError:  # unreadable (UnicodeDecodeError too): allow_config_change was needed; keep it
-        changed = True
     workdir.mkdir(parents=True, exist_ok=True)
     text = config.to_json_best_effort(indent=2, sort_keys=True)
     if target.is_file() and resumed_step is not None and changed:
@@ -395,21 +395,17 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     The evaluation on the test split after training is ``experiment.train_and_evaluate``'s.
     """
     from fmdepth_jax import checkpointing, config_base, logs
-    from fmdepth_jax.data import check_files, make_source, pipeline
+    from fmdepth_jax.data import check_files, make_source
 
     workdir = pathlib.Path(workdir)
     files.check_run_folder(workdir, "--workdir")
     config_base.check(config)
     parallel.maybe_initialize_distributed(True if config.distributed else None)
-    if config.num_devices > len(jax.devices()):
-        raise ConfigError(f"num_devices={config.num_devices}, but there are {len(jax.devices())} "
-                          f"device(s); use 0 (all of them) or at most {len(jax.devices())}")
-    mesh = parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
+    mesh = data_mesh(config)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
     num_steps = int(config.train.num_steps)
     saved_step = latest_saved_step(workdir)
-    if saved_step is not None:
-        _check_resume(config, workdir, saved_step)
+    changes = _check_resume(config, workdir, saved_step) if saved_step is not None else []
     # Every file the splits name, then the weight files (a fresh run only), before any compile.
     d = config.data
     source = make_source(d, "train")
@@ -423,12 +419,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     rng = jax.random.PRNGKey(config.seed)
 
     # --- Data -----------------------------------------------------------------------------
-    dataset = pipeline.make_dataset(
-        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=local_batch, seed=config.seed, shuffle=True, repeat=True, augment=d.augment,
-        process_index=jax.process_index(), process_count=jax.process_count(),
-        num_workers=d.num_workers, skip_unreadable=d.skip_unreadable)
-    data_iter = iter(dataset)
+    data_iter = iter(training_dataset(config, source, local_batch, config.seed))
     val_batches = _validation_batches(config, nets, val_source)
 
     # --- State: fresh, or restored from the workdir ------------------------------------------
@@ -450,7 +441,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
             data_iter.set_state(data_state)
         _set_aside(workdir, unreadable)
         print(f"Resumed from {workdir / 'checkpoints'} at step {resumed_step}.", flush=True)
-    _save_config(config, workdir, resumed_step)
+    _save_config(config, workdir, resumed_step, changed=bool(changes))
 
     train_step = jit_train_step(make_train_step(nets, tx, schedule), mesh)
     eval_step = parallel.compile_then_sync(compiler.jit(make_eval_step(nets)), "eval step")
@@ -528,6 +519,27 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
             ckpt.close()  # waits for an asynchronous save to be on disk
             writer.close()
     return {"step": done, "stopped_by": stop.signal_name, "val": last_val, "finished_before": False}
+
+
+def data_mesh(config: ml_collections.ConfigDict) -> jax.sharding.Mesh:
+    """The ``('data',)`` mesh over ``config.num_devices`` devices (0: all of them)."""
+    if config.num_devices > len(jax.devices()):
+        raise ConfigError(f"num_devices={config.num_devices}, but there are {len(jax.devices())} "
+                          f"device(s); use 0 (all of them) or at most {len(jax.devices())}")
+    return parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
+
+
+def training_dataset(config: ml_collections.ConfigDict, source, local_batch: int, seed: int):
+    """The training pipeline over ``source``: shuffled, repeated, augmented as ``config.data`` says,
+    this process's slice (``pipeline.make_dataset``)."""
+    from fmdepth_jax.data import pipeline
+
+    d = config.data
+    return pipeline.make_dataset(
+        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
+        batch_size=local_batch, seed=seed, shuffle=True, repeat=True, augment=d.augment,
+        process_index=jax.process_index(), process_count=jax.process_count(),
+        num_workers=d.num_workers, skip_unreadable=d.skip_unreadable)
 
 
 def latest_saved_step(workdir: pathlib.Path) -> int | None:

@@ -249,25 +249,22 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     textureless = test.get("textureless")
 
     settings: dict[str, dict] = {}
-    model_results = depth_results(gts, preds, textureless=textureless, stereo_scale=stereo_scale,
-                                  crop=crop)
-    post = None
+
+    def add_rows(name: str, depths: np.ndarray, short: str | None = None) -> None:
+        """``name (median scaling)``, ``short (xS stereo scale)`` and ``short, textureless pixels``."""
+        results = depth_results(gts, depths, textureless=textureless, stereo_scale=stereo_scale, crop=crop)
+        settings[f"{name} (median scaling)"] = results["median"]
+        if "stereo_scale" in results:
+            settings[f"{short or name} (x{stereo_scale:g} stereo scale)"] = results["stereo_scale"]
+        if "median_textureless" in results:
+            settings[f"{short or name}, textureless pixels"] = results["median_textureless"]
+
+    add_rows("model", preds)
     if config.eval.post_process:
         mirrored = predict_test_depths(nets, params, batch_stats, np.ascontiguousarray(target_images[:, :, ::-1]),
                                        config.eval.batch_size)[:, :, ::-1]
-        post = 1.0 / depth_eval.post_process_disparity(1.0 / preds, 1.0 / mirrored)
-    settings["model (median scaling)"] = model_results["median"]
-    if "stereo_scale" in model_results:
-        settings[f"model (x{stereo_scale:g} stereo scale)"] = model_results["stereo_scale"]
-    if "median_textureless" in model_results:
-        settings["model, textureless pixels"] = model_results["median_textureless"]
-    if post is not None:
-        post_results = depth_results(gts, post, textureless=textureless, stereo_scale=stereo_scale, crop=crop)
-        settings["model + flip post-processing (median scaling)"] = post_results["median"]
-        if "stereo_scale" in post_results:
-            settings[f"model + post-processing (x{stereo_scale:g} stereo scale)"] = post_results["stereo_scale"]
-        if "median_textureless" in post_results:
-            settings["model + post-processing, textureless pixels"] = post_results["median_textureless"]
+        add_rows("model + flip post-processing",
+                 1.0 / depth_eval.post_process_disparity(1.0 / preds, 1.0 / mirrored), "model + post-processing")
     steps = int(config.eval.refine_steps)
     refinement = {}
     if _split_refinement(config):
@@ -279,15 +276,8 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
               flush=True)
         refined_params, refined_stats, info = split_refinement.continue_training(
             config, nets, params, batch_stats, epochs=epochs, opt_state=opt_state)
-        refined = predict_test_depths(nets, refined_params, refined_stats, target_images, config.eval.batch_size)
-        refined_results = depth_results(gts, refined, textureless=textureless, stereo_scale=stereo_scale,
-                                        crop=crop)
-        name = f"model + {epochs}-epoch split refinement"
-        settings[f"{name} (median scaling)"] = refined_results["median"]
-        if "stereo_scale" in refined_results:
-            settings[f"{name} (x{stereo_scale:g} stereo scale)"] = refined_results["stereo_scale"]
-        if "median_textureless" in refined_results:
-            settings[f"{name}, textureless pixels"] = refined_results["median_textureless"]
+        add_rows(f"model + {epochs}-epoch split refinement",
+                 predict_test_depths(nets, refined_params, refined_stats, target_images, config.eval.batch_size))
         refinement = {"mode": "split", "epochs": epochs, "steps": info["steps"],
                       "resumed_optimizer": info["resumed_optimizer"], "seconds": info["seconds"]}
     if _sample_refinement(config):
@@ -296,11 +286,9 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         refined = refine.refine_split(nets, params, batch_stats, test, chunk_size=config.eval.refine_chunk,
                                       steps=steps, lr=config.eval.refine_lr,
                                       rng=jax.random.PRNGKey(config.seed), progress=True)
-        refined_results = depth_results(gts, refined, stereo_scale=stereo_scale, crop=crop)
-        settings[f"model + {steps}-step online refinement per sample (median scaling)"] = refined_results["median"]
-        if "stereo_scale" in refined_results:
-            settings[f"model + {steps}-step refinement per sample (x{stereo_scale:g} stereo scale)"] = (
-                refined_results["stereo_scale"])
+        add_rows(f"model + {steps}-step online refinement per sample", refined,
+                 f"model + {steps}-step refinement per sample")
+        refinement = {"mode": "sample", "steps": steps}
     if baselines:
         constant = np.ones_like(gts)
         settings["constant depth (median scaling)"] = depth_results(gts, constant, crop=crop)["median"]
@@ -320,8 +308,6 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
         print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
     _write_pictures(workdir, target_images, preds, gts)
-    if _sample_refinement(config):
-        refinement = {"mode": "sample", "steps": steps}
     return {"depth": settings, "num_test_images": int(len(gts)), "ground_truth": truth,
             **({"refinement": refinement} if refinement else {}),
             "num_unreadable_skipped": int(test["num_unreadable"])}
