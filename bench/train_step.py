@@ -23,8 +23,8 @@ process (the figures then carry an ``xla_`` / ``fast_`` prefix); ``--conv all`` 
 Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that
 achieves, the FLOP/s of a large float32 matmul in the same process (the machine's practical peak),
 the compiled temporaries (GB), the minor page faults and system CPU seconds of a step (median), and
-peak RSS. Reference point for the authors' PyTorch code on the project's 2-core CPU:
-48.5 s per step at 192x640, batch 2, MS (docs/performance.md).
+peak RSS. The authors' PyTorch step is timed beside this one, on the same machine in the same run,
+by ``bench/peer_train_step.py`` (which runs this script for our side).
 """
 
 from __future__ import annotations
@@ -50,9 +50,6 @@ import numpy as np  # noqa: E402
 
 from fmdepth_jax import compiler, config_base, geometry, parallel, training  # noqa: E402
 from fmdepth_jax.models import conv  # noqa: E402
-
-PYTORCH_REFERENCE_S_PER_STEP = 48.5  # measured on the project's 2-core CPU, 192x640, batch 2, MS
-
 
 def matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
     """FLOP/s of an n x n float32 matmul: the better of XLA's default and the library's options."""
@@ -129,6 +126,8 @@ def main() -> None:
     parser.add_argument("--depth_layers", type=int, default=None, help="default 50")
     parser.add_argument("--feature_layers", type=int, default=None, help="default 50")
     parser.add_argument("--feature_mode", default=None, choices=["frozen", "joint"], help="default frozen")
+    parser.add_argument("--frames", default=None, choices=["m", "ms"], help="default ms: [0, -1, 1, 's']")
+    parser.add_argument("--no_feature_metric", action="store_true", help="the objective without L_fm")
     parser.add_argument("--conv", default="fast", choices=["fast", "xla", "both", "all"],
                         help="fast: the library's ops and compiler options; xla: plain XLA ops and "
                              "options; both / all: compiled and stepped alternately in this process "
@@ -159,6 +158,10 @@ def main() -> None:
                                    "feature_mode": ("train", "feature_mode")}.items():
         if getattr(args, flag) is not None:
             setattr(config[section], field, getattr(args, flag))
+    if args.frames is not None:
+        config.data.frame_ids = (0, -1, 1, "s") if args.frames == "ms" else (0, -1, 1)
+    if args.no_feature_metric:
+        config.loss.use_feature_metric = False
     d = config.data
     args.height, args.width, args.pose_height, args.pose_width = d.height, d.width, d.pose_height, d.pose_width
     args.batch, args.dtype = config.train.batch_size, config.model.dtype
@@ -221,10 +224,9 @@ def main() -> None:
                    "depth_layers": args.depth_layers, "feature_layers": args.feature_layers,
                    "pose_layers": config.model.pose_layers, "mode": "MS" if nets.stereo else "M",
                    "config_file": args.config, "dtype": args.dtype, "feature_mode": args.feature_mode,
-                   "conv": args.conv},
+                   "conv": args.conv, "feature_metric": bool(config.loss.use_feature_metric)},
         "matmul_gflops": round(peak / 1e9, 1),
         "huge_pages": hugepages.active(),
-        "pytorch_reference_step_seconds": PYTORCH_REFERENCE_S_PER_STEP,
     }
     for variant in variants:
         step_s = float(np.median(times[variant][1:]))
@@ -237,7 +239,6 @@ def main() -> None:
             f"{prefix}gflop_per_step": round(flops[variant] / 1e9, 1),
             f"{prefix}achieved_gflops": round(flops[variant] / step_s / 1e9, 1),
             f"{prefix}achieved_fraction_of_matmul": round(flops[variant] / step_s / peak, 3),
-            f"{prefix}speedup_vs_pytorch_reference": round(PYTORCH_REFERENCE_S_PER_STEP / step_s, 2),
             # XLA:CPU mallocs its temporaries at every call; glibc maps large blocks afresh, so
             # each step faults its temporaries in again (docs/performance.md)
             f"{prefix}minor_page_faults_per_step": int(np.median([f for f, _ in os_costs[variant][1:]])),

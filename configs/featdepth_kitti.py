@@ -7,7 +7,8 @@ Variants:
                   on the greyscale cameras as the authors' cfg_odom_fm.py
   ablations of SPEC §7 (MS):
   :ms_ph_smooth   photometric + first and second order smoothness, no feature-metric term
-  :ms_ph_fm       photometric + feature-metric, no smoothness
+  :ms_ph_fm       photometric + feature-metric: the paper's row keeps the smoothness, so this is
+                  the objective of :ms (the row reads 0.099 as :ms does)
   :ms_ph          photometric alone
 FeatureNet is pre-trained with configs/autoencoder_kitti.py and frozen (pass its run folder as
 --config.train.feature_init=runs/autoencoder); ``:joint`` suffixes (e.g. ``:ms_joint``) train it jointly.
@@ -77,7 +78,10 @@ def get_config(variant: str | None = None):
     elif variant == "ms_ph_smooth":
         c.loss.use_feature_metric = False
     elif variant == "ms_ph_fm":
-        c.loss.smoothness = "none"
+        # The paper's "L_ph + L_fm" row is trained with the smoothness term (its ablation varies
+        # only the smoothness orders and the feature-metric term); dropping it here would compare
+        # against a model nobody reported.
+        pass
     elif variant == "ms_ph":
         c.loss.use_feature_metric = False
         c.loss.smoothness = "none"

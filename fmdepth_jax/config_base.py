@@ -67,6 +67,10 @@ def base_config() -> ml_collections.ConfigDict:
     m.feature_layers = 50
     m.depth_decoder = "featdepth"  # featdepth | monodepth2
     m.dtype = "float32"  # float32 | bfloat16 (compute dtype of DepthNet; params stay float32)
+    # PoseNet in training: "stacked" runs every frame pair in one call (BatchNorm statistics over
+    # all pairs of the batch, one compiled pass); "separate" runs one call per pair as the authors
+    # do (statistics of each pair's batch, running statistics updated once per pair).
+    m.pose_pairs = "stacked"
     m.depth_kwargs = ml_collections.ConfigDict()
     m.pose_kwargs = ml_collections.ConfigDict()
     m.feature_kwargs = ml_collections.ConfigDict()
@@ -83,6 +87,10 @@ def base_config() -> ml_collections.ConfigDict:
     l.ssim_weight = 0.85
     l.dis_weight = 1e-3  # alpha of L_dis (FeatureNet)
     l.cvt_weight = 1e-3  # beta of L_cvt (FeatureNet)
+    # Joint mode only: let the feature-metric term's gradient reach FeatureNet, as the authors'
+    # mono_fm_joint does. Off by default: that gradient rewards flat features (a constant phi makes
+    # L_fm zero), the opposite of what L_dis asks.
+    l.fm_trains_featurenet = False
 
     c.train = t = ml_collections.ConfigDict()
     t.num_steps = 1000
@@ -216,9 +224,13 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
     for field, allowed in (("data.intrinsics", ("fixed", "calibrated")), ("data.cameras", ("auto", "color", "gray")),
                            ("eval.ground_truth", ("velodyne", "improved")),
                            ("eval.odometry_alignment", ("least_squares", "umeyama")),
-                           ("eval.refine_mode", ("sample", "split"))):
+                           ("eval.refine_mode", ("sample", "split")),
+                           ("model.pose_pairs", ("stacked", "separate"))):
         if _get(config, field) not in allowed:
             problems.append(f"{field}={_get(config, field)!r}: must be one of {', '.join(allowed)}")
+    if config.loss.get("fm_trains_featurenet") and config.train.feature_mode != "joint":
+        problems.append(f"loss.fm_trains_featurenet=True: only train.feature_mode='joint' trains FeatureNet "
+                        f"alongside the feature-metric term (this config has {config.train.feature_mode!r})")
     if config.data.name == "synthetic":
         for field in ("data.num_train", "data.num_test"):
             integer(field, 1)

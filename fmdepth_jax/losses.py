@@ -308,8 +308,23 @@ def _weighted_terms(d_map: Sequence[jax.Array], d_img: Sequence[jax.Array], edge
         if dm.size == 0:
             continue
         weight = jnp.exp(-edge_coef * jnp.abs(di).mean(axis=-1, keepdims=True))
-        total = total + jnp.mean(jnp.abs(dm) * weight)
+        total = total + jnp.mean(abs_zero_subgradient(dm) * weight)
     return total
+
+
+def abs_zero_subgradient(x: jax.Array) -> jax.Array:
+    """|x| whose gradient is sign(x): 0 at x = 0, as torch's ``abs`` (JAX's ``abs`` gives 1 there).
+
+    The choice matters for L_dis / L_cvt: a quarter to two fifths of the differences of ReLU
+    features are exactly 0, and with JAX's subgradient each of them would push L_dis's
+    (negative-weighted) term in one direction.
+
+    Args:
+      x: any shape.
+    Returns:
+      |x|, same shape.
+    """
+    return x * jax.lax.stop_gradient(jnp.sign(x))
 
 
 def mean_normalize(disp: jax.Array) -> jax.Array:
@@ -448,13 +463,21 @@ def reconstruction_loss(
     *,
     ssim_weight: float = 0.85,
     use_robust_l1: bool = True,
+    cascade: bool = True,
 ) -> jax.Array:
     """L_rec = sum_s mean(pe(I_rec_s, I_s)) / n, targets bilinearly downsampled (half-pixel).
+
+    ``cascade`` resizes each scale's target from the previous (finer) one, as the authors'
+    FeatureNet pre-training does (``mono_autoencoder/net.py`` reassigns its target inside the scale
+    loop): with exact halvings that is a 2x2, 4x4, 8x8 box mean. ``cascade=False`` resizes every
+    target straight from ``image`` (their joint model, ``mono_fm_joint``), which at H/4 and H/8
+    averages only the middle 2x2 pixels of each cell.
 
     Args:
       reconstructions: n (4) maps [B,h_s,w_s,3], finest first.
       image: [B,H,W,3] the un-augmented input image.
       ssim_weight, use_robust_l1: see ``photometric_error``.
+      cascade: targets resized scale by scale (True) or each from ``image`` (False).
     Returns:
       [] scalar.
     """
@@ -462,9 +485,10 @@ def reconstruction_loss(
     if n == 0:
         raise ValueError("reconstruction_loss needs at least one reconstruction")
     total = jnp.zeros((), image.dtype)
+    target = image
     for rec in reconstructions:
         if rec.ndim != 4 or rec.shape[0] != image.shape[0] or rec.shape[-1] != image.shape[-1]:
             raise ValueError(f"reconstruction of shape {rec.shape} does not match image {image.shape} in batch/channels")
-        target = bilinear_resize(image, rec.shape[1], rec.shape[2])
+        target = bilinear_resize(target if cascade else image, rec.shape[1], rec.shape[2])
         total = total + photometric_error(rec, target, ssim_weight, use_robust_l1).mean() / n
     return total

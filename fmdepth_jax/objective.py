@@ -55,6 +55,8 @@ class ObjectiveConfig:
       alpha: weight of L_dis in the FeatureNet loss (1e-3).
       beta: weight of L_cvt in the FeatureNet loss (1e-3).
       rec_weight: weight of L_rec in the FeatureNet loss (1).
+      rec_targets: "cascade" (each reconstruction target resized from the previous scale's, the
+        authors' FeatureNet pre-training) or "direct" (each from the full image, their joint model).
     """
 
     num_scales: int = 4
@@ -74,12 +76,15 @@ class ObjectiveConfig:
     alpha: float = 1e-3
     beta: float = 1e-3
     rec_weight: float = 1.0
+    rec_targets: str = "cascade"
 
     def __post_init__(self):
         if self.smoothness not in _SMOOTHNESS_VARIANTS:
             raise ValueError(
                 f"ObjectiveConfig.smoothness must be one of {_SMOOTHNESS_VARIANTS}, got {self.smoothness!r}"
             )
+        if self.rec_targets not in ("cascade", "direct"):
+            raise ValueError(f"ObjectiveConfig.rec_targets must be 'cascade' or 'direct', got {self.rec_targets!r}")
         if self.num_scales < 1:
             raise ValueError(f"ObjectiveConfig.num_scales must be >= 1, got {self.num_scales}")
         if not 0.0 <= self.ssim_weight <= 1.0:
@@ -338,7 +343,8 @@ def autoencoder_objective(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """FeatureNet training loss (SPEC §3): w_rec L_rec + L_dis + L_cvt.
 
-    L_rec = sum_s mean(pe(I_rec_s, I_s)) / 4 with bilinearly downsampled targets; over the
+    L_rec = sum_s mean(pe(I_rec_s, I_s)) / 4 with bilinearly downsampled targets (resized scale by
+    scale or each from the image: ``config.rec_targets``); over the
     encoder features f_i (i = 0..4): (-alpha D1(f_i) + beta D2(f_i)) / (2^i * 5), with edge weights
     exp(-mean_c |d I|) from the image area-downsampled to each feature's size (the reference's
     ``F.interpolate(mode="area")``).
@@ -347,7 +353,7 @@ def autoencoder_objective(
       reconstructions: 4 maps [B,h,w,3] finest first (H, H/2, H/4, H/8).
       image: [B,H,W,3] un-augmented input image in [0,1].
       features: 5 encoder maps [B,h_i,w_i,C_i], finest first.
-      config: ObjectiveConfig (uses ssim_weight, use_robust_l1, alpha, beta, rec_weight).
+      config: ObjectiveConfig (uses ssim_weight, use_robust_l1, alpha, beta, rec_weight, rec_targets).
     Returns:
       (total [], terms) with contributions ``rec`` (w_rec L_rec), ``dis`` (<= 0) and ``cvt`` (>= 0)
       that sum to ``total``.
@@ -364,7 +370,8 @@ def autoencoder_objective(
                 f"autoencoder_objective: features[{i}] must be [B={image.shape[0]},h,w,C], got shape {f.shape}"
             )
     rec = config.rec_weight * losses.reconstruction_loss(
-        reconstructions, image, ssim_weight=config.ssim_weight, use_robust_l1=config.use_robust_l1
+        reconstructions, image, ssim_weight=config.ssim_weight, use_robust_l1=config.use_robust_l1,
+        cascade=config.rec_targets == "cascade",
     )
     dis, cvt = losses.feature_regularization(features, image, alpha=config.alpha, beta=config.beta)
     total = rec + dis + cvt

@@ -32,6 +32,8 @@ class Networks:
     frame_ids: tuple
     objective_config: objective.ObjectiveConfig
     feature_mode: str  # "frozen" | "joint" | "autoencoder" (FeatureNet pre-training alone)
+    pose_pairs_separate: bool = False  # one PoseNet call per pair (the authors' BatchNorm statistics)
+    fm_trains_featurenet: bool = False  # the feature-metric gradient reaches FeatureNet (joint mode)
 
     @property
     def temporal_ids(self) -> tuple[int, ...]:
@@ -69,8 +71,13 @@ def build_networks(config: ml_collections.ConfigDict) -> Networks:
         stereo=stereo,
         alpha=float(loss.dis_weight),
         beta=float(loss.cvt_weight),
+        # As the authors: their FeatureNet pre-training resizes each reconstruction target from the
+        # previous scale's, their joint model each from the full image.
+        rec_targets="direct" if config.train.feature_mode == "joint" else "cascade",
     )
-    return Networks(depth, pose, feature, frame_ids, obj, config.train.feature_mode)
+    return Networks(depth, pose, feature, frame_ids, obj, config.train.feature_mode,
+                    pose_pairs_separate=model.get("pose_pairs", "stacked") == "separate",
+                    fm_trains_featurenet=bool(loss.get("fm_trains_featurenet", False)))
 
 
 def init_variables(nets: Networks, rng: jax.Array, height: int, width: int,
@@ -114,29 +121,36 @@ def predict_poses(nets: Networks, params: dict, batch_stats: dict, pose_images: 
       (T [B,S_t,4,4] mapping target-camera points into each temporal source, new pose batch stats).
     The pose net always sees a pair in temporal order (earlier, later); for a source before the
     target its output maps source->target and is inverted (SPEC §1). All pairs go through the net
-    in one call (stacked along the batch axis), so they share one set of batch statistics.
+    in one call (stacked along the batch axis), so they share one set of batch statistics; with
+    ``nets.pose_pairs_separate`` (training only) each pair is its own call, as in the authors'
+    ``predict_poses``, and the running statistics are updated once per pair, in frame order.
     """
-    batch = pose_images.shape[0]
     pairs, inverts = [], []
     for f in nets.temporal_ids:
         source = pose_images[:, nets.frame_ids.index(f)]
         target = pose_images[:, 0]
         pairs.append(jnp.concatenate([source, target] if f < 0 else [target, source], axis=-1))
         inverts.append(f < 0)
-    stacked = jnp.concatenate(pairs, axis=0)
-    variables = {"params": params["pose"], "batch_stats": batch_stats["pose"]}
-    if train:
-        (axis_angle, translation), updates = nets.pose.apply(
-            variables, stacked, train=True, mutable=["batch_stats"])
-        new_stats = updates["batch_stats"]
-    else:
-        axis_angle, translation = nets.pose.apply(variables, stacked, train=False)
-        new_stats = batch_stats["pose"]
+    calls = [[p] for p in pairs] if train and nets.pose_pairs_separate else [pairs]
+    stats = batch_stats["pose"]
+    outputs = []
+    for call in calls:
+        variables = {"params": params["pose"], "batch_stats": stats}
+        stacked = jnp.concatenate(call, axis=0)
+        if train:
+            out, updates = nets.pose.apply(variables, stacked, train=True, mutable=["batch_stats"])
+            stats = updates["batch_stats"]
+        else:
+            out = nets.pose.apply(variables, stacked, train=False)
+        outputs.append(out)
+    axis_angle = jnp.concatenate([o[0] for o in outputs], axis=0)
+    translation = jnp.concatenate([o[1] for o in outputs], axis=0)
+    batch = pose_images.shape[0]
     transforms = []
     for i, invert in enumerate(inverts):
         sl = slice(i * batch, (i + 1) * batch)
         transforms.append(geometry.pose_to_matrix(axis_angle[sl], translation[sl], invert=invert))
-    return jnp.stack(transforms, axis=1), new_stats
+    return jnp.stack(transforms, axis=1), stats
 
 
 def feature_maps(nets: Networks, params: dict, batch_stats: dict, images: jax.Array) -> jax.Array:
@@ -175,9 +189,10 @@ def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batc
     phi_target = phi_sources = None
     if nets.objective_config.use_feature_metric:
         # The feature-metric term trains depth and pose only: FeatureNet learns from its own losses
-        # (joint mode) or not at all (frozen), never from the term it defines.
-        frozen_params = jax.lax.stop_gradient(params)
-        phi = feature_maps(nets, frozen_params, batch_stats, images)
+        # (joint mode) or not at all (frozen), never from the term it defines, unless
+        # loss.fm_trains_featurenet asks for the authors' joint model.
+        phi_params = params if nets.fm_trains_featurenet else jax.lax.stop_gradient(params)
+        phi = feature_maps(nets, phi_params, batch_stats, images)
         phi_target, phi_sources = phi[:, 0], phi[:, 1:]
     total, terms = objective.featdepth_objective(
         disparities, images[:, 0], images[:, 1:], transforms, batch["K"], phi_target, phi_sources,
@@ -204,8 +219,13 @@ def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batc
 
 def _autoencoder_batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batch, *,
                                  train: bool) -> tuple[jax.Array, tuple[dict, dict]]:
-    """FeatureNet pre-training (SPEC §3, single view): L_rec + L_dis + L_cvt on every frame."""
-    images = batch["images_aug"]
+    """FeatureNet pre-training (SPEC §3, single view): L_rec + L_dis + L_cvt on every frame.
+
+    The auto-encoder sees and reconstructs the un-jittered frames (flipped with the sample), as the
+    authors' ``mono_autoencoder`` does with ``("color", 0, 0)``: its features are then those of the
+    images that the feature-metric term compares.
+    """
+    images = batch["images"]
     b, f, h, w, c = images.shape
     # Each frame of a sample is an independent training image for the auto-encoder.
     flat = images.reshape(b * f, h, w, c)

@@ -9,9 +9,9 @@ features, pose vectors) to rtol 1e-4, in eval mode and in train mode.
 Train mode: BatchNorm uses batch statistics in both frameworks; dropout (only in the FeatDepth
 depth decoder) is disabled on both sides, p=0 in torch and nn.Dropout intercepted to the identity
 in Flax, so the whole DepthNet is still the module under test. Updated running statistics are
-compared too: means directly against torch; variances against torch's update rewritten for the
-biased batch variance that flax uses (torch: 0.9 v + 0.1 * unbiased, flax: 0.9 v + 0.1 * biased;
-the factor n/(n-1) is large at these tiny sizes, n = 8 values per channel in layer4).
+compared directly against torch's, variances included (both average the unbiased batch variance,
+0.9 v + 0.1 * s2 * n/(n-1); the factor is large at these tiny sizes, n = 8 values per channel in
+layer4, so a biased update would fail).
 
 Tests that need torch skip without it; the .safetensors / .npz tests do not need it.
 """
@@ -118,18 +118,9 @@ def torch_train_run(R, model, run):
     return box["out"], trained.state_dict(), counts
 
 
-def flax_expected_running_stats(old_sd, new_sd, counts):
-    """torch's updated state dict with running_var rewritten to flax's rule (biased batch variance).
-
-    torch: v' = 0.9 v + 0.1 * s2 * n/(n-1)  =>  flax: 0.9 v + 0.1 * s2 = 0.9 v + (v' - 0.9 v) (n-1)/n.
-    """
-    out = {k: v.detach().numpy().copy() for k, v in new_sd.items()}
-    for name, n in counts.items():
-        key = f"{name}.running_var"
-        old = old_sd[key].detach().numpy().astype(np.float64)
-        new = new_sd[key].detach().numpy().astype(np.float64)
-        out[key] = (0.9 * old + (new - 0.9 * old) * (n - 1) / n).astype(np.float32)
-    return out
+def torch_running_stats(new_sd):
+    """torch's updated state dict as numpy arrays."""
+    return {k: v.detach().numpy().copy() for k, v in new_sd.items()}
 
 
 def numpy_sd(module):
@@ -226,7 +217,7 @@ def test_featdepth_depthnet_matches_reference_in_train_mode(R, featdepth18, feat
         assert_close(o, R.to_nhwc(r), f"train-mode disparity scale {s}")
     assert len([k for k in counts if k.startswith("DepthEncoder.")]) == 20  # every BN of the ResNet-18 ran
     expected = C.featdepth_checkpoint_to_flax(
-        flax_expected_running_stats(featdepth18.state_dict(), new_sd, counts))["depth"]["batch_stats"]
+        torch_running_stats(new_sd))["depth"]["batch_stats"]
     assert_trees_close(new_stats, expected, "updated batch_stats")
     # ... and the statistics did move (the check above is not comparing the old values).
     old = flat(featdepth18_vars["depth"]["batch_stats"])
@@ -250,7 +241,7 @@ def test_pose_net_matches_reference_in_eval_and_train_mode(R, featdepth18, featd
     for name, o, r in zip(("axis_angle", "translation"), out, ref):
         assert_close(o, r.numpy(), f"train {name}")
     expected = C.featdepth_checkpoint_to_flax(
-        flax_expected_running_stats(featdepth18.state_dict(), new_sd, counts))["pose"]["batch_stats"]
+        torch_running_stats(new_sd))["pose"]["batch_stats"]
     assert_trees_close(new_stats, expected, "pose updated batch_stats")
 
 
@@ -294,7 +285,7 @@ def test_monodepth2_decoder_matches_reference_in_train_mode(R, monodepth2_18, im
     for s, (o, r) in enumerate(zip(out, ref)):
         assert_close(o, R.to_nhwc(r), f"train-mode monodepth2 disparity scale {s}")
     expected = C.featdepth_checkpoint_to_flax(
-        flax_expected_running_stats(ref_model.state_dict(), new_sd, counts))["depth"]["batch_stats"]
+        torch_running_stats(new_sd))["depth"]["batch_stats"]
     assert_trees_close(new_stats, expected, "monodepth2 updated batch_stats")
 
 
@@ -328,7 +319,7 @@ def test_feature_net_matches_reference_autoencoder_in_train_mode(R, autoencoder1
     out, new_stats = flax_apply(FeatureNet(num_layers=18), variables, images, train=True)
     _check_autoencoder(R, out, ref)
     expected = C.autoencoder_checkpoint_to_flax(
-        flax_expected_running_stats(autoencoder18.state_dict(), new_sd, counts))["batch_stats"]
+        torch_running_stats(new_sd))["batch_stats"]
     assert_trees_close(new_stats, expected, "auto-encoder updated batch_stats")
 
 
@@ -366,8 +357,11 @@ def test_resnet50_featdepth_depthnet_matches_reference_eval_and_train(R, images)
     for s, (o, r) in enumerate(zip(out, ref)):
         assert_close(o, R.to_nhwc(r), f"train-mode ResNet-50 disparity scale {s}")
     expected = C.featdepth_checkpoint_to_flax(
-        flax_expected_running_stats(ref_model.state_dict(), new_sd, counts))["depth"]["batch_stats"]
-    assert_trees_close(new_stats, expected, "ResNet-50 updated batch_stats")
+        torch_running_stats(new_sd))["depth"]["batch_stats"]
+    # 3e-4: the batch variance is E[x^2] - mean^2 in float32 (flax's formula), whose relative error
+    # grows as mean^2 / variance, large for a few of layer4's 2048 channels; the biased update that
+    # this guards against is 1/7 off there in the batch's share (8 values per channel)
+    assert_trees_close(new_stats, expected, "ResNet-50 updated batch_stats", rtol=3e-4)
 
 
 # ------------------------------------------------------------------------------------------------

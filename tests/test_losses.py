@@ -16,7 +16,7 @@ from fmdepth_jax import losses
 
 B, H, W, C = 2, 16, 48, 3
 
-_STATIC = {"orders", "edge_coef", "normalize", "ssim_weight", "use_robust_l1", "alpha", "beta", "height", "width"}
+_STATIC = {"orders", "edge_coef", "normalize", "ssim_weight", "use_robust_l1", "alpha", "beta", "height", "width", "cascade"}
 
 
 class _Jitted:
@@ -336,11 +336,42 @@ def test_reconstruction_loss_perfect_and_imperfect(images):
         rows = 0.5 * (img[:, lo::f] + img[:, lo + 1 :: f])
         return 0.5 * (rows[:, :, lo::f] + rows[:, :, lo + 1 :: f])
 
-    recs = [x] + [half_pixel_bilinear_even_factor(x, 2**s) for s in (1, 2, 3)]
-    # Perfect reconstructions: SSIM loss 0, robust L1 = 1e-3 -> 0.15e-3 per scale, averaged.
-    assert float(L.reconstruction_loss(recs, x)) == pytest.approx(0.15e-3, rel=1e-3)
-    worse = [r * 0.7 for r in recs]
+    def box_mean(img, f):
+        # halving f/2 times, each a 2x2 mean, averages the whole f x f cell
+        b, h, w, c = img.shape
+        return img.reshape(b, h // f, f, w // f, f, c).mean(axis=(2, 4))
+
+    # Perfect reconstructions: SSIM loss 0, robust L1 = 1e-3 -> 0.15e-3 per scale, averaged (to
+    # 1e-6: float32 SSIM of equal maps is 1 only up to the cancellation in E[x^2] - mu^2).
+    perfect = pytest.approx(0.15e-3, abs=1e-6)
+    # cascade (the authors' FeatureNet pre-training): each target halved from the previous one
+    cascade = [x] + [box_mean(x, 2**s) for s in (1, 2, 3)]
+    assert float(L.reconstruction_loss(cascade, x)) == perfect
+    worse = [r * 0.7 for r in cascade]
     assert float(L.reconstruction_loss(worse, x)) > 10 * 0.15e-3
+    # direct (their joint model): each target sampled straight from the full image
+    direct = [x] + [half_pixel_bilinear_even_factor(x, 2**s) for s in (1, 2, 3)]
+    assert float(L.reconstruction_loss(direct, x, cascade=False)) == perfect
+    # the two differ from H/4 on (at H/2 both are the 2x2 mean)
+    assert float(L.reconstruction_loss(direct, x)) > 2 * 0.15e-3
+    assert float(L.reconstruction_loss(cascade[:2], x, cascade=False)) == perfect
+
+
+def test_abs_zero_subgradient_has_torchs_gradient():
+    x = jnp.array([-2.0, -0.5, 0.0, 0.0, 0.5, 3.0])
+    np.testing.assert_array_equal(losses.abs_zero_subgradient(x), np.abs(np.asarray(x)))
+    g = jax.grad(lambda v: losses.abs_zero_subgradient(v).sum())(x)
+    np.testing.assert_array_equal(g, [-1, -1, 0, 0, 1, 1])  # torch.abs: sign(x), 0 at 0
+    assert float(jax.grad(jnp.abs)(0.0)) == 1.0  # why the function exists
+
+
+def test_smoothness_gradient_is_zero_on_flat_features():
+    """A feature map with equal neighbours (a ReLU's zeros) gets no gradient from L_dis / L_cvt."""
+    img = jnp.asarray(np.random.default_rng(3).uniform(size=(1, 8, 8, 3)), jnp.float32)
+    flat = jnp.zeros((1, 8, 8, 2))
+    for fn in (losses.discriminative_loss, losses.convergent_loss):
+        g = jax.grad(lambda f: fn(f, img))(flat)
+        np.testing.assert_array_equal(g, np.zeros_like(g))
 
 
 # ---------------------------------------------------------------- gradients

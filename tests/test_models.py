@@ -238,7 +238,9 @@ def test_train_mode_batchnorm_uses_batch_statistics_and_momentum_0_1(tiny_encode
     np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-3, atol=1e-4)
     new = updates["batch_stats"]["bn1"]
     np.testing.assert_allclose(new["mean"], 0.9 * np.asarray(old["mean"]) + 0.1 * mu, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(new["var"], 0.9 * np.asarray(old["var"]) + 0.1 * var, rtol=1e-4, atol=1e-6)
+    # torch's running average takes the unbiased variance
+    unbiased = y.var(axis=(0, 1, 2), ddof=1)
+    np.testing.assert_allclose(new["var"], 0.9 * np.asarray(old["var"]) + 0.1 * unbiased, rtol=1e-4, atol=1e-6)
 
 
 def test_crp_block_matches_numpy():

@@ -61,9 +61,21 @@ def test_forward_stats_and_gradients_match_flax(use_running_average):
         return value, y, updates, grads
 
     got, want = run(ours), run(ref)
+    if not use_running_average:
+        # the running variance averages the unbiased batch variance, as torch (flax: the biased one)
+        np.testing.assert_allclose(got[2]["batch_stats"]["var"], _torch_running_var(variables, x), rtol=1e-5)
+        want[2]["batch_stats"]["var"] = got[2]["batch_stats"]["var"]
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6), got, want)
     if use_running_average:  # no update of the running statistics
         jax.tree.map(np.testing.assert_array_equal, got[2]["batch_stats"], variables["batch_stats"])
+
+
+def _torch_running_var(variables, x, momentum=0.9):
+    """torch's BatchNorm2d update of the running variance, worked in float64: the batch variance
+    with Bessel's correction (n - 1 in the denominator)."""
+    flat = np.asarray(x, np.float64).reshape(-1, x.shape[-1])
+    old = np.asarray(variables["batch_stats"]["var"], np.float64)
+    return momentum * old + (1 - momentum) * flat.var(axis=0, ddof=1)
 
 
 def test_matches_flax_under_vmap_with_per_sample_parameters():
@@ -93,6 +105,9 @@ def test_bfloat16_inputs_keep_their_dtype_and_float32_statistics():
         variables, xb, use_running_average=False, mutable=["batch_stats"])
     assert y.dtype == jnp.bfloat16 and updates["batch_stats"]["mean"].dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(y, np.float32), np.asarray(y_ref, np.float32), atol=0.05)
+    np.testing.assert_allclose(updates["batch_stats"]["var"], _torch_running_var(variables, xb.astype(jnp.float32)),
+                               rtol=1e-5)
+    updates_ref["batch_stats"]["var"] = updates["batch_stats"]["var"]
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6), updates, updates_ref)
 
 

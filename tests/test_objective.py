@@ -335,7 +335,8 @@ def test_autoencoder_objective_terms(scene):
         rows = 0.5 * (im[:, lo::f] + im[:, lo + 1 :: f])
         perfect.append(0.5 * (rows[:, :, lo::f] + rows[:, :, lo + 1 :: f]))
     perfect = tuple(jnp.asarray(p, jnp.float32) for p in perfect)
-    cfg = ObjectiveConfig(alpha=2e-3, beta=3e-3, rec_weight=2.0)
+    # targets sampled straight from the image: the joint model's rule (the cascade: test_losses)
+    cfg = ObjectiveConfig(alpha=2e-3, beta=3e-3, rec_weight=2.0, rec_targets="direct")
     f = jax.jit(autoencoder_objective, static_argnames="config")
     total, terms = f(perfect, image, feats, config=cfg)
     assert float(terms["rec"]) == pytest.approx(2.0 * 0.15e-3, rel=1e-3)  # SSIM 0, rho = 1e-3

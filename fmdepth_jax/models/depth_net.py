@@ -136,6 +136,8 @@ class DepthNet(nn.Module):
       width, stage_sizes: encoder size knobs (see ResNetEncoder), for test-sized nets.
       decoder_channels: FeatDepth bottleneck width (default 256) or Monodepth2 channel tuple
         (default (16, 32, 64, 128, 256)).
+      dropout_rate: the FeatDepth decoder's dropout on f3 and f4 in training (0.5; 0 turns it off,
+        e.g. to compare training-mode outputs with another implementation).
 
     __call__(images [B,H,W,3] in [0,1], train) -> tuple of 4 sigmoid disparities [B,h,w,1], finest
     first. H and W must be multiples of 32 and >= 64 (the first decoder conv reflection-pads the
@@ -149,6 +151,7 @@ class DepthNet(nn.Module):
     width: int = 64
     stage_sizes: Sequence[int] | None = None
     decoder_channels: int | Sequence[int] | None = None
+    dropout_rate: float = 0.5
 
     @nn.compact
     def __call__(self, images: jax.Array, train: bool = False) -> tuple[jax.Array, ...]:
@@ -162,7 +165,7 @@ class DepthNet(nn.Module):
         features = encoder(images, train)
         if self.decoder == "featdepth":
             bottleneck = 256 if self.decoder_channels is None else int(self.decoder_channels)
-            dec = FeatDepthDecoder(bottleneck, dtype=self.dtype, name="decoder")
+            dec = FeatDepthDecoder(bottleneck, dropout_rate=self.dropout_rate, dtype=self.dtype, name="decoder")
         else:
             channels = (16, 32, 64, 128, 256) if self.decoder_channels is None else tuple(self.decoder_channels)
             if len(channels) != 5:

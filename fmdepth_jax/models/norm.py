@@ -93,7 +93,7 @@ class BatchNorm(nn.Module):
     """``flax.linen.BatchNorm`` over the last axis (module docstring); x [..., C] -> same shape.
 
     momentum: running average ``ra = momentum * ra + (1 - momentum) * batch`` (flax's convention:
-    torch's 0.1 is 0.9 here). use_running_average: normalise with the running statistics (no
+    torch's 0.1 is 0.9 here); the variance averaged is the unbiased one, as torch's. use_running_average: normalise with the running statistics (no
     update) instead of the batch's.
     """
 
@@ -115,7 +115,10 @@ class BatchNorm(nn.Module):
             mean, var = batch_moments(x)
             if not self.is_initializing():
                 ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
-                ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+                # torch keeps the unbiased variance (n / (n - 1)) in its running average
+                n = x.size // features
+                unbiased = var * (n / max(n - 1, 1))
+                ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * unbiased
         dtype = self.dtype or jnp.result_type(x, scale)
         # plain ops inside conv.xla_convolutions(): forward-mode autodiff passes there
         apply = normalize if conv.fast_paths_enabled() else shift_scale
