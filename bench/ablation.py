@@ -4,8 +4,9 @@ Every setting trains ``configs/synthetic.py`` (MS, FeatureNet joint) with the sa
 same seeds and is evaluated on the same 64 synthetic test images; only the loss switches differ:
 
 - ``ph_smooth``: photometric + first- and second-order smoothness, no feature-metric term;
-- ``ph_fm``:     photometric + feature-metric, no smoothness;
-- ``full``:      photometric + feature-metric + smoothness, FeatureNet with L_rec + L_dis + L_cvt;
+- ``full``:      photometric + feature-metric + smoothness, FeatureNet with L_rec + L_dis + L_cvt; also
+  the paper's "L_ph + L_fm" row, which keeps the smoothness term (docs/fidelity.md);
+- ``ph_fm_no_smoothness``: photometric + feature-metric without smoothness (not a row of the paper);
 - ``rec``, ``rec_dis``, ``rec_cvt``: ``full`` with FeatureNet trained on L_rec alone, L_rec + L_dis,
   L_rec + L_cvt (the paper's FeatureNet loss ablation; ``full`` is its "all" row).
 
@@ -37,7 +38,7 @@ from fmdepth_jax import config_base, experiment  # noqa: E402
 # Loss overrides of each setting, applied to configs/synthetic.py.
 SETTINGS = {
     "ph_smooth": {"loss.use_feature_metric": False},
-    "ph_fm": {"loss.smoothness": "none"},
+    "ph_fm_no_smoothness": {"loss.smoothness": "none"},
     "full": {},
     "rec": {"loss.dis_weight": 0.0, "loss.cvt_weight": 0.0},
     "rec_dis": {"loss.cvt_weight": 0.0},

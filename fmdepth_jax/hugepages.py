@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import sys
 
 TUNABLE = "glibc.malloc.hugetlb=1"
@@ -70,8 +71,10 @@ def unavailable_reason() -> str | None:
 
 def reexec_with_huge_pages() -> None:
     """Restarts this script with glibc's huge-page tunable, or returns at once (module docstring)."""
-    if (os.environ.get(ENV_SWITCH, "") == "0" or os.environ.get(_ENV_DONE) or active()
-            or unavailable_reason() is not None):
+    if os.environ.get(_ENV_DONE):
+        _deliver_held_signals()
+        return
+    if os.environ.get(ENV_SWITCH, "") == "0" or active() or unavailable_reason() is not None:
         return
     if sys.argv[0] in ("", "-"):  # interactive or read from stdin: nothing to start again
         return
@@ -80,4 +83,25 @@ def reexec_with_huge_pages() -> None:
     os.environ[_ENV_DONE] = "1"
     sys.stdout.flush()
     sys.stderr.flush()
-    os.execv(sys.executable, [sys.executable] + list(sys.orig_argv[1:]))
+    # A Ctrl-C or SIGTERM that lands during the exec would be lost (the handler that saw it is
+    # replaced); blocked, it stays pending across the exec and reaches the new process when
+    # ``_deliver_held_signals`` unblocks it there.
+    signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+    try:
+        os.execv(sys.executable, [sys.executable] + list(sys.orig_argv[1:]))
+    except OSError:
+        _deliver_held_signals()
+        raise
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def _deliver_held_signals() -> None:
+    """Unblocks the stop signals held across the exec; a Ctrl-C that waited there ends the run as
+    the entry points report one (one line, exit status 130)."""
+    try:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    except KeyboardInterrupt:
+        print("error: interrupted (Ctrl-C)", file=sys.stderr, flush=True)
+        sys.exit(128 + signal.SIGINT)

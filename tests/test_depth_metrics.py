@@ -13,6 +13,7 @@ from fmdepth_jax.evaluation import (
     garg_crop_mask,
     resize_disparity_to_gt,
 )
+from fmdepth_jax.evaluation import depth
 
 # A 2x3 pair, crop=None, no scaling. The pixel with gt = 0 is invalid; the 5 valid pixels are
 #   gt  pred  |g-p|/g   (g-p)^2/g  (g-p)^2  max(g/p, p/g)
@@ -206,3 +207,16 @@ def test_format_depth_table_layout():
     assert lines[3] == "| ours | 0.360 | 1.580 | 3.715 | 0.445 | 0.400 | 0.600 | 0.800 |"
     with pytest.raises(KeyError, match="a3"):
         format_depth_table({"broken": {"abs_rel": 0.1}})
+
+
+def test_comparison_sentence_states_the_ratios_and_the_verdict():
+    row = lambda a, d: {"abs_rel": a, "a1": d}
+    settings = {"model (median scaling)": row(0.13, 0.82), "constant depth (median scaling)": row(0.52, 0.33),
+                "layout prior (median scaling)": row(0.20, 0.74)}
+    s = depth.comparison_sentence(settings)
+    # 0.13 / 0.52 = 0.25, 0.13 / 0.20 = 0.65
+    assert s == ("abs_rel 0.130: 0.25x the constant map's, 0.65x the layout prior's; δ1 0.820 against "
+                 "0.740 for the layout prior: better than both in abs_rel and δ1.")
+    settings["model (median scaling)"] = row(0.18, 0.70)  # better abs_rel than the prior, worse δ1
+    assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")
+    assert depth.comparison_sentence({"other": row(1, 1)}) is None

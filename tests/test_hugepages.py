@@ -81,3 +81,24 @@ def test_no_reexec_for_stdin_scripts():
     out = subprocess.run([sys.executable, "-"], input=code, env=environ, capture_output=True,
                          text=True, check=True, timeout=60).stdout
     assert out.strip() == "ran once"
+
+
+def test_a_stop_signal_during_the_re_exec_reaches_the_new_process():
+    """A Ctrl-C that lands while the script restarts itself is held across the exec and ends the new
+    process as the entry points report one (it used to be lost: the run went on, exit status 0)."""
+    root = str(ROOT)
+    code = f"""
+import os, signal, sys
+sys.path.insert(0, {root!r})
+from fmdepth_jax import hugepages
+if os.environ.get("FMDEPTH_HUGE_PAGES_REEXECUTED"):
+    hugepages.reexec_with_huge_pages()  # the new process: delivers what was held
+    print("went on")
+    sys.exit(0)
+os.environ["FMDEPTH_HUGE_PAGES_REEXECUTED"] = "1"
+signal.pthread_sigmask(signal.SIG_BLOCK, hugepages._STOP_SIGNALS)  # as reexec_with_huge_pages does
+os.kill(os.getpid(), signal.SIGINT)  # arrives between the block and the exec
+os.execv(sys.executable, [sys.executable, "-c", sys.argv[1], sys.argv[1]])
+"""
+    proc = subprocess.run([sys.executable, "-c", code, code], capture_output=True, text=True, timeout=60)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (130, "", "error: interrupted (Ctrl-C)\n")

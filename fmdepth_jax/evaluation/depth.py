@@ -246,3 +246,30 @@ def format_depth_table(results_by_setting: Mapping[str, Mapping[str, float]], di
         cells = [f"{float(results[name]):.{digits}f}" for name in METRIC_NAMES]
         lines.append(f"| {setting} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def comparison_sentence(results_by_setting: Mapping[str, Mapping[str, float]],
+                        model: str = "model (median scaling)",
+                        baselines: Sequence[tuple[str, str]] = (("constant depth (median scaling)", "the constant map"),
+                                                               ("layout prior (median scaling)", "the layout prior"))
+                        ) -> str | None:
+    """One plain sentence comparing the model's abs_rel and δ1 with the trivial baselines present, e.g.
+    "abs_rel 0.138: 0.28x the constant map's, 0.72x the layout prior's; δ1 0.815 against 0.741
+    for the layout prior: better than both." None when the model's row is missing."""
+    if model not in results_by_setting:
+        return None
+    mine = results_by_setting[model]
+    present = [(key, name) for key, name in baselines if key in results_by_setting]
+    if not present:
+        return f"abs_rel {mine['abs_rel']:.3f}, δ1 {mine['a1']:.3f} (no baseline rows to compare with)."
+    ratios = ", ".join(f"{mine['abs_rel'] / results_by_setting[key]['abs_rel']:.2f}x {name}'s"
+                       for key, name in present)
+    strongest_key, strongest = present[-1]
+    other = results_by_setting[strongest_key]
+    beats = [name for key, name in present if mine["abs_rel"] < results_by_setting[key]["abs_rel"]
+             and mine["a1"] > results_by_setting[key]["a1"]]
+    verdict = ("better than both in abs_rel and δ1" if len(beats) == len(present) == 2
+               else f"better than {' and '.join(beats)} in abs_rel and δ1" if beats
+               else "not better than any baseline in both abs_rel and δ1")
+    return (f"abs_rel {mine['abs_rel']:.3f}: {ratios}; δ1 {mine['a1']:.3f} against "
+            f"{other['a1']:.3f} for {strongest}: {verdict}.")

@@ -303,11 +303,14 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     files = ", ".join(f"{kind}: {count}" for kind, count in truth["files"].items())
     print(f"\nDepth on the test split ({len(gts)} images of {truth['split']}; ground truth: "
           f"{truth['ground_truth']}{f' ({files})' if files else ''})\n{table}", flush=True)
-    abs_model = settings["model (median scaling)"]["abs_rel"]
-    if "constant depth (median scaling)" in settings:
-        ratio = abs_model / settings["constant depth (median scaling)"]["abs_rel"]
-        print(f"abs_rel of the model / constant map: {ratio:.2f}", flush=True)
     _write_pictures(workdir, target_images, preds, gts)
+    sentence = depth_eval.comparison_sentence(settings)
+    if sentence:
+        print(sentence, flush=True)
+    where = f"Depth pictures: {pathlib.Path(workdir) / 'depth_examples.png'}"
+    if (pathlib.Path(workdir) / "tensorboard").is_dir():
+        where += f"; training curves: tensorboard --logdir {pathlib.Path(workdir) / 'tensorboard'}"
+    print(where + ".", flush=True)
     return {"depth": settings, "num_test_images": int(len(gts)), "ground_truth": truth,
             **({"refinement": refinement} if refinement else {}),
             "num_unreadable_skipped": int(test["num_unreadable"])}
