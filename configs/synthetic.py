@@ -1,6 +1,6 @@
 """The built-in default: FeatDepth (MS) on the procedural synthetic street world.
 
-Variants: ``configs/synthetic.py`` (the README's main job, about 10 minutes on a 2-core CPU),
+Variants: ``configs/synthetic.py`` (the README's main job, under 10 minutes on a 2-core CPU),
 ``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (3000 steps at 96x320: 61 minutes
 with the evaluation on a 2-core CPU, 1.07 steps/s unloaded; docs/results.md).
 """
@@ -26,14 +26,20 @@ def get_config(variant: str | None = None):
     c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
     c.train.feature_mode = "joint"
     c.train.batch_size = 4
-    c.train.lr = 2e-4
+    # 1000 steps at a high lr, halved at 60 % and 85 % of the run (epochs of the 4000 training
+    # samples: 1000 steps of 4): abs_rel 0.138-0.164 over three seeds against 0.174-0.215 for 600
+    # steps at a constant 2e-4 (docs/results.md, issue 20).
+    c.train.lr = 1e-3
     c.train.warmup_steps = 100
-    c.train.num_steps = 600
-    c.train.lr_decay_epochs = (1e9,)  # constant after warm-up (a fraction of one epoch here)
+    c.train.num_steps = 1000
+    c.train.lr_decay_epochs = (0.6, 0.85)
     c.train.log_every = 25
-    c.train.val_every = 300
-    c.train.checkpoint_every = 300
-    c.train.image_every = 300
+    # No validation or picture during the run (their compiles and passes are 50 s of a 9-minute
+    # job); the evaluation at the end scores the test world and writes the depth pictures.
+    c.train.val_batches = 0
+    c.train.val_every = 1000
+    c.train.checkpoint_every = 500
+    c.train.image_every = 100_000
     c.eval.batch_size = 16
     c.eval.odometry_sequences = ("0",)  # a 100-frame drive through an unseen street
     variant = variant or ""
@@ -48,6 +54,8 @@ def get_config(variant: str | None = None):
                                   "decoder_channels": (4, 8, 8, 16, 16)}
         c.train.batch_size = 2
         c.train.num_steps = 30
+        c.train.lr = 2e-4
+        c.train.lr_decay_epochs = (1e9,)
         c.train.warmup_steps = 5
         c.train.log_every = 10
         c.train.val_every = 10
@@ -62,6 +70,9 @@ def get_config(variant: str | None = None):
         c.data.pose_height, c.data.pose_width = 96, 320
         c.data.num_train = 20000
         c.train.num_steps = 3000
+        c.train.lr = 2e-4  # the recipe of the measured :full run (docs/results.md)
+        c.train.lr_decay_epochs = (1e9,)
+        c.train.val_batches = 4
         c.train.val_every = 1000
         c.train.checkpoint_every = 1000
         c.train.image_every = 1000

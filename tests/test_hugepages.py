@@ -1,6 +1,7 @@
 """fmdepth_jax.hugepages: parsing, and that the re-executed process really gets huge pages from glibc."""
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -100,5 +101,7 @@ signal.pthread_sigmask(signal.SIG_BLOCK, hugepages._STOP_SIGNALS)  # as reexec_w
 os.kill(os.getpid(), signal.SIGINT)  # arrives between the block and the exec
 os.execv(sys.executable, [sys.executable, "-c", sys.argv[1], sys.argv[1]])
 """
-    proc = subprocess.run([sys.executable, "-c", code, code], capture_output=True, text=True, timeout=60)
+    # as from a shell: pytest-xdist's workers ignore SIGINT, and an ignored signal stays ignored
+    proc = subprocess.run([sys.executable, "-c", code, code], capture_output=True, text=True, timeout=60,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert (proc.returncode, proc.stdout, proc.stderr) == (130, "", "error: interrupted (Ctrl-C)\n")
