@@ -69,6 +69,9 @@ def unavailable_reason() -> str | None:
     return None
 
 
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # held across the re-exec
+
+
 def reexec_with_huge_pages() -> None:
     """Restarts this script with glibc's huge-page tunable, or returns at once (module docstring)."""
     if os.environ.get(_ENV_DONE):
@@ -93,8 +96,6 @@ def reexec_with_huge_pages() -> None:
         _deliver_held_signals()
         raise
 
-
-_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def _deliver_held_signals() -> None:

@@ -25,7 +25,6 @@ from __future__ import annotations
 import importlib
 import os
 import pathlib
-import sys
 import types
 
 import jax
@@ -195,11 +194,6 @@ def _as_flax_tree(model, values):
 
 def _flat(tree):
     return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
-
-
-def _rel(a, b):
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30))
 
 
 def _theirs(loss_dict, name, scale):

@@ -307,9 +307,9 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     sentence = depth_eval.comparison_sentence(settings)
     if sentence:
         print(sentence, flush=True)
-    where = f"Depth pictures: {pathlib.Path(workdir) / 'depth_examples.png'}"
-    if (pathlib.Path(workdir) / "tensorboard").is_dir():
-        where += f"; training curves: tensorboard --logdir {pathlib.Path(workdir) / 'tensorboard'}"
+    where = f"Depth pictures: {workdir / 'depth_examples.png'}"
+    if (workdir / "tensorboard").is_dir():
+        where += f"; training curves: tensorboard --logdir {workdir / 'tensorboard'}"
     print(where + ".", flush=True)
     return {"depth": settings, "num_test_images": int(len(gts)), "ground_truth": truth,
             **({"refinement": refinement} if refinement else {}),
