@@ -14,6 +14,10 @@ output folder receives NAME.npy (float32 depth [H,W]) and NAME_disp.png (colour-
 plus predictions.json saying what the numbers mean: metres (predicted depth x the stereo scale,
 36 by default) for a stereo-trained (MS) model, relative depth of unknown scale otherwise.
 Folders are searched recursively for .png/.jpg/.jpeg; video frames are named VIDEO_000000, ...
+and each video also gets VIDEO_disp.mp4: its frames above their colour-mapped disparity. A model
+trained on own footage (configs/video.py) sees every input cut and fitted as its training frames
+were (data.crop, data.fit: the aspect ratio kept); --native_size maps its depth back onto the
+original frame, 0 where the fitted frame did not reach.
 """
 
 from __future__ import annotations
@@ -27,14 +31,15 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
-from fmdepth_jax import files
+from fmdepth_jax import config_base, files
+from fmdepth_jax.data import video
 from fmdepth_jax.errors import DataError, UsageError
 
 # FFmpeg's own log lines ("moov atom not found") would precede the error that names the file.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
-VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
+IMAGE_EXTENSIONS = video.IMAGE_EXTENSIONS
+VIDEO_EXTENSIONS = video.VIDEO_EXTENSIONS
 
 
 # ----------------------------------------------------------------------------------------------
@@ -84,8 +89,10 @@ def expand_inputs(inputs: Sequence[str]) -> list[tuple[str, pathlib.Path]]:
     return items
 
 
-def iterate_frames(items: Sequence[tuple[str, pathlib.Path]]) -> Iterator[tuple[str, np.ndarray]]:
-    """(name, RGB uint8 [H,W,3]) of every image and video frame; names are made unique."""
+def iterate_frames(items: Sequence[tuple[str, pathlib.Path]], *, with_source: bool = False
+                   ) -> Iterator[tuple[str, np.ndarray]]:
+    """(name, RGB uint8 [H,W,3]) of every image and video frame; names are made unique. With
+    ``with_source``: (name, RGB, (kind, path) of the input it came from)."""
     import cv2
 
     seen: dict[str, int] = {}
@@ -100,7 +107,8 @@ def iterate_frames(items: Sequence[tuple[str, pathlib.Path]]) -> Iterator[tuple[
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise DataError(f"cannot read image {path} (corrupt or not an image)")
-            yield unique(path.stem), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            yield (unique(path.stem), rgb, (kind, path)) if with_source else (unique(path.stem), rgb)
             continue
         cap = cv2.VideoCapture(str(path))
         if not cap.isOpened():
@@ -111,7 +119,8 @@ def iterate_frames(items: Sequence[tuple[str, pathlib.Path]]) -> Iterator[tuple[
                 ok, bgr = cap.read()
                 if not ok:
                     break
-                yield unique(f"{path.stem}_{index:06d}"), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                name, rgb = unique(f"{path.stem}_{index:06d}"), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                yield (name, rgb, (kind, path)) if with_source else (name, rgb)
                 index += 1
         finally:
             cap.release()
@@ -147,15 +156,23 @@ def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = Tru
     return total
 
 
-def _resize_rgb(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
-    """uint8 [h,w,3] -> float32 [height,width,3] in [0,1], as the data pipeline resizes."""
+def _resize_rgb(rgb: np.ndarray, height: int, width: int, data=None) -> np.ndarray:
+    """uint8 [h,w,3] -> float32 [height,width,3] in [0,1], as the data pipeline resizes (a video
+    config's ``data`` block: cut and fitted as its training frames were, aspect ratio kept)."""
     import cv2
 
     from fmdepth_jax.data import pipeline
 
+    if data is not None and data.name == "video":
+        return video.apply_geometry(rgb, _video_geometry(rgb.shape[:2], height, width, data)
+                                    ).astype(np.float32) / np.float32(255.0)
     if rgb.shape[:2] != (height, width):
         rgb = cv2.resize(rgb, (width, height), interpolation=pipeline.interpolation_for(rgb.shape[:2], (height, width)))
     return rgb.astype(np.float32) / np.float32(255.0)
+
+
+def _video_geometry(source_hw: tuple[int, int], height: int, width: int, data):
+    return video.plan_geometry(source_hw, tuple(data.crop), (height, width), data.fit)
 
 
 def _resize_depth(depth: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -183,6 +200,67 @@ class _Progress:
 
     def close(self) -> None:
         print(file=sys.stderr, flush=True)
+
+
+class _DisparityMovies:
+    """``<out>/<video stem>_disp.mp4`` for each input video: its frames as the network saw them
+    above their colour-mapped disparity, at the video's frame rate. Written under a partial name
+    and renamed when the video is done, so a stopped run leaves no half file that looks whole."""
+
+    def __init__(self, out: pathlib.Path):
+        self.out = out
+        self.written: dict[str, str] = {}  # input video -> movie file name
+        self._path: pathlib.Path | None = None
+        self._writer = None
+        self._partial: pathlib.Path | None = None
+        self._final: pathlib.Path | None = None
+
+    def add(self, video_path: pathlib.Path, image: np.ndarray, disparity: np.ndarray) -> None:
+        """image float [h,w,3] in [0,1] (network input), disparity colour float [H,W,3] in [0,1]."""
+        import cv2
+
+        if video_path != self._path:
+            self.close()
+            self._open(video_path, image.shape[:2], disparity.shape[:2])
+        h, w = self._size
+        top = cv2.resize(np.asarray(image, np.float32), (w, h), interpolation=cv2.INTER_AREA)
+        bottom = cv2.resize(np.asarray(disparity, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+        frame = (np.clip(np.concatenate([top, bottom], axis=0), 0, 1) * 255).round().astype(np.uint8)
+        self._writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+
+    def _open(self, video_path: pathlib.Path, image_hw, disparity_hw) -> None:
+        import cv2
+
+        capture = cv2.VideoCapture(str(video_path))
+        fps = capture.get(cv2.CAP_PROP_FPS) or 10.0
+        capture.release()
+        h, w = disparity_hw
+        self._size = (h - h % 2, w - w % 2)  # the MPEG-4 encoder takes even sizes
+        stem = video_path.stem
+        taken = set(self.written.values())
+        name, n = f"{stem}_disp.mp4", 1
+        while name in taken:
+            n += 1
+            name = f"{stem}_{n}_disp.mp4"
+        self._final = self.out / name
+        self._partial = self.out / f".{name}.partial.mp4"
+        self._writer = cv2.VideoWriter(str(self._partial), cv2.VideoWriter_fourcc(*"mp4v"),
+                                       fps if 0 < fps < 1000 else 10.0, (self._size[1], 2 * self._size[0]))
+        if not self._writer.isOpened():
+            raise DataError(f"cannot write {self._final}: OpenCV has no MPEG-4 encoder here (the depth maps "
+                            f"are written all the same; drop the video from the inputs to skip the movie)")
+        self._path = video_path
+
+    def close(self, keep: bool = True) -> None:
+        if self._writer is None:
+            return
+        self._writer.release()
+        if keep:
+            os.replace(self._partial, self._final)
+            self.written[str(self._path)] = self._final.name
+        else:
+            self._partial.unlink(missing_ok=True)
+        self._writer, self._path = None, None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -217,7 +295,7 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         raise UsageError(f"--height={height} --width={width}: the networks take sizes that are multiples "
                          f"of 32 and at least 64")
     batch_size = int(batch_size or config.eval.batch_size)
-    scale = float(config.eval.stereo_scale) if nets.stereo else 1.0
+    scale = config_base.stereo_scale(config) if nets.stereo else 1.0
     units = (f"metres: the model is stereo-trained (MS), depth = {scale:g} x predicted depth "
              f"(nominal baseline 0.015)" if nets.stereo else
              "relative depth of unknown scale: the model is monocular (M); scale it, e.g. by the "
@@ -230,20 +308,27 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
     predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     bar = _Progress(total) if progress else None
     names: list[str] = []
-    pending: list[tuple[str, tuple[int, int], np.ndarray]] = []
+    # (name, native size, network input, (video, the frame as the movie shows it) or None)
+    pending: list[tuple[str, tuple[int, int], np.ndarray, tuple | None]] = []
+    movies = _DisparityMovies(out)
+    fitted = config.data if config.data.name == "video" else None
 
     def flush() -> None:
         count = len(pending)
-        batch = np.stack([x for _, _, x in pending])
+        batch = np.stack([x for _, _, x, _ in pending])
         if count < batch_size:  # pad so that every call has the compiled shape
             batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - count, axis=0)])
         depths = np.asarray(predict(params, batch_stats, jnp.asarray(batch)))[:count] * np.float32(scale)
-        for (name, native_hw, _), depth in zip(pending, depths):
-            if native_size:
+        for (name, native_hw, _, movie_frame), depth in zip(pending, depths):
+            if native_size and fitted is not None:  # 0 where the fitted frame did not reach
+                depth = video.restore_geometry(depth, _video_geometry(native_hw, height, width, fitted))
+            elif native_size:
                 depth = _resize_depth(depth, *native_hw)
             with files.replaced_when_done(out / f"{name}.npy") as tmp:
                 np.save(tmp, depth.astype(np.float32))
-            disp = viz.colorize_disparity(1.0 / depth)
+            disp = viz.colorize_disparity(np.where(depth > 0, 1.0 / np.maximum(depth, 1e-12), 0.0))
+            if movie_frame is not None:
+                movies.add(movie_frame[0], movie_frame[1], disp)
             with files.replaced_when_done(out / f"{name}_disp.png") as tmp:
                 if not cv2.imwrite(str(tmp), cv2.cvtColor((np.clip(disp, 0, 1) * 255).round().astype(np.uint8),
                                                           cv2.COLOR_RGB2BGR)):
@@ -259,6 +344,7 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
             "stereo": nets.stereo, "scale": scale, "units": units,
             "resolution": "native input size" if native_size else [height, width],
             "files": {n: {"depth": f"{n}.npy", "disparity_png": f"{n}_disp.png"} for n in names},
+            "videos": movies.written,
         }
         if error:  # what was written before a frame failed, so that the folder is still described
             written["incomplete"] = error
@@ -266,13 +352,17 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         return written
 
     try:
-        for name, rgb in iterate_frames(items):
-            pending.append((name, rgb.shape[:2], _resize_rgb(rgb, height, width)))
+        for name, rgb, (kind, path) in iterate_frames(items, with_source=True):
+            image = _resize_rgb(rgb, height, width, fitted)
+            shown = (rgb.astype(np.float32) / np.float32(255.0)) if native_size else image
+            pending.append((name, rgb.shape[:2], image, (path, shown) if kind == "video" else None))
             if len(pending) == batch_size:
                 flush()
         if pending:
             flush()
+        movies.close()
     except BaseException as error:  # a bad frame, a full disk, Ctrl-C: the folder still says what it holds
+        movies.close(keep=False)
         if bar:
             bar.close()
         summary(f"stopped after {len(names)} frames: {type(error).__name__}: {error}")
@@ -283,7 +373,9 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
     if bar:
         bar.close()
     result = summary()
-    print(f"predict: wrote {len(names)} depth maps to {out} ({units})", file=sys.stderr, flush=True)
+    print(f"predict: wrote {len(names)} depth maps to {out} ({units})"
+          + "".join(f"; {out / movie} (input above, disparity below)" for movie in movies.written.values()),
+          file=sys.stderr, flush=True)
     return result
 
 

@@ -60,6 +60,19 @@ def base_config() -> ml_collections.ConfigDict:
     # every image, SPEC §1) or "calibrated" (each date's true K from its calibration files).
     d.intrinsics = "fixed"
     d.cameras = "auto"  # kitti_odom: "gray" (image_0/1, the authors'), "color" (image_2/3), auto: colour if present
+    # Own footage (data.name="video", configs/video.py, fmdepth_jax/data/video.py). data.intrinsics
+    # there is "" (an intrinsics.txt / calib.txt beside the frames, else data.fov_deg), "fx,fy,cx,cy"
+    # or a file.
+    d.frame_stride = 1  # neighbours frame_ids x stride frames apart (a 60 fps clip: 3-6)
+    d.val_fraction = 0.1  # the last part of each sequence held out for validation and evaluation
+    d.val_sequences = ()  # or whole sequences (names as the start-up report prints them)
+    d.fov_deg = 0.0  # horizontal field of view when no intrinsics are known (a guess)
+    d.crop = (0, 0, 0, 0)  # pixels cut off the original frames: top, bottom, left, right
+    d.fit = "crop"  # crop (resize to cover, centre-crop) | pad (fit inside, black bars) | stretch
+    d.static_threshold = 0.01  # targets whose frames differ less than this (mean |grey|) are dropped
+    d.stereo_root = ""  # the right camera's frames (same layout and names), for 's' in frame_ids
+    d.stereo_baseline = 0.0  # metres between the cameras: metric depth = baseline / 0.015 x predicted
+    d.cache_dir = ""  # where decoded frames are kept ("": $FMDEPTH_CACHE or ~/.cache/fmdepth_jax)
 
     c.model = m = ml_collections.ConfigDict()
     m.depth_layers = 50
@@ -147,6 +160,9 @@ def base_config() -> ml_collections.ConfigDict:
     # The one global scale of a trajectory: "least_squares" about the first camera, or "umeyama"
     # (the best similarity transform's scale, as the authors' toolkit; evaluation.align_scale).
     e.odometry_alignment = "least_squares"
+    # Own footage: a folder of ground-truth depth maps of the held-out frames (<sequence>/<frame>.npy
+    # in metres, or 16-bit png of metres x 256); without it evaluation reports the self-supervised loss.
+    e.gt_root = ""
     return c
 
 
@@ -221,7 +237,12 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
         if value is not None and (not math.isfinite(value) or value != int(value) or value < 64
                                   or int(value) % 32):
             problems.append(f"{field}={value!r}: the networks take multiples of 32, at least 64")
-    for field, allowed in (("data.intrinsics", ("fixed", "calibrated")), ("data.cameras", ("auto", "color", "gray")),
+    video = config.data.name == "video"
+    if video:
+        problems.extend(_video_problems(config))
+    for field, allowed in ((("data.fit", ("crop", "pad", "stretch")) if video else
+                            ("data.intrinsics", ("fixed", "calibrated"))),
+                           ("data.cameras", ("auto", "color", "gray")),
                            ("eval.ground_truth", ("velodyne", "improved")),
                            ("eval.odometry_alignment", ("least_squares", "umeyama")),
                            ("eval.refine_mode", ("sample", "split")),
@@ -236,6 +257,53 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
             integer(field, 1)
         integer("data.num_val", 0)
     return problems
+
+
+def _video_problems(config: ml_collections.ConfigDict) -> list[str]:
+    """The rules of the own-footage fields (``data.name="video"``)."""
+    import math
+
+    d, problems = config.data, []
+    stride = d.frame_stride
+    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+        problems.append(f"data.frame_stride={stride!r}: must be a whole number, at least 1")
+    fraction = d.val_fraction
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 <= fraction < 1:
+        problems.append(f"data.val_fraction={fraction!r}: must lie in [0, 1)")
+    crop = tuple(d.crop)
+    if len(crop) != 4 or any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in crop):
+        problems.append(f"data.crop={crop!r}: must be 4 whole numbers >= 0 (top, bottom, left, right)")
+    fov = d.fov_deg
+    if isinstance(fov, bool) or not isinstance(fov, (int, float)) or not (fov == 0 or 0 < fov < 180):
+        problems.append(f"data.fov_deg={fov!r}: must be 0 (unused) or a horizontal field of view in (0, 180)")
+    threshold = d.static_threshold
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold < 1:
+        problems.append(f"data.static_threshold={threshold!r}: must lie in [0, 1) (0 keeps static frames)")
+    if "s" in tuple(d.frame_ids):
+        if not d.stereo_root:
+            problems.append("data.frame_ids has 's': set data.stereo_root to the right camera's frames")
+        baseline = d.stereo_baseline
+        if isinstance(baseline, bool) or not isinstance(baseline, (int, float)) or not (
+                math.isfinite(baseline) and baseline > 0):
+            problems.append(f"data.stereo_baseline={baseline!r}: stereo needs the cameras' distance in metres (> 0)")
+    from fmdepth_jax import errors
+    from fmdepth_jax.data import video
+
+    try:
+        video.parse_intrinsics_setting(d.intrinsics)
+    except errors.ConfigError as error:
+        problems.append(str(error))
+    return problems
+
+
+def stereo_scale(config: ml_collections.ConfigDict) -> float:
+    """Metres per unit of predicted depth of a stereo-trained model: the training stereo pair is
+    placed 0.015 apart (SPEC §1), so own footage with a ``data.stereo_baseline`` of b metres gives
+    b / 0.015; KITTI's is ``eval.stereo_scale`` (36)."""
+    baseline = float(config.data.get("stereo_baseline", 0.0) or 0.0)
+    if config.data.name == "video" and baseline > 0:
+        return baseline / 0.015
+    return float(config.eval.stereo_scale)
 
 
 def check(config: ml_collections.ConfigDict) -> None:

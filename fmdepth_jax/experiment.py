@@ -26,8 +26,18 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             print(f"Its evaluation is in {results_file}.", flush=True)
             return result
         print(f"{results_file} is missing: evaluating the final checkpoint.", flush=True)
+    if config.eval.at_end and not result["stopped_by"] and _nothing_held_out(config):
+        print(f"No evaluation: data.val_fraction=0 and no data.val_sequences hold out frames of "
+              f"{config.data.root}; the model is in {workdir}. predict.py shows its depth.", flush=True)
+        return result
     if config.eval.at_end and not result["stopped_by"]:
         from fmdepth_jax.evaluation import run as eval_run
 
         result["eval"] = eval_run.evaluate_checkpoint(config, workdir)
     return result
+
+
+def _nothing_held_out(config: ml_collections.ConfigDict) -> bool:
+    """Own footage trained on every frame: there is no test split to evaluate."""
+    d = config.data
+    return d.name == "video" and not d.val_fraction and not tuple(d.val_sequences)

@@ -243,7 +243,7 @@ RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.image_every", 
                      "train.val_every", "train.val_batches", "train.keep_checkpoints", "train.keep_best",
                      "train.async_checkpoints", "train.max_consecutive_nonfinite",
                      "train.allow_config_change", "train.feature_init", "init_from", "init.", "eval.",
-                     "data.root", "data.split_dir", "data.skip_unreadable",
+                     "data.root", "data.split_dir", "data.skip_unreadable", "data.cache_dir", "data.stereo_root",
                      "data.num_val", "data.num_test", "data.val_split", "data.val_lines",
                      "data.test_split", "data.test_lines", "num_devices", "distributed")
 

@@ -108,6 +108,14 @@ def test_command_line_writes_depth_and_pictures(run):
         assert depth.shape == (h, w) and depth.dtype == np.float32 and np.all(depth > 0)
         picture = cv2.imread(str(out / f"{name}_disp.png"))
         assert picture.shape == (h, w, 3)
+    # The video's movie: its 3 frames above their disparity, the bottom half the PNGs' pictures.
+    assert summary["videos"] == {str(run["video"]): "clip_disp.mp4"}
+    movie = cv2.VideoCapture(str(out / "clip_disp.mp4"))
+    assert int(movie.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    ok, frame = movie.read()
+    assert ok and frame.shape == (2 * h, w, 3)
+    first = cv2.imread(str(out / "clip_000000_disp.png")).astype(np.float32)
+    assert np.abs(frame[h:].astype(np.float32) - first).mean() < 12  # MPEG-4's loss, not another picture
 
     # Independent expectation: restore the checkpoint here, resize as the pipeline does, predict.
     from fmdepth_jax import checkpointing, training

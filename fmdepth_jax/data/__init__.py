@@ -21,11 +21,13 @@ KITTI_INTRINSICS = {"fixed": "monodepth2", "calibrated": "calibration"}
 KITTI_GROUND_TRUTH = {"velodyne": "eigen", "improved": "improved"}
 
 
-def make_source(data: ml_collections.ConfigDict, split: str, *, ground_truth: str | None = None):
+def make_source(data: ml_collections.ConfigDict, split: str, *, ground_truth: str | None = None,
+                gt_root: str = ""):
     """The source of ``split`` ("train" | "val" | "test") for the config's ``data`` block.
 
     ``ground_truth`` (``eval.ground_truth``: "velodyne" | "improved") pins where a KITTI raw source
-    takes depth from; None: wherever it is (training's layout prior)."""
+    takes depth from; None: wherever it is (training's layout prior). ``gt_root`` (``eval.gt_root``):
+    the depth maps of own footage (``data.name="video"``; its test split is the held-out part)."""
     from fmdepth_jax.errors import ConfigError
 
     if split not in SPLITS:
@@ -66,7 +68,11 @@ def make_source(data: ml_collections.ConfigDict, split: str, *, ground_truth: st
         return kitti.KittiOdometrySource(data.root, split_file, frame_ids=frame_ids, image_ext=data.image_ext,
                                          cameras=data.get("cameras", "auto"), intrinsics=intrinsics,
                                          skip_unreadable=data.skip_unreadable)
-    raise ConfigError(f"unknown data.name {data.name!r}; use synthetic, kitti_raw or kitti_odom")
+    if data.name == "video":
+        from fmdepth_jax.data import video
+
+        return video.make_video_source(data, split, gt_root=gt_root)
+    raise ConfigError(f"unknown data.name {data.name!r}; use synthetic, kitti_raw, kitti_odom or video")
 
 
 def check_files(source, split: str, *, skip_unreadable: bool = False, progress_over: int = 2000) -> list[str]:

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax import compiler, errors, files, logs
+from fmdepth_jax import compiler, config_base, errors, files, logs
 from fmdepth_jax.evaluation import depth as depth_eval
 
 # Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
@@ -31,7 +31,8 @@ def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> 
     """
     from fmdepth_jax.data import check_files, make_source, pipeline
 
-    source = make_source(config.data, split, ground_truth=config.eval.ground_truth if split == "test" else None)
+    source = make_source(config.data, split, ground_truth=config.eval.ground_truth if split == "test" else None,
+                         gt_root=str(config.eval.get("gt_root", "")))
     d = config.data
     check_files(source, split, skip_unreadable=d.skip_unreadable)
     dataset = pipeline.make_dataset(
@@ -66,6 +67,9 @@ def ground_truth_description(config: ml_collections.ConfigDict, source, split: s
     if d.name == "synthetic":
         return {"ground_truth": "rendered (exact depth of the synthetic world)",
                 "split": f"the synthetic {split} world", "files": {}}
+    if d.name == "video":
+        return {"ground_truth": f"depth maps of {config.eval.gt_root}",
+                "split": f"the held-out frames of {d.root}", "files": {}}
     inline = tuple(d.get(f"{split}_lines", ()))
     where = f"data.{split}_lines ({len(inline)} lines)" if inline else str(
         pathlib.Path(d.split_dir) / d[f"{split}_split"])
@@ -168,7 +172,7 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     of ``fmdepth_jax.weights``: a run or checkpoint folder, a converted .msgpack, the authors' or
     Monodepth2's PyTorch files), else the latest checkpoint of ``workdir``.
     """
-    from fmdepth_jax import config_base, system, weights
+    from fmdepth_jax import system, weights
 
     workdir = pathlib.Path(workdir)
     if config is not None:
@@ -214,11 +218,18 @@ def networks_needed(config: ml_collections.ConfigDict) -> tuple[str, ...]:
     FeatureNet (its encoder, when the feature-metric term is on)."""
     needs = ["depth"] if config.eval.depth else []
     refining = config.eval.depth and (_sample_refinement(config) or _split_refinement(config))
-    if config.eval.odometry_sequences or refining:
+    self_supervised = config.eval.depth and _without_ground_truth(config)
+    if config.eval.odometry_sequences or refining or self_supervised:
         needs.append("pose")
-    if refining and config.loss.use_feature_metric:
+    if (refining and config.loss.use_feature_metric) or (self_supervised and (
+            config.loss.use_feature_metric or config.train.feature_mode == "joint")):
         needs.append("feature")
     return tuple(needs)
+
+
+def _without_ground_truth(config: ml_collections.ConfigDict) -> bool:
+    """Own footage without ``eval.gt_root``: evaluation reports the self-supervised loss."""
+    return config.data.name == "video" and not config.eval.get("gt_root", "")
 
 
 def _sample_refinement(config: ml_collections.ConfigDict) -> bool:
@@ -237,15 +248,51 @@ def _json_default(value):
     raise TypeError(f"results.json: cannot write {type(value).__name__}")
 
 
+def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathlib.Path) -> dict:
+    """Own footage without ground truth: the training objective's terms on the held-out frames
+    (running statistics, no augmentation) and a picture of their predicted disparity. No depth
+    metric is printed: without ground truth every one would be made up."""
+    from fmdepth_jax import system, training
+    from fmdepth_jax.data import make_source, pipeline
+
+    d = config.data
+    source = make_source(d, "test")
+    dataset = pipeline.make_dataset(
+        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
+        batch_size=1, seed=0, shuffle=False, repeat=False, augment=False)
+    eval_step = compiler.jit(training.make_eval_step(nets))
+    state = {"params": params, "batch_stats": batch_stats, "rng": jax.random.PRNGKey(config.seed)}
+    terms: list[dict] = []
+    images = []
+    start = time.time()
+    for i, batch in enumerate(dataset):
+        terms.append(jax.device_get(eval_step(state, system.model_inputs(batch, nets))))
+        images.append(np.asarray(batch["images"][0, 0]))
+        logs.print_progress("held-out loss", i + 1, len(source), start, "frames")
+    mean = {k: float(np.mean([t[k] for t in terms])) for k in terms[0]}
+    targets = np.stack(images)
+    preds = predict_test_depths(nets, params, batch_stats, targets, config.eval.batch_size)
+    rows = "\n".join(f"| {k} | {v:.5f} |" for k, v in sorted(mean.items()))
+    print(f"\nSelf-supervised loss on the {len(targets)} held-out frames of {d.root} (no ground truth: "
+          f"eval.gt_root is empty, so no depth metric is computed)\n| term | mean |\n|---|---|\n{rows}",
+          flush=True)
+    _write_pictures(workdir, targets, preds, None)
+    print(f"Depth pictures: {workdir / 'depth_examples.png'}. For the depth table give "
+          f"--config.eval.gt_root=<folder of depth maps> (README 'Train on your own video').", flush=True)
+    return {"self_supervised": mean, "num_test_images": int(len(targets)), "ground_truth": "none"}
+
+
 def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool,
                     opt_state=None) -> dict:
     """Depth rows of the test split (model, refined model, baselines) and the example picture."""
+    if _without_ground_truth(config):
+        return _evaluate_self_supervised(config, nets, params, batch_stats, workdir)
     test = collect_test_set(config, "test")
     gts = test["depth_gt"]
     target_images = test["images"][:, 0]
     preds = predict_test_depths(nets, params, batch_stats, target_images, config.eval.batch_size)
     crop = "garg" if config.data.name.startswith("kitti") else None
-    stereo_scale = config.eval.stereo_scale if nets.stereo else None
+    stereo_scale = config_base.stereo_scale(config) if nets.stereo else None
     textureless = test.get("textureless")
 
     settings: dict[str, dict] = {}
@@ -316,9 +363,10 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
             "num_unreadable_skipped": int(test["num_unreadable"])}
 
 
-def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray, gts: np.ndarray,
+def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray, gts: np.ndarray | None,
                     count: int = 4) -> None:
-    """A few rows of image | predicted disparity | ground-truth disparity as ``depth_examples.png``."""
+    """A few rows of image | predicted disparity | ground-truth disparity (when ``gts``) as
+    ``depth_examples.png``."""
     if jax.process_index() != 0:
         return
     import cv2
@@ -327,10 +375,11 @@ def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray
 
     rows = []
     for i in range(min(count, len(images))):
-        gt_disp = np.where(gts[i] > 0, 1.0 / np.maximum(gts[i], 1e-3), 0.0)
-        pred = _resize_depth(preds[i], gts[i].shape)
+        pred = _resize_depth(preds[i], gts[i].shape) if gts is not None else preds[i]
         h, w = images[i].shape[:2]
-        cells = [images[i], viz.colorize_disparity(1.0 / pred), viz.colorize_disparity(gt_disp)]
+        cells = [images[i], viz.colorize_disparity(1.0 / pred)]
+        if gts is not None:
+            cells.append(viz.colorize_disparity(np.where(gts[i] > 0, 1.0 / np.maximum(gts[i], 1e-3), 0.0)))
         cells = [cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_NEAREST) for c in cells]
         rows.append(np.concatenate(cells, axis=1))
     picture = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
