@@ -1,4 +1,5 @@
-"""Benchmark of depth inference and of the persistent compilation cache; prints one JSON line.
+"""Benchmark of depth inference, of the deployed artefacts and of the persistent compilation cache;
+prints one JSON line.
 
 Depth prediction as ``predict.py`` and ``evaluate.py`` run it (``training.predict_depth``: DepthNet
 in inference mode, finest disparity upsampled to the input size, converted to depth), jitted, for
@@ -8,7 +9,18 @@ compiled GFLOP per image, and the compile seconds of a fresh process without and
 persistent compilation cache (``jax_compilation_cache_dir``): the first child process compiles and
 fills an empty cache, the second finds it there. Peak RSS of this process is reported too.
 
+Deployment (``export.py``, ``fmdepth_jax.export``), side by side in the same process: the same
+model exported with a dynamic batch to ONNX (run by onnxruntime on the CPU) and to a serialised
+``jax.export`` artefact (``jax.export.deserialize`` then ``jax.jit(exported.call)``); for each of
+``--deploy_batches`` the images/s of predict.py's jitted function, of onnxruntime and of the
+artefact (called with ``export.CPU_COMPILER_OPTIONS``, as docs/deploy.md says, and with XLA's
+defaults), and their largest relative depth difference to the jitted function; per artefact the
+export seconds (conversion or lowering, without the parity check export.py adds), the file size
+and the load seconds (onnxruntime session / deserialize) and first-call seconds (compilation) at
+each batch.
+
     python bench/inference.py [--sizes 192x640,320x1024 --batch 4 --calls 3 --depth_layers 50]
+                              [--deploy_batches 1,4 --ort_threads 0 --no_deploy --no_cache_test]
 """
 
 from __future__ import annotations
@@ -27,8 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def build(height: int, width: int, depth_layers: int):
-    """(jitted predict, params, batch_stats, nets) for a DepthNet at height x width."""
+def build_model(height: int, width: int, depth_layers: int):
+    """(config, nets, params, batch_stats) of the networks with random weights at height x width."""
     import jax
 
     from fmdepth_jax import compiler, config_base, training
@@ -40,8 +52,90 @@ def build(height: int, width: int, depth_layers: int):
     nets = training.build_networks(config)
     params, stats = compiler.jit(lambda r: training.init_variables(nets, r, height, width, height, width))(
         jax.random.PRNGKey(0))
+    return config, nets, params, stats
+
+
+def build(height: int, width: int, depth_layers: int):
+    """(jitted predict, params, batch_stats) for a DepthNet at height x width."""
+    from fmdepth_jax import compiler, training
+
+    _, nets, params, stats = build_model(height, width, depth_layers)
     predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     return predict, params, stats
+
+
+def median_seconds(call, calls: int) -> float:
+    """Median wall seconds of ``calls`` calls of ``call()`` (which must block until done)."""
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def deploy_rows(built, height: int, width: int, batches, calls: int, ort_threads: int, workdir: str,
+                compiled: dict) -> dict:
+    """The jitted function, onnxruntime and the deserialised jax.export side by side at ``batches``.
+
+    ``built``: ``build_model``'s result; ``compiled``: {batch: predict.py's function compiled}
+    (filled here for the batches it lacks).
+    """
+    import jax
+    import numpy as np
+
+    from fmdepth_jax import compiler, training, weights
+    from fmdepth_jax import export as E
+
+    config, nets, params, stats = built
+    model = E.Model(config, nets, params, stats, weights.Weights(Path("random"), "random weights"))
+    files = {"onnx": Path(workdir) / f"depth_{height}x{width}.onnx",
+             "jaxexport": Path(workdir) / f"depth_{height}x{width}.jaxexport"}
+    row: dict = {}
+    start = time.perf_counter()
+    E.export_onnx(E.predictor(model, height=height, width=width, upsample="slices"), files["onnx"], None)
+    row["onnx"] = {"export_s": round(time.perf_counter() - start, 1)}
+    start = time.perf_counter()
+    E.export_jax(E.predictor(model, height=height, width=width), files["jaxexport"], None)
+    row["jaxexport"] = {"export_s": round(time.perf_counter() - start, 1)}
+    for fmt, path in files.items():
+        row[fmt]["size_mb"] = round(path.stat().st_size / 1e6, 1)
+    start = time.perf_counter()
+    session = E.onnx_session(files["onnx"], threads=ort_threads or None)
+    row["onnx"]["load_s"] = round(time.perf_counter() - start, 2)
+    start = time.perf_counter()
+    exported = E.load_jax(files["jaxexport"])
+    row["jaxexport"]["load_s"] = round(time.perf_counter() - start, 3)
+    # As docs/deploy.md says to call it on a CPU, and with XLA's defaults (what a plain jax.jit gives).
+    artefacts = {"jaxexport": jax.jit(exported.call, compiler_options=E.CPU_COMPILER_OPTIONS),
+                 "jaxexport_xla_defaults": jax.jit(exported.call)}
+
+    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    for batch in batches:
+        images = np.random.default_rng(batch).uniform(size=(batch, height, width, 3)).astype(np.float32)
+        if batch not in compiled:
+            compiled[batch] = predict.lower(params, stats, images).compile()
+        run_jit = compiled[batch]
+        want = np.asarray(run_jit(params, stats, images)) * np.float32(model.scale)  # the warm-up call;
+        # the artefacts' depth is in metres for a stereo-trained config (the base config is), as predict.py's
+        jit_s = median_seconds(lambda: jax.block_until_ready(run_jit(params, stats, images)), calls)
+        start = time.perf_counter()
+        got_onnx = session.run(["depth"], {"image": images})[0]
+        row["onnx"][f"first_call_s_batch_{batch}"] = round(time.perf_counter() - start, 2)
+        ort_s = median_seconds(lambda: session.run(["depth"], {"image": images}), calls)
+        figures = {"jit_images_per_s": round(batch / jit_s, 3), "onnxruntime_images_per_s": round(batch / ort_s, 3)}
+        differences = {"onnx_max_rel_diff": float(f"{E.max_relative_difference(got_onnx, want):.3g}")}
+        for name, artefact in artefacts.items():
+            start = time.perf_counter()
+            got = np.asarray(artefact(images)["depth"])
+            if name == "jaxexport":
+                row["jaxexport"][f"first_call_s_batch_{batch}"] = round(time.perf_counter() - start, 2)
+            seconds = median_seconds(lambda: jax.block_until_ready(artefact(images)), calls)
+            figures[f"{name}_images_per_s"] = round(batch / seconds, 3)
+            differences[f"{name}_max_rel_diff"] = float(f"{E.max_relative_difference(got, want):.3g}")
+        row[f"batch_{batch}"] = {**figures, **differences}
+        print(f"[inference] {height}x{width} batch {batch}: {row[f'batch_{batch}']}", file=sys.stderr, flush=True)
+    return row
 
 
 def compile_seconds(height: int, width: int, batch: int, depth_layers: int) -> float:
@@ -74,6 +168,12 @@ def child_compile(height: int, width: int, batch: int, depth_layers: int, cache_
     return float(lines[-1].split()[1])
 
 
+def _version(package: str) -> str:
+    from importlib import metadata
+
+    return metadata.version(package)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="192x640,320x1024")
@@ -81,17 +181,30 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=3, help="timed calls after the warm-up")
     parser.add_argument("--depth_layers", type=int, default=50)
     parser.add_argument("--no_cache_test", action="store_true", help="skip the compile-cache children")
+    parser.add_argument("--deploy_batches", default="1,4", help="batches of the deployment comparison")
+    parser.add_argument("--ort_threads", type=int, default=0, help="onnxruntime intra-op threads (0: its "
+                        "default, one per core)")
+    parser.add_argument("--no_deploy", action="store_true", help="skip the ONNX / jax.export comparison")
     args = parser.parse_args()
 
     import jax
     import jax.numpy as jnp
     import numpy as np
 
+    from fmdepth_jax import compiler, training
+
     result = {"bench": "inference", "device": jax.devices()[0].platform, "batch": args.batch,
               "depth_layers": args.depth_layers, "dtype": "float32"}
+    if not args.no_deploy:
+        import onnxruntime
+
+        result["deploy_versions"] = {"onnxruntime": onnxruntime.__version__, "jax": jax.__version__,
+                                     "jax2onnx": _version("jax2onnx")}
     for size in args.sizes.split(","):
         height, width = (int(v) for v in size.lower().split("x"))
-        predict, params, stats = build(height, width, args.depth_layers)
+        built = build_model(height, width, args.depth_layers)
+        _, nets, params, stats = built
+        predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
         images = jnp.asarray(np.random.default_rng(0).uniform(size=(args.batch, height, width, 3)),
                              jnp.float32)
         start = time.perf_counter()
@@ -115,8 +228,13 @@ def main() -> None:
                     child_compile(height, width, args.batch, args.depth_layers, cache_dir), 2)
                 row["compile_s_fresh_process_warm_cache"] = round(
                     child_compile(height, width, args.batch, args.depth_layers, cache_dir), 2)
-        result[f"{height}x{width}"] = row
         print(f"[inference] {height}x{width}: {row}", file=sys.stderr, flush=True)
+        if not args.no_deploy:
+            batches = [int(b) for b in args.deploy_batches.split(",")]
+            with tempfile.TemporaryDirectory() as workdir:
+                row["deploy"] = deploy_rows(built, height, width, batches, args.calls, args.ort_threads,
+                                            workdir, {args.batch: compiled})
+        result[f"{height}x{width}"] = row
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     print(json.dumps(result), flush=True)
 

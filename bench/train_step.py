@@ -111,6 +111,18 @@ def random_batch(batch: int, height: int, width: int, pose_h: int, pose_w: int, 
             "K": np.tile(K, (batch, 1, 1)), "stereo_T": stereo}
 
 
+def paper_config():
+    """The paper's training configuration at 192x640 (module docstring)."""
+    config = config_base.base_config()
+    config.data.height, config.data.width = 192, 640
+    config.data.pose_height, config.data.pose_width = 192, 640
+    config.model.depth_layers, config.model.feature_layers = 50, 50
+    config.model.dtype = "float32"
+    config.train.feature_mode = "frozen"
+    config.train.batch_size = 2
+    return config
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=None,
@@ -139,16 +151,7 @@ def main() -> None:
                         help="memory budget of the batch search (default: the device's limit)")
     args = parser.parse_args()
 
-    if args.config:
-        config = config_base.load_config(args.config)
-    else:
-        config = config_base.base_config()
-        config.data.height, config.data.width = 192, 640
-        config.data.pose_height, config.data.pose_width = 192, 640
-        config.model.depth_layers, config.model.feature_layers = 50, 50
-        config.model.dtype = "float32"
-        config.train.feature_mode = "frozen"
-        config.train.batch_size = 2
+    config = config_base.load_config(args.config) if args.config else paper_config()
     for flag, (section, field) in {"height": ("data", "height"), "width": ("data", "width"),
                                    "pose_height": ("data", "pose_height"),
                                    "pose_width": ("data", "pose_width"),

@@ -40,8 +40,8 @@ def shared_data() -> pathlib.Path:
 LONG_FILES_FIRST = ("test_training.py", "test_refine.py", "test_parallel.py", "test_overfit_real.py",
                     # after test_training, whose tiny programs its train.py runs then load from the cache
                     "test_failure_paths.py",
-                    "test_predict.py", "test_recipe.py", "test_notebooks.py", "test_weights.py",
-                    "test_convert.py")
+                    "test_predict.py", "test_video.py", "test_export.py", "test_recipe.py",
+                    "test_notebooks.py", "test_weights.py", "test_convert.py")
 
 
 def pytest_collection_modifyitems(config, items):
