@@ -269,13 +269,18 @@ def test_9_a_file_as_workdir_and_debug_shows_the_traceback(tmp_path):
 @pytest.mark.slow
 def test_9_ctrl_c_during_start_up_is_one_line(tmp_path):
     workdir = tmp_path / "run"
+    # SIGINT at its default, as in a terminal: pytest-xdist's workers ignore it, and a child inherits
+    # that (a Ctrl-C it ignores would simply be lost).
     proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), TINY, f"--workdir={workdir}",
                              "--config.num_devices=1", "--config.eval.at_end=False"],
                             cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    time.sleep(6)  # past the imports, in the set-up (tracing, compiling)
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # The first line on stdout comes from inside the run (past the imports, which a fresh install
+    # makes slow); the signal then lands in the set-up: tracing, compiling, or the first steps.
+    first = proc.stdout.readline()
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=300)
+    out = first + out
     lines = [line for line in err.splitlines() if line.strip()]
     assert proc.returncode == 130, (proc.returncode, err[-3000:])
     if "SIGINT received" in out:  # the start-up was quicker than the wait: the loop saved and stopped

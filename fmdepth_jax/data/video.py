@@ -43,6 +43,7 @@ import os
 import pathlib
 import re
 import shutil
+import socket
 import time
 import warnings
 from typing import Iterator, Sequence
@@ -438,7 +439,8 @@ def prepare_sequence(seq: SequenceInput, out_hw: tuple[int, int], *, crop: Seque
     if prepared is not None:
         return prepared
     cache_dir.mkdir(parents=True, exist_ok=True)
-    partial = cache_dir / f"{key}.partial-{os.getpid()}"
+    # Named by host and process: the processes of a multi-host run may share the cache folder.
+    partial = cache_dir / f"{key}.partial-{socket.gethostname()}-{os.getpid()}"
     shutil.rmtree(partial, ignore_errors=True)
     partial.mkdir()
     names: list[str] = []
