@@ -247,8 +247,8 @@ class _DisparityMovies:
         self._writer = cv2.VideoWriter(str(self._partial), cv2.VideoWriter_fourcc(*"mp4v"),
                                        fps if 0 < fps < 1000 else 10.0, (self._size[1], 2 * self._size[0]))
         if not self._writer.isOpened():
-            raise DataError(f"cannot write {self._final}: OpenCV has no MPEG-4 encoder here (the depth maps "
-                            f"are written all the same; drop the video from the inputs to skip the movie)")
+            raise DataError(f"cannot write {self._final}: OpenCV has no MPEG-4 encoder here; give the video's "
+                            f"frames as images instead (e.g. extracted with ffmpeg) to get their depth maps")
         self._path = video_path
 
     def close(self, keep: bool = True) -> None:

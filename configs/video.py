@@ -15,8 +15,8 @@ frames' aspect ratio is kept (data.fit="crop": resize to cover, centre-crop) and
 
     python train.py --config=configs/video.py --config.data.root=drive.mp4 \\
         --config.data.intrinsics=718.9,718.9,607.2,185.2 --workdir=runs/my_video
-    python evaluate.py --config=configs/video.py --config.data.root=drive.mp4 --checkpoint=runs/my_video \\
-        --workdir=runs/my_video_eval
+    python evaluate.py --config=configs/video.py --config.data.root=drive.mp4 \\
+        --config.data.intrinsics=718.9,718.9,607.2,185.2 --checkpoint=runs/my_video --workdir=runs/my_video_eval
     python predict.py --checkpoint=runs/my_video drive.mp4 --out=runs/my_video_depth
 
 The start-up report lists the sequences, usable targets, resolution, intrinsics and what was dropped

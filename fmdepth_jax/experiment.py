@@ -31,9 +31,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
               f"{config.data.root}; the model is in {workdir}. predict.py shows its depth.", flush=True)
         return result
     if config.eval.at_end and not result["stopped_by"]:
+        from fmdepth_jax.data import video
         from fmdepth_jax.evaluation import run as eval_run
 
-        result["eval"] = eval_run.evaluate_checkpoint(config, workdir)
+        try:
+            result["eval"] = eval_run.evaluate_checkpoint(config, workdir)
+        except video.NoHeldOutTargets as error:  # own footage too short to hold frames out
+            print(f"No evaluation: {error}. The model is in {workdir}; predict.py shows its depth.", flush=True)
     return result
 
 

@@ -420,3 +420,32 @@ def test_train_evaluate_predict_on_two_real_sequences(footage, tmp_path):
     ok, frame = movie.read()
     assert ok and frame.shape == (2 * 64, 96, 3)  # the tiny config's 64x96: input above, disparity below
     assert np.load(out / "kitti_000003.npy").shape == (64, 96)
+
+
+def test_held_out_part_without_a_window_turns_validation_off(footage, tmp_path):
+    # 7 frames, the last one held out: no 3-frame window fits in it. Training keeps its targets;
+    # the validation split is "absent" (training warns and goes on), not an error that stops it.
+    config = _config(footage["frames"], footage["cache"], intrinsics="721.5,721.5,609.6,172.9", val_fraction=0.1)
+    assert len(_source(config, "train")) == 4
+    with pytest.raises(video.NoHeldOutTargets, match="raise data.val_fraction"):
+        _source(config, "val")
+    assert issubclass(video.NoHeldOutTargets, FileNotFoundError)
+
+
+def test_intrinsics_no_camera_has_are_refused(footage):
+    for bad in ("721.5,721.5,2000,172.9", "4.5,4.5,0.5,0.5"):  # cx off the frame; normalised >= 4 read as pixels
+        with pytest.raises(errors.ConfigError, match="cannot be a camera"):
+            _source(_config(footage["frames"], footage["cache"], intrinsics=bad))
+
+
+def test_stereo_root_inside_the_root_is_not_a_sequence_and_gt_inside_is_refused(footage, tmp_path):
+    root = tmp_path / "rig"
+    shutil.copytree(footage["frames"], root / "left")
+    shutil.copytree(footage["frames"], root / "right")
+    config = _config(root / "left", footage["cache"], intrinsics="721.5,721.5,609.6,172.9")
+    config.data.root = str(root)
+    config.data.stereo_root = str(root / "right")
+    assert [s.name for s in video.find_sequences(root, exclude=(root / "right",))] == ["left"]
+    config.eval.gt_root = str(root / "depth")
+    with pytest.raises(errors.ConfigError, match="lies inside data.root"):
+        _source(config, "test")

@@ -62,6 +62,8 @@ FITS = ("crop", "pad", "stretch")
 _CALIB_KEYS = ("K", "P_rect_02", "P2", "P_rect_00", "P0")
 # Bumped when the cache layout or the preparation changes, so old caches are not read.
 _CACHE_VERSION = 1
+# Frame files a source keeps mapped at once (per process; each holds a file descriptor).
+_MAX_OPEN = 64
 # Frames per progress line of a long preparation.
 _PROGRESS_EVERY = 200
 
@@ -89,10 +91,13 @@ def _images_in(folder: pathlib.Path) -> list[pathlib.Path]:
                   key=lambda p: natural_key(p.name))
 
 
-def find_sequences(root: str | os.PathLike) -> list[SequenceInput]:
-    """The sequences of ``root`` (module docstring), in name order. Raises ``DataError`` when the
-    root does not exist, is a file of another kind, or holds neither frames nor videos."""
+def find_sequences(root: str | os.PathLike, exclude: Sequence[str | os.PathLike] = ()) -> list[SequenceInput]:
+    """The sequences of ``root`` (module docstring), in name order, leaving out the folders of
+    ``exclude`` (the stereo partner's frames, ground-truth maps) where they lie inside it. Raises
+    ``DataError`` when the root does not exist, is a file of another kind, or holds neither frames
+    nor videos."""
     root = pathlib.Path(root)
+    skip = {pathlib.Path(p).resolve() for p in exclude if str(p)}
     if not root.exists():
         raise errors.DataError(f"data.root {root} does not exist; pass a video file, a folder of frames or "
                                f"a folder of such folders and videos")
@@ -103,8 +108,11 @@ def find_sequences(root: str | os.PathLike) -> list[SequenceInput]:
         return [SequenceInput(root.name, "video", root)]
     sequences = []
     for folder, subfolders, names in os.walk(root):
-        subfolders.sort(key=natural_key)
+        subfolders[:] = sorted((d for d in subfolders if (pathlib.Path(folder) / d).resolve() not in skip),
+                               key=natural_key)
         folder = pathlib.Path(folder)
+        if folder.resolve() in skip:
+            continue
         rel = folder.relative_to(root).as_posix()
         images = _images_in(folder)
         if images:
@@ -577,6 +585,8 @@ class VideoSource:
         slot = key * 2 + int(right)
         if slot not in self._open:
             seq = self.sequences[key]
+            if len(self._open) >= _MAX_OPEN:  # each map holds a file descriptor: close the oldest
+                self._open.pop(next(iter(self._open)))
             self._open[slot] = open_frames(seq.right if right else seq.prepared)
         return self._open[slot]
 
@@ -688,6 +698,11 @@ def split_targets(prepared: PreparedSequence, *, frame_ids: Sequence, stride: in
     return out, counts
 
 
+class NoHeldOutTargets(FileNotFoundError):
+    """The footage has no usable validation / test target: training runs without validation, and
+    ``train.py`` skips its final evaluation (``experiment``)."""
+
+
 # Prepared sources per process, so that train, validation and evaluation decode and report once.
 _SOURCES: dict[str, dict] = {}
 
@@ -701,6 +716,11 @@ def make_video_source(data, split: str, *, gt_root: str = "", progress: bool = T
     frame_ids = tuple(data.frame_ids)
     stride = int(data.frame_stride)
     stereo = "s" in frame_ids
+    if gt_root and pathlib.Path(data.root).is_dir():
+        inside = pathlib.Path(gt_root).resolve()
+        if inside == pathlib.Path(data.root).resolve() or pathlib.Path(data.root).resolve() in inside.parents:
+            raise errors.ConfigError(f"eval.gt_root={gt_root} lies inside data.root={data.root}: training reads "
+                                     f"every image below data.root as frames; move the depth maps elsewhere")
     key = json.dumps([str(data.root), data.height, data.width, list(data.crop), data.fit, list(frame_ids),
                       stride, data.val_fraction, list(data.val_sequences), data.static_threshold,
                       str(data.intrinsics), data.fov_deg, data.stereo_root, str(data.cache_dir)])
@@ -713,9 +733,14 @@ def make_video_source(data, split: str, *, gt_root: str = "", progress: bool = T
     if not targets:
         r = built["report"]
         if part == "val" and not r["val_frames"]:
-            raise FileNotFoundError(f"data.root {data.root} has no validation part: data.val_fraction=0 and no "
-                                    f"data.val_sequences")
-        raise errors.DataError(f"data.root {data.root}: no usable {part} targets of {r['frames']} frames in "
+            raise NoHeldOutTargets(f"data.root {data.root} has no validation part: data.val_fraction=0 and no "
+                                   f"data.val_sequences")
+        if part == "val":  # training goes on without validation; an evaluation says so in one line
+            raise NoHeldOutTargets(
+                f"data.root {data.root}: the held-out part ({r['val_frames']} frames) has no usable target "
+                f"({_dropped_text(r)}); a target needs {r['window']} moving frames of one part: raise "
+                f"data.val_fraction, or hold out whole sequences with data.val_sequences")
+        raise errors.DataError(f"data.root {data.root}: no usable training targets of {r['frames']} frames in "
                                f"{len(r['sequences'])} sequence(s) ({_dropped_text(r)}); lower data.frame_stride, "
                                f"data.static_threshold or data.val_fraction, or add footage")
     return VideoSource(built["sequences"], targets, frame_ids=frame_ids, stride=stride, split=split,
@@ -728,7 +753,7 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
         raise errors.ConfigError("data.name='video' needs --config.data.root=<a video, a folder of frames, or a "
                                  "folder of them>")
     out_hw = (int(data.height), int(data.width))
-    inputs = find_sequences(root)
+    inputs = find_sequences(root, exclude=(data.stereo_root,))
     if stereo:
         if not str(data.stereo_root):
             raise errors.ConfigError("frame_ids has 's' (stereo) but data.stereo_root is empty: point it at the "
@@ -757,6 +782,7 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
         geo = plan_geometry(prepared.source_hw, tuple(data.crop), out_hw, data.fit)
         K, how = sequence_intrinsics(seq, root, prepared.source_hw, setting=str(data.intrinsics),
                                      fov_deg=float(data.fov_deg))
+        check_intrinsics(K, prepared.source_hw, f"sequence {seq.name} (intrinsics from {how})")
         if how.startswith("data.fov_deg"):
             warnings.warn(f"sequence {seq.name}: intrinsics from {how}; depth and pose will be off by what the "
                           f"guess is off. Measure them (README 'Train on your own video').", stacklevel=2)
@@ -802,6 +828,19 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
                                f"({_dropped_text(report)}); a target needs {report['window']} frames of one "
                                f"sequence (frame_ids {tuple(frame_ids)} at data.frame_stride={stride})")
     return {"sequences": sequences, "targets": targets, "report": report, "geometry": geometry}
+
+
+def check_intrinsics(K: np.ndarray, source_hw: tuple[int, int], where: str) -> None:
+    """A ``ConfigError`` for intrinsics no pinhole camera of these frames has: a principal point off
+    the frame, or a focal length under 5 % of the width (a field of view over 170°; normalised
+    values of 4 or more are read as pixels and land here)."""
+    h, w = source_hw
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0 <= cx <= w and 0 <= cy <= h) or fx < 0.05 * w or fy < 0.05 * h:
+        raise errors.ConfigError(
+            f"{where}: fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g} cannot be a camera of {h}x{w} (height x width) "
+            f"frames: the principal point must lie in the frame and the focal lengths above 5 % of its size. "
+            f"Give pixels of the original frames, or values normalised by width / height (all below 4)")
 
 
 def _partner_sequence(seq: SequenceInput, root: pathlib.Path, stereo_root: pathlib.Path) -> SequenceInput:

@@ -19,6 +19,8 @@ import numpy as np
 from fmdepth_jax import compiler, config_base, errors, files, logs
 from fmdepth_jax.evaluation import depth as depth_eval
 
+# Rows of depth_examples.png.
+_PICTURE_ROWS = 4
 # Ground truth from the synthetic world and KITTI's lidar is metric; 80 m is the benchmark cap.
 MAX_EVAL_DEPTH = 80.0
 
@@ -263,23 +265,24 @@ def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathli
     eval_step = compiler.jit(training.make_eval_step(nets))
     state = {"params": params, "batch_stats": batch_stats, "rng": jax.random.PRNGKey(config.seed)}
     terms: list[dict] = []
-    images = []
+    images = []  # the first few, for the picture: the held-out part of a long video is large
     start = time.time()
     for i, batch in enumerate(dataset):
         terms.append(jax.device_get(eval_step(state, system.model_inputs(batch, nets))))
-        images.append(np.asarray(batch["images"][0, 0]))
+        if len(images) < _PICTURE_ROWS:
+            images.append(np.asarray(batch["images"][0, 0]))
         logs.print_progress("held-out loss", i + 1, len(source), start, "frames")
     mean = {k: float(np.mean([t[k] for t in terms])) for k in terms[0]}
     targets = np.stack(images)
-    preds = predict_test_depths(nets, params, batch_stats, targets, config.eval.batch_size)
+    preds = predict_test_depths(nets, params, batch_stats, targets, min(config.eval.batch_size, len(targets)))
     rows = "\n".join(f"| {k} | {v:.5f} |" for k, v in sorted(mean.items()))
-    print(f"\nSelf-supervised loss on the {len(targets)} held-out frames of {d.root} (no ground truth: "
+    print(f"\nSelf-supervised loss on the {len(terms)} held-out frames of {d.root} (no ground truth: "
           f"eval.gt_root is empty, so no depth metric is computed)\n| term | mean |\n|---|---|\n{rows}",
           flush=True)
     _write_pictures(workdir, targets, preds, None)
     print(f"Depth pictures: {workdir / 'depth_examples.png'}. For the depth table give "
           f"--config.eval.gt_root=<folder of depth maps> (README 'Train on your own video').", flush=True)
-    return {"self_supervised": mean, "num_test_images": int(len(targets)), "ground_truth": "none"}
+    return {"self_supervised": mean, "num_test_images": len(terms), "ground_truth": "none"}
 
 
 def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool,
