@@ -35,16 +35,10 @@ def main(argv: Sequence[str]) -> None:
 
 if __name__ == "__main__":
     from absl import flags
-    from ml_collections import config_flags
 
     from fmdepth_jax import cli
 
-    _CONFIG = config_flags.DEFINE_config_file(
-        "config", None, "Model config file[:variant]; default: the run folder's config.json.",
-        lock_config=True)
-    _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "The model: a run folder, its checkpoints/ "
-                                      "folder, a checkpoints/<step> folder, a converted .msgpack, or the "
-                                      "authors' / Monodepth2's PyTorch weights (fmdepth_jax.weights).")
+    _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "The file to write: *.onnx or *.jaxexport.")
     _HEIGHT = flags.DEFINE_integer("height", None, "Input height, a multiple of 32 (default: the config's).")
     _WIDTH = flags.DEFINE_integer("width", None, "Input width, a multiple of 32 (default: the config's).")

@@ -110,22 +110,12 @@ def iterate_frames(items: Sequence[tuple[str, pathlib.Path]], *, with_source: bo
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
             yield (unique(path.stem), rgb, (kind, path)) if with_source else (unique(path.stem), rgb)
             continue
-        cap = cv2.VideoCapture(str(path))
-        if not cap.isOpened():
-            raise DataError(f"cannot open video {path} (OpenCV found no decoder for it)")
-        try:
-            index = 0
-            while True:
-                ok, bgr = cap.read()
-                if not ok:
-                    break
-                name, rgb = unique(f"{path.stem}_{index:06d}"), cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                yield (name, rgb, (kind, path)) if with_source else (name, rgb)
-                index += 1
-        finally:
-            cap.release()
-        if index == 0:
-            raise DataError(f"video {path} has no readable frame")
+        for index, (_, rgb, why) in enumerate(video.read_frames(video.SequenceInput(path.stem, "video", path))):
+            if rgb is None:  # decoding stopped before the container's frame count: keep what came
+                print(f"predict: {why}; its {index} decoded frames are predicted", file=sys.stderr, flush=True)
+                continue
+            name = unique(f"{path.stem}_{index:06d}")
+            yield (name, rgb, (kind, path)) if with_source else (name, rgb)
 
 
 def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = True) -> int:
@@ -390,16 +380,10 @@ def main(argv: Sequence[str]) -> None:
 
 if __name__ == "__main__":
     from absl import flags
-    from ml_collections import config_flags
 
     from fmdepth_jax import cli
 
-    _CONFIG = config_flags.DEFINE_config_file(
-        "config", None, "Model config file[:variant]; default: the run folder's config.json.",
-        lock_config=True)
-    _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "The model: a run folder, its checkpoints/ "
-                                      "folder, a checkpoints/<step> folder, a converted .msgpack, or the "
-                                      "authors' / Monodepth2's PyTorch weights (fmdepth_jax.weights).")
+    _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "Output folder (created).")
     _BATCH_SIZE = flags.DEFINE_integer("batch_size", None, "Images per jitted call (default: "
                                        "config.eval.batch_size).")

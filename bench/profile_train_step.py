@@ -51,7 +51,7 @@ if __name__ == "__main__":  # as train.py runs
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import compiler, parallel, training  # noqa: E402
+from fmdepth_jax import parallel, training  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_step as train_step_bench  # noqa: E402
@@ -196,15 +196,8 @@ def main() -> None:
     config.data.height = config.data.pose_height = args.height
     config.data.width = config.data.pose_width = args.width
     config.train.batch_size = args.batch
-    nets = training.build_networks(config)
-    rng = jax.random.PRNGKey(0)
-    params, stats = compiler.jit(lambda r: training.init_variables(
-        nets, r, args.height, args.width, args.height, args.width))(rng)
-    tx, schedule = training.make_optimizer(config, 1000, params)
-    mesh = parallel.make_data_mesh()
-    state = jax.device_put(training.create_state(params, stats, tx, rng, "frozen"), parallel.replicated(mesh))
-    batch = parallel.to_global(train_step_bench.random_batch(args.batch, args.height, args.width, args.height,
-                                                             args.width, len(config.data.frame_ids)), mesh)
+    nets, tx, schedule, mesh, fresh_state, host_batch = train_step_bench.setup(config)
+    state, batch = fresh_state(), parallel.to_global(host_batch(args.batch), mesh)
     step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
     compiled = step.lower(state, batch).compile()
     cost = compiled.cost_analysis()

@@ -123,6 +123,30 @@ def paper_config():
     return config
 
 
+def setup(config):
+    """(nets, tx, schedule, mesh, fresh_state(), host_batch(size)) of a config's train step: random
+    initial weights, an optimiser as training builds it, a ('data',) mesh of every device; each
+    ``fresh_state()`` is a new copy on the mesh (the step donates its state), ``host_batch`` a
+    random numpy batch at the config's sizes."""
+    d = config.data
+    nets = training.build_networks(config)
+    rng = jax.random.PRNGKey(0)
+    params, stats = compiler.jit(lambda r: training.init_variables(
+        nets, r, d.height, d.width, d.pose_height, d.pose_width))(rng)
+    tx, schedule = training.make_optimizer(config, 1000, params)
+    mesh = parallel.make_data_mesh()
+
+    def fresh_state():
+        state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
+                               parallel.replicated(mesh))
+        return jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, state)
+
+    def host_batch(size):
+        return random_batch(size, d.height, d.width, d.pose_height, d.pose_width, len(d.frame_ids))
+
+    return nets, tx, schedule, mesh, fresh_state, host_batch
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=None,
@@ -170,22 +194,7 @@ def main() -> None:
     args.batch, args.dtype = config.train.batch_size, config.model.dtype
     args.depth_layers, args.feature_layers = config.model.depth_layers, config.model.feature_layers
     args.feature_mode = config.train.feature_mode
-    nets = training.build_networks(config)
-    rng = jax.random.PRNGKey(0)
-    params, stats = compiler.jit(lambda r: training.init_variables(
-        nets, r, args.height, args.width, args.pose_height, args.pose_width))(rng)
-    tx, schedule = training.make_optimizer(config, 1000, params)
-    mesh = parallel.make_data_mesh()
-
-    def fresh_state():  # the train step donates its state: a copy per variant
-        state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
-                               parallel.replicated(mesh))
-        return jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, state)
-
-    def host_batch(size):
-        return random_batch(size, args.height, args.width, args.pose_height, args.pose_width,
-                            len(config.data.frame_ids))
-
+    nets, tx, schedule, mesh, fresh_state, host_batch = setup(config)
     batch = parallel.to_global(host_batch(args.batch), mesh)
 
     variants = {"both": ["xla", "fast"], "all": ["xla", "fast_xla_options", "fast"]}.get(args.conv, [args.conv])

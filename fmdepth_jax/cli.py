@@ -41,6 +41,19 @@ def debug_requested(argv: Sequence[str]) -> bool:
         a.lstrip("-") in ("debug", "debug=true", "debug=True", "debug=1", "debug=t", "debug=yes") for a in argv)
 
 
+def define_model_flags():
+    """(--config, --checkpoint) of the scripts that load a trained model (predict.py, export.py):
+    the config defaults to the run's config.json, the weights are any form of fmdepth_jax.weights."""
+    from ml_collections import config_flags
+
+    config = config_flags.DEFINE_config_file(
+        "config", None, "Model config file[:variant]; default: the run folder's config.json.", lock_config=True)
+    checkpoint = flags.DEFINE_string("checkpoint", None, "The model: a run folder, its checkpoints/ folder, a "
+                                     "checkpoints/<step> folder, a converted .msgpack, or the authors' / "
+                                     "Monodepth2's PyTorch weights (fmdepth_jax.weights).")
+    return config, checkpoint
+
+
 def run(main: Callable[[list[str]], None], argv: Sequence[str] | None = None) -> None:
     """``absl.app.run(main)`` with the failure behaviour of the module docstring."""
     argv = list(sys.argv if argv is None else argv)

@@ -239,7 +239,7 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
             problems.append(f"{field}={value!r}: the networks take multiples of 32, at least 64")
     video = config.data.name == "video"
     if video:
-        problems.extend(_video_problems(config))
+        problems.extend(_video_problems(config, number, integer))
     for field, allowed in ((("data.fit", ("crop", "pad", "stretch")) if video else
                             ("data.intrinsics", ("fixed", "calibrated"))),
                            ("data.cameras", ("auto", "color", "gray")),
@@ -259,33 +259,29 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
     return problems
 
 
-def _video_problems(config: ml_collections.ConfigDict) -> list[str]:
-    """The rules of the own-footage fields (``data.name="video"``)."""
-    import math
-
+def _video_problems(config: ml_collections.ConfigDict, number, integer) -> list[str]:
+    """The rules of the own-footage fields (``data.name="video"``); ``number`` and ``integer`` are
+    ``config_problems``' checks (they record their own problems and return the value or None)."""
     d, problems = config.data, []
-    stride = d.frame_stride
-    if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
-        problems.append(f"data.frame_stride={stride!r}: must be a whole number, at least 1")
-    fraction = d.val_fraction
-    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)) or not 0 <= fraction < 1:
-        problems.append(f"data.val_fraction={fraction!r}: must lie in [0, 1)")
+
+    def within(field, ok, rule):
+        value = number(field)
+        if value is not None and not ok(value):
+            problems.append(f"{field}={value!r}: {rule}")
+
+    integer("data.frame_stride", 1)
+    within("data.val_fraction", lambda v: 0 <= v < 1, "must lie in [0, 1)")
+    within("data.fov_deg", lambda v: v == 0 or 0 < v < 180,
+           "must be 0 (unused) or a horizontal field of view in (0, 180)")
+    within("data.static_threshold", lambda v: 0 <= v < 1, "must lie in [0, 1) (0 keeps static frames)")
     crop = tuple(d.crop)
     if len(crop) != 4 or any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in crop):
         problems.append(f"data.crop={crop!r}: must be 4 whole numbers >= 0 (top, bottom, left, right)")
-    fov = d.fov_deg
-    if isinstance(fov, bool) or not isinstance(fov, (int, float)) or not (fov == 0 or 0 < fov < 180):
-        problems.append(f"data.fov_deg={fov!r}: must be 0 (unused) or a horizontal field of view in (0, 180)")
-    threshold = d.static_threshold
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, float)) or not 0 <= threshold < 1:
-        problems.append(f"data.static_threshold={threshold!r}: must lie in [0, 1) (0 keeps static frames)")
     if "s" in tuple(d.frame_ids):
         if not d.stereo_root:
             problems.append("data.frame_ids has 's': set data.stereo_root to the right camera's frames")
-        baseline = d.stereo_baseline
-        if isinstance(baseline, bool) or not isinstance(baseline, (int, float)) or not (
-                math.isfinite(baseline) and baseline > 0):
-            problems.append(f"data.stereo_baseline={baseline!r}: stereo needs the cameras' distance in metres (> 0)")
+        within("data.stereo_baseline", lambda v: v > 0 and v != float("inf"),
+               "stereo needs the cameras' distance in metres (> 0)")
     from fmdepth_jax import errors
     from fmdepth_jax.data import video
 

@@ -156,21 +156,15 @@ def upsample_to(x, height: int, width: int, method: str):
 
 def depth_outputs(nets, params: Mapping, batch_stats: Mapping, images, *, scale: float,
                   upsample: str = "resize") -> dict:
-    """``{"disparity": [B,H,W], "depth": [B,H,W]}`` of images [B,H,W,3] in [0,1].
-
-    The steps of ``system.predict_depth`` (predict.py's function), keeping the upsampled sigmoid
-    disparity, and the stereo scale predict.py multiplies by (1 for a monocular model).
-    """
+    """``{"disparity": [B,H,W], "depth": [B,H,W]}`` of images [B,H,W,3] in [0,1]:
+    ``system.predict_disparity`` (predict.py's function) with the upsampling ``method`` of
+    ``upsample_to``, and the stereo scale predict.py multiplies by (1 for a monocular model)."""
     import jax.numpy as jnp
 
-    from fmdepth_jax import geometry
+    from fmdepth_jax import system
 
-    disparities = nets.depth.apply({"params": params["depth"], "batch_stats": batch_stats["depth"]},
-                                   images, train=False)
-    finest = disparities[0][..., 0].astype(jnp.float32)
-    _, h, w, _ = images.shape
-    disparity = upsample_to(finest, h, w, upsample)
-    _, depth = geometry.disp_to_depth(disparity, nets.objective_config.min_depth, nets.objective_config.max_depth)
+    disparity, depth = system.predict_disparity(
+        nets, params, batch_stats, images, upsample=lambda x, h, w: upsample_to(x, h, w, upsample))
     return {"disparity": disparity, "depth": depth * jnp.float32(scale)}
 
 

@@ -10,6 +10,7 @@ checkpoints.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -243,16 +244,29 @@ def _autoencoder_batch_objective(nets: Networks, params: dict, batch_stats: dict
     return total, (terms, dict(batch_stats, feature=feature_stats))
 
 
-def predict_depth(nets: Networks, params: dict, batch_stats: dict, images: jax.Array) -> jax.Array:
-    """Depth [B,H,W] at the input resolution (finest disparity upsampled bilinearly, half-pixel)."""
+def _resize_linear(x: jax.Array, height: int, width: int) -> jax.Array:
+    return jax.image.resize(x, (x.shape[0], height, width), "linear", antialias=False)
+
+
+def predict_disparity(nets: Networks, params: dict, batch_stats: dict, images: jax.Array, *,
+                      upsample: Callable[[jax.Array, int, int], jax.Array] = _resize_linear
+                      ) -> tuple[jax.Array, jax.Array]:
+    """(disparity, depth), both [B,H,W] at the input resolution: DepthNet's finest sigmoid
+    disparity upsampled by ``upsample(x [B,h,w], H, W)`` (bilinear, half-pixel), and its depth.
+    ``export`` passes an equal upsampling that ONNX converters take."""
     disparities = nets.depth.apply({"params": params["depth"], "batch_stats": batch_stats["depth"]},
                                    images, train=False)
     finest = disparities[0][..., 0].astype(jnp.float32)
-    b, h, w, _ = images.shape
-    finest = jax.image.resize(finest, (b, h, w), "linear", antialias=False)
-    _, depth = geometry.disp_to_depth(finest, nets.objective_config.min_depth,
+    _, h, w, _ = images.shape
+    disparity = upsample(finest, h, w)
+    _, depth = geometry.disp_to_depth(disparity, nets.objective_config.min_depth,
                                       nets.objective_config.max_depth)
-    return depth
+    return disparity, depth
+
+
+def predict_depth(nets: Networks, params: dict, batch_stats: dict, images: jax.Array) -> jax.Array:
+    """Depth [B,H,W] at the input resolution (finest disparity upsampled bilinearly, half-pixel)."""
+    return predict_disparity(nets, params, batch_stats, images)[1]
 
 
 MODEL_INPUT_KEYS = ("images", "images_aug", "pose_images_aug", "K", "stereo_T")

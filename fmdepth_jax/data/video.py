@@ -663,8 +663,8 @@ def window_length(frame_ids: Sequence, stride: int) -> int:
 
 def split_targets(prepared: PreparedSequence, *, frame_ids: Sequence, stride: int, val_fraction: float,
                   held_out: bool, frames: np.ndarray, static_threshold: float,
-                  has_partner: np.ndarray | None) -> tuple[dict[str, list[int]], dict[str, int]]:
-    """({"train": positions, "val": positions}, dropped counts) of one sequence's targets.
+                  has_partner: np.ndarray | None) -> tuple[dict[str, list[int]], dict[str, int], int]:
+    """({"train": positions, "val": positions}, dropped counts, held-out frames) of one sequence.
 
     A target's window (its temporal neighbours ``f * stride``) must lie in one segment and one part;
     the last ``val_fraction`` of the frames (all of them when ``held_out``) is the validation part.
@@ -695,7 +695,7 @@ def split_targets(prepared: PreparedSequence, *, frame_ids: Sequence, stride: in
         counts["static"] = int(np.count_nonzero(~moving))
         candidates = [t for t, keep in zip(candidates, moving) if keep]
     out = {"train": [t for t in candidates if part[t] == 0], "val": [t for t in candidates if part[t] == 1]}
-    return out, counts
+    return out, counts, n - val_start
 
 
 class NoHeldOutTargets(FileNotFoundError):
@@ -805,7 +805,7 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
         sequences.append(_Sequence(prepared, K_norm, how, right, right_index, seq, root))
         geometry[key] = geo
         frames = open_frames(prepared)
-        parts, counts = split_targets(prepared, frame_ids=frame_ids, stride=stride,
+        parts, counts, held_out_frames = split_targets(prepared, frame_ids=frame_ids, stride=stride,
                                       val_fraction=float(data.val_fraction), held_out=seq.name in held,
                                       frames=frames, static_threshold=float(data.static_threshold),
                                       has_partner=has_partner)
@@ -816,7 +816,7 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
         for part in ("train", "val"):
             targets[part].extend((key, t) for t in parts[part])
         report["frames"] += len(prepared)
-        report["val_frames"] += len(prepared) if seq.name in held else int(math.ceil(float(data.val_fraction) * len(prepared)))
+        report["val_frames"] += held_out_frames
         report["sequences"].append({
             "name": seq.name, "kind": seq.kind, "frames": len(prepared),
             "source_hw": prepared.source_hw, "intrinsics_from": how,
