@@ -9,7 +9,9 @@ import pathlib
 
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
+from suite_env import FAST_COMPILE_FLAG  # noqa: E402  (tests/ is on sys.path, as for every test module)
+
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FAST_COMPILE_FLAG}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Several tests compile the same programs (e.g. train() run twice for the resume test, and the
 # subprocesses of the multi-process tests): a persistent compilation cache shared by the whole
@@ -19,6 +21,20 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import pytest  # noqa: E402
+
+# bench/suite_time.py sets FMDEPTH_COMPILE_REPORT: then every test's XLA compilations are counted,
+# in this process and in the processes it starts (the probe's sitecustomize, through PYTHONPATH).
+_PROBE_DIR = pathlib.Path(__file__).resolve().parent / "helpers" / "compile_probe"
+if os.environ.get("FMDEPTH_COMPILE_REPORT"):
+    import sys
+
+    sys.path.insert(0, str(_PROBE_DIR))
+    import compile_probe  # noqa: E402
+
+    compile_probe.install()
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(_PROBE_DIR), os.environ.get("PYTHONPATH")]))
+else:
+    compile_probe = None
 
 SHARED_DATA = pathlib.Path(
     os.environ.get("FMDEPTH_SHARED_DATA", pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
@@ -47,3 +63,20 @@ LONG_FILES_FIRST = ("test_training.py", "test_refine.py", "test_parallel.py", "t
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONG_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
+if compile_probe is not None:
+    _phase_seconds: dict[str, float] = {}
+
+    def pytest_runtest_logreport(report):
+        _phase_seconds[report.nodeid] = _phase_seconds.get(report.nodeid, 0.0) + report.duration
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        os.environ[compile_probe.TEST_ENV] = item.nodeid
+        before = compile_probe.snapshot()
+        yield
+        after = compile_probe.snapshot()
+        delta = {k: after[k] - before.get(k, 0.0) for k in after}
+        compile_probe.write_line(f"worker-{os.getpid()}.jsonl",
+                                 {"test": item.nodeid, "seconds": _phase_seconds.pop(item.nodeid, 0.0), **delta})

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import pathlib
 import shutil
 import subprocess
@@ -28,6 +27,7 @@ from fmdepth_jax import export as E
 from fmdepth_jax.models import convert
 
 import tiny
+from suite_env import subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIZES = ((64, 96), (96, 160))  # the tiny config's own size and another, both multiples of 32
@@ -351,17 +351,13 @@ def test_upsampling_in_slices_equals_jax_image_resize():
 # ------------------------------------------------------------------------------------------------
 # The command line
 # ------------------------------------------------------------------------------------------------
-def _env() -> dict:
-    return dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-
-
 def test_command_line_writes_and_refuses(models, predicted, poses, tmp_path):
     """--what=pose with a fixed batch through the command line; a bad --out as one error line."""
     out = tmp_path / "pose.jaxexport"
     height, width = SIZES[1]
     proc = subprocess.run([sys.executable, str(ROOT / "export.py"), f"--checkpoint={models['run']}",
                            f"--out={out}", "--what=pose", "--batch=2", f"--height={height}", f"--width={width}"],
-                          capture_output=True, text=True, env=_env(), timeout=600)
+                          capture_output=True, text=True, env=subprocess_env(), timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"export: wrote {out} (jaxexport, pose, {height}x{width}, batch 2" in proc.stderr
     exported = _deserialize(out)
@@ -372,7 +368,7 @@ def test_command_line_writes_and_refuses(models, predicted, poses, tmp_path):
     np.testing.assert_allclose(got["transform"], poses, rtol=TOLERANCE, atol=TOLERANCE)
     # A user error is one line naming what to do, exit status 1, no traceback.
     proc = subprocess.run([sys.executable, str(ROOT / "export.py"), f"--checkpoint={models['run']}",
-                           f"--out={tmp_path / 'model.tflite'}"], capture_output=True, text=True, env=_env(),
+                           f"--out={tmp_path / 'model.tflite'}"], capture_output=True, text=True, env=subprocess_env(),
                           timeout=300)
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()

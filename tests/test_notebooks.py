@@ -8,10 +8,11 @@ the notebook's own (real) budget runs.
 
 from __future__ import annotations
 
-import os
 import pathlib
 
 import pytest
+
+from suite_env import FAST_COMPILE_FLAG, subprocess_env
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
@@ -25,10 +26,11 @@ def _execute(name: str, figures: pathlib.Path, monkeypatch, timeout_s: int = 900
     """Runs notebooks/<name> from the notebooks folder; returns the executed notebook object."""
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     # The kernel inherits this process's environment: point it at the repo and the temp folder,
-    # and drop the test suite's 8 fake CPU devices (the notebook is single-device).
+    # and drop the test suite's 8 fake CPU devices (the notebook is single-device), keeping its
+    # compile-time flag.
     monkeypatch.setenv("FMDEPTH_FIGURES_DIR", str(figures))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")])))
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.setenv("PYTHONPATH", subprocess_env()["PYTHONPATH"])
+    monkeypatch.setenv("XLA_FLAGS", FAST_COMPILE_FLAG)
     client = nbclient.NotebookClient(nb, timeout=timeout_s, kernel_name="python3",
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
     client.execute()  # raises CellExecutionError (with the cell and traceback) on any error
@@ -49,6 +51,9 @@ def _outputs_text(nb) -> str:
 @pytest.mark.slow
 def test_loss_landscape_notebook(tmp_path, monkeypatch):
     figures = tmp_path / "figures"
+    # 40 training steps per FeatureNet instead of the notebook's 200: every cell, figure and table
+    # is still made (what this test checks); the trained nets' basins are the saved notebook's.
+    monkeypatch.setenv("FMDEPTH_NOTEBOOK_STEPS", "40")
     nb = _execute("loss_landscape.ipynb", figures, monkeypatch)
     text = _outputs_text(nb)
     assert "ERROR" not in text

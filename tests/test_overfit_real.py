@@ -1,10 +1,12 @@
 """Real-data smoke test: a short overfit of the 7 real KITTI frames lowers the lidar depth error.
 
 configs/overfit_kitti_tiny.py as shipped (96x320, full ResNet-18s, 200 steps) takes about 12
-minutes here; this test runs it at 64x192 with half-width networks for 60 steps (the synthetic
-default's sizes), which keeps the real-data path (KITTI readers, calibration, lidar ground truth,
-Garg crop, stereo pairs) in CI at a fraction of the cost. Measured: abs_rel 0.438 untrained, 0.333
-after 40 steps (0.76x), 0.315 after 60 (0.72x); the test asks for below 0.8x.
+minutes here; this test runs its ``:tiny`` variant (the test-sized networks, sizes and schedule of
+configs/synthetic.py:tiny, whose programs other tests compile too) for 90 steps, which keeps the
+real-data path (KITTI readers, calibration, lidar ground truth, Garg crop, stereo pairs) in CI at a
+fraction of the cost. Measured: abs_rel 0.441 untrained, 0.391 after 60 steps, 0.278 after 90
+(0.63x), 0.245 after 120; the test asks for below 0.8x. (The half-width networks at 64x192 it ran
+before, 60 steps: 0.438 -> 0.315, 0.72x, in four minutes of the suite.)
 """
 
 from __future__ import annotations
@@ -21,16 +23,11 @@ CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "overfit
 
 
 def overfit_config(shared_data):
-    c = config_base.load_config(f"{CONFIG_FILE}:ms")
+    c = config_base.load_config(f"{CONFIG_FILE}:tiny")
     c.data.root = str(shared_data / "kitti_raw_tiny")
-    c.data.height, c.data.width = 64, 192
-    c.data.pose_height, c.data.pose_width = 64, 192
-    c.model.depth_kwargs = {"width": 32, "decoder_channels": 64}
-    c.model.pose_kwargs = {"width": 32, "decoder_channels": 64}
-    c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
     c.num_devices = 1
-    c.train.num_steps = 60
-    c.train.val_every = c.train.checkpoint_every = 60
+    c.train.num_steps = 90
+    c.train.val_every = c.train.checkpoint_every = 90
     c.eval.at_end = False
     return c
 

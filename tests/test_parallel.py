@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import pathlib
 import subprocess
 import sys
@@ -10,13 +9,14 @@ import sys
 import numpy as np
 import pytest
 
+from suite_env import subprocess_env
+
 WORKER = pathlib.Path(__file__).resolve().parent / "helpers" / "one_step_worker.py"
-REPO = pathlib.Path(__file__).resolve().parents[1]
 
 
 def _run(args, timeout=900):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    env.pop("XLA_FLAGS", None)  # the worker sets its own device count
+    env = subprocess_env()
+    env.pop("XLA_FLAGS", None)  # the worker sets its own device count and optimisation level
     return subprocess.Popen([sys.executable, str(WORKER), *map(str, args)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
@@ -39,6 +39,7 @@ def test_two_processes_match_one_process(tmp_path):
     assert sorted(a.files) == sorted(b.files)
     np.testing.assert_allclose(a["__loss"], b["__loss"], rtol=1e-5)
     np.testing.assert_allclose(a["__grad_norm"], b["__grad_norm"], rtol=1e-4)
+    assert float(a["__grad_norm"]) > 0  # a step that moved nothing would make the comparison empty
     # Adam's first step is about lr * sign(g): an element whose gradient is at rounding level may
     # flip sign between reduction orders and move by up to 2 lr; every other element must agree.
     lr = float(a["__lr"])

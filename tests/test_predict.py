@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import pathlib
 import subprocess
 import sys
@@ -14,6 +13,8 @@ import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+from suite_env import subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIG_FILE = ROOT / "configs" / "synthetic.py"
@@ -52,13 +53,6 @@ def _frames(height: int, width: int, count: int, seed: int) -> np.ndarray:
     return np.stack(out)
 
 
-def _env() -> dict:
-    """Subprocess environment: the repository importable. conftest's XLA_FLAGS (8 fake devices) stay,
-    so that the subprocess's compilations share the persistent cache with the in-process tests
-    (XLA flags are part of its key); train.py is told to use one device."""
-    return dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-
-
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     base = tmp_path_factory.mktemp("predict")
@@ -69,7 +63,7 @@ def run(tmp_path_factory):
         [sys.executable, str(ROOT / "train.py"), f"--config={CONFIG_FILE}:tiny", f"--workdir={workdir}",
          "--config.eval.at_end=False", "--config.train.num_steps=2", "--config.train.val_batches=0",
          "--config.num_devices=1"],
-        capture_output=True, text=True, env=_env(), timeout=1800)
+        capture_output=True, text=True, env=subprocess_env(), timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (workdir / "config.json").is_file()
     inputs = base / "inputs"
@@ -93,7 +87,7 @@ def test_command_line_writes_depth_and_pictures(run):
         [sys.executable, str(ROOT / "predict.py"), f"--checkpoint={run['workdir']}",
          str(run["inputs"] / "a.png"), str(run["inputs"] / "b.png"), str(run["video"]), f"--out={out}",
          "--batch_size=2"],
-        capture_output=True, text=True, env=_env(), timeout=900)
+        capture_output=True, text=True, env=subprocess_env(), timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "metres" in proc.stderr and "36 x predicted depth" in proc.stderr
     assert "5/5 frames" in proc.stderr  # progress line
@@ -173,7 +167,7 @@ def test_clear_errors_for_missing_inputs(tmp_path):
 def test_command_line_error_is_a_message_not_a_traceback(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "predict.py"), f"--checkpoint={tmp_path}",
                            str(tmp_path / "missing.png"), f"--out={tmp_path / 'out'}"],
-                          capture_output=True, text=True, env=_env(), timeout=300)
+                          capture_output=True, text=True, env=subprocess_env(), timeout=300)
     assert proc.returncode != 0
     assert "missing.png does not exist" in proc.stderr
     assert "Traceback" not in proc.stderr

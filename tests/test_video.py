@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import pathlib
 import shutil
 import subprocess
@@ -22,6 +21,8 @@ import pytest
 
 from fmdepth_jax import config_base, errors
 from fmdepth_jax.data import make_source, video
+
+from suite_env import subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RAW_DRIVE = "kitti_raw_tiny/2011_09_26/2011_09_26_drive_0023_sync"
@@ -375,10 +376,6 @@ def test_stereo_partner_and_metric_scale(footage, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # Through the entry points
 # ----------------------------------------------------------------------------------------------
-def _env():
-    return dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-
-
 @pytest.mark.slow
 def test_train_evaluate_predict_on_two_real_sequences(footage, tmp_path):
     """train.py on the MP4 and the odometry frames; evaluate.py with and without ground truth;
@@ -393,7 +390,7 @@ def test_train_evaluate_predict_on_two_real_sequences(footage, tmp_path):
               f"--config.data.cache_dir={footage['cache']}", "--config.num_devices=1"]
     proc = subprocess.run([sys.executable, "train.py", *common, "--config.data.val_fraction=0.3",
                            f"--workdir={workdir}"], cwd=ROOT,
-                          capture_output=True, text=True, env=_env(), timeout=1200)
+                          capture_output=True, text=True, env=subprocess_env(), timeout=1200)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "2 sequence(s), 18 frames" in proc.stdout and "kitti (frames, 375x1242)" in proc.stdout
     assert "Self-supervised loss on the" in proc.stdout and (workdir / "depth_examples.png").is_file()
@@ -407,13 +404,13 @@ def test_train_evaluate_predict_on_two_real_sequences(footage, tmp_path):
                            f"--workdir={tmp_path / 'eval'}", f"--config.eval.gt_root={gt}",
                            "--config.data.val_fraction=0.0", "--config.data.val_sequences=('kitti',)"],
                           cwd=ROOT, capture_output=True,
-                          text=True, env=_env(), timeout=900)
+                          text=True, env=subprocess_env(), timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "| model (median scaling) |" in proc.stdout and "depth maps of" in proc.stdout
 
     out = tmp_path / "predicted"
     proc = subprocess.run([sys.executable, "predict.py", f"--checkpoint={workdir}", str(footage["mp4"]),
-                           f"--out={out}"], cwd=ROOT, capture_output=True, text=True, env=_env(), timeout=900)
+                           f"--out={out}"], cwd=ROOT, capture_output=True, text=True, env=subprocess_env(), timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     movie = cv2.VideoCapture(str(out / "kitti_disp.mp4"))
     assert int(movie.get(cv2.CAP_PROP_FRAME_COUNT)) == 7

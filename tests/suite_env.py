@@ -1,0 +1,23 @@
+"""The environment of the suite's processes and of the Python processes its tests start."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# LLVM at optimisation level 1 instead of XLA's default 2. Most of the suite's time is XLA compiling
+# (bench/suite_time.py: 71 % before this), and level 1 compiled the tiny train step 1.5x faster
+# (28 s against 43 s) with the same step time and the same numbers (gradient norm equal to 2e-6
+# relative); the default synthetic model's step ran 5 % slower. Level 0 compiles faster still but
+# ran the tiny step 4.6x slower, and one of its compilations returned a zero gradient.
+FAST_COMPILE_FLAG = "--xla_backend_optimization_level=1"
+
+
+def subprocess_env(**overrides: str) -> dict[str, str]:
+    """This process's environment (the suite's XLA flags and compilation cache, so that a
+    subprocess's programs share the cache with the in-process tests: XLA flags are part of its key)
+    with the repository first on PYTHONPATH and jax on the CPU, updated with ``overrides``."""
+    path = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    return {**os.environ, "PYTHONPATH": path, "JAX_PLATFORMS": "cpu", **overrides}
