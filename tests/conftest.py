@@ -1,7 +1,8 @@
 """Test set-up shared by every test module.
 
 Eight fake CPU devices are requested before jax is imported anywhere, so that the sharding tests
-can build a ('data',) mesh in-process; single-device code is unaffected (it runs on device 0).
+can build a ('data',) mesh in-process; single-device code is unaffected (it runs on device 0). XLA
+compiles at LLVM optimisation level 1 (``suite_env.FAST_COMPILE_FLAG``: why, and what it costs).
 """
 
 import os
@@ -9,7 +10,7 @@ import pathlib
 
 import tempfile
 
-from suite_env import FAST_COMPILE_FLAG  # noqa: E402  (tests/ is on sys.path, as for every test module)
+from suite_env import FAST_COMPILE_FLAG  # tests/ is on sys.path, as for every test module
 
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FAST_COMPILE_FLAG}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
