@@ -50,15 +50,21 @@ def shared_data() -> pathlib.Path:
     return SHARED_DATA
 
 
-# Test files that take minutes, longest first (measured with --durations on the 2-core machine). The
-# suite runs in two processes, a file in each at a time (pyproject's addopts: -n 2 --dist loadfile
-# --no-loadscope-reorder), in this order: the workers begin with the long files, so that none of
-# them is left running alone at the end while the other worker idles.
-LONG_FILES_FIRST = ("test_training.py", "test_refine.py", "test_parallel.py", "test_overfit_real.py",
-                    # after test_training, whose tiny programs its train.py runs then load from the cache
-                    "test_failure_paths.py",
-                    "test_predict.py", "test_video.py", "test_export.py", "test_recipe.py",
-                    "test_notebooks.py", "test_weights.py", "test_convert.py")
+# Test files that take minutes, longest first (the test seconds of each, from bench/suite_time.py on
+# a fresh clone, 2026-12-18). The suite runs in two processes, a file in each at a time (pyproject's
+# addopts: -n 2 --dist loadfile --no-loadscope-reorder), in this order: the workers begin with the
+# long files, so that none of them is left running alone at the end while the other worker idles
+# (with the previous order the workers ended 171 s apart, test_reference_parity.py last).
+# test_failure_paths.py comes after test_training.py on the same worker, so that the tiny programs
+# its train.py runs load from the cache instead of being compiled beside test_training's set-up.
+LONG_FILES_FIRST = ("test_training.py",  # 455 s
+                    "test_refine.py",  # 438
+                    "test_failure_paths.py",  # 326
+                    "test_parallel.py",  # 149
+                    "test_video.py", "test_reference_parity.py", "test_convert.py",  # 128, 121, 85
+                    "test_export.py", "test_protocols.py", "test_weights.py",  # 77, 75, 68
+                    "test_fidelity_switches.py", "test_notebooks.py", "test_predict.py",  # 66, 55, 54
+                    "test_overfit_real.py", "test_recipe.py", "test_objective.py", "test_models.py")
 
 
 def pytest_collection_modifyitems(config, items):
