@@ -39,6 +39,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 COMPILE_KEYS = ("backend_seconds", "trace_seconds", "lower_seconds")
 COUNT_KEYS = ("compiles", "cache_requests", "cache_hits")
+# Everything a process reports, summed over the test processes and the processes tests start.
+SUMMED_KEYS = COMPILE_KEYS + ("cache_load_seconds",) + COUNT_KEYS
 
 
 def read_records(folder: Path) -> tuple[list[dict], list[dict]]:
@@ -62,7 +64,7 @@ def summarise(folder: Path, top: int) -> dict:
         per_test[record["test"]].update({k: v for k, v in record.items() if k != "test"})
     for record in children:
         counter = per_test[record.get("test") or "(outside any test)"]
-        counter.update({f"child_{k}": v for k, v in record.items() if k in COMPILE_KEYS + COUNT_KEYS})
+        counter.update({f"child_{k}": v for k, v in record.items() if k in SUMMED_KEYS})
         counter["child_processes"] += 1
 
     def compile_seconds(c):
@@ -71,8 +73,7 @@ def summarise(folder: Path, top: int) -> dict:
     totals = collections.Counter()
     for c in per_test.values():
         totals.update(c)
-    merged = {k: totals[k] + totals[f"child_{k}"] for k in COMPILE_KEYS + COUNT_KEYS}
-    merged["cache_load_seconds"] = totals["cache_load_seconds"] + totals["child_cache_load_seconds"]
+    merged = {k: totals[k] + totals[f"child_{k}"] for k in SUMMED_KEYS}
     slowest = sorted(per_test.items(), key=lambda kv: -kv[1]["seconds"])[:top]
     return {
         "tests": len([t for t in per_test if not t.startswith("(")]),

@@ -10,7 +10,7 @@ import pathlib
 
 import tempfile
 
-from suite_env import FAST_COMPILE_FLAG  # tests/ is on sys.path, as for every test module
+from suite_env import FAST_COMPILE_FLAG, pythonpath_with  # tests/ is on sys.path, as for every test module
 
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FAST_COMPILE_FLAG}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -33,7 +33,7 @@ if os.environ.get("FMDEPTH_COMPILE_REPORT"):
     import compile_probe  # noqa: E402
 
     compile_probe.install()
-    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(_PROBE_DIR), os.environ.get("PYTHONPATH")]))
+    os.environ["PYTHONPATH"] = pythonpath_with(_PROBE_DIR)
 else:
     compile_probe = None
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import pathlib
+import types
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
@@ -15,9 +17,21 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=1"
 
 
+def pythonpath_with(folder: str | os.PathLike) -> str:
+    """PYTHONPATH with ``folder`` first and this process's entries after it."""
+    return os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")]))
+
+
+def load_script(name: str, path: str | os.PathLike) -> types.ModuleType:
+    """A script that is not a package module (train.py, predict.py, bench/...), imported as ``name``."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def subprocess_env(**overrides: str) -> dict[str, str]:
     """This process's environment (the suite's XLA flags and compilation cache, so that a
     subprocess's programs share the cache with the in-process tests: XLA flags are part of its key)
     with the repository first on PYTHONPATH and jax on the CPU, updated with ``overrides``."""
-    path = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
-    return {**os.environ, "PYTHONPATH": path, "JAX_PLATFORMS": "cpu", **overrides}
+    return {**os.environ, "PYTHONPATH": pythonpath_with(ROOT), "JAX_PLATFORMS": "cpu", **overrides}

@@ -1,6 +1,5 @@
 """The batch search of bench/train_step.py --largest_batch, against a brute-force answer."""
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -8,15 +7,14 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from suite_env import load_script
+
 _PATH = Path(__file__).resolve().parents[1] / "bench" / "train_step.py"
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("bench_train_step", _PATH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("bench_train_step", _PATH)
 
 
 @pytest.mark.parametrize("start", [1, 2, 8])

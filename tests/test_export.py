@@ -10,7 +10,6 @@ onnxruntime (those tests skip without the ``export`` extra).
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pathlib
 import shutil
@@ -27,19 +26,12 @@ from fmdepth_jax import export as E
 from fmdepth_jax.models import convert
 
 import tiny
-from suite_env import subprocess_env
+from suite_env import load_script, subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIZES = ((64, 96), (96, 160))  # the tiny config's own size and another, both multiples of 32
 TOLERANCE = 1e-4
 SCALE = 36.0  # the tiny config is stereo-trained: depth in metres = 36 x predicted depth
-
-
-def _load(name: str, path: pathlib.Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _random_variables(config, seed: int = 0):
@@ -96,7 +88,7 @@ def models(tmp_path_factory):
 def predicted(models):
     """{(H, W): (images float32 [3,H,W,3] in [0,1], predict.py's depth [3,H,W])}: PNGs at the
     model size, so that predict.py resizes nothing and both sides see the same pixels."""
-    predict = _load("predict_entry_for_export", ROOT / "predict.py")
+    predict = load_script("predict_entry_for_export", ROOT / "predict.py")
     results = {}
     for height, width in SIZES:
         folder = models["base"] / f"images_{height}x{width}"

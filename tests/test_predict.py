@@ -3,7 +3,6 @@ written depth equals the model's own prediction x 36 (the tiny config is stereo-
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import pathlib
 import subprocess
@@ -14,24 +13,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from suite_env import subprocess_env
+from suite_env import load_script, subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIG_FILE = ROOT / "configs" / "synthetic.py"
 
 
-def _load(name: str, path: pathlib.Path):
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-predict = _load("predict_entry", ROOT / "predict.py")
+predict = load_script("predict_entry", ROOT / "predict.py")
 
 
 def tiny_config():
-    config = _load("synthetic_config", CONFIG_FILE).get_config("tiny")
+    config = load_script("synthetic_config", CONFIG_FILE).get_config("tiny")
     config.eval.at_end = False
     config.train.num_steps = 2
     config.train.val_batches = 0  # no validation compile: this test is about predict.py

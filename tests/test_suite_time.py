@@ -3,21 +3,13 @@ adds them up as worked out by hand."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 
-from suite_env import ROOT, subprocess_env
+from suite_env import ROOT, load_script, subprocess_env
 
 PROBE_DIR = ROOT / "tests" / "helpers" / "compile_probe"
-
-
-def _suite_time():
-    spec = importlib.util.spec_from_file_location("suite_time", ROOT / "bench" / "suite_time.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_probe_counts_a_subprocess_without_importing_jax_early(tmp_path):
@@ -45,11 +37,13 @@ def test_summary_adds_test_and_child_records(tmp_path):
                     "compiles": 3, "cache_requests": 3, "cache_hits": 1}) + "\n"
         + json.dumps({"test": "a::y", "seconds": 2.0}) + "\n")
     (tmp_path / "child-7.jsonl").write_text(
-        json.dumps({"test": "a::y", "backend_seconds": 1.5, "lower_seconds": 0.5, "compiles": 2,
+        json.dumps({"test": "a::y", "backend_seconds": 1.5, "cache_load_seconds": 0.3,
+                    "lower_seconds": 0.5, "compiles": 2,
                     "cache_requests": 2, "cache_hits": 0}) + "\n")
-    summary = _suite_time().summarise(tmp_path, top=2)
+    summary = load_script("suite_time", ROOT / "bench" / "suite_time.py").summarise(tmp_path, top=2)
     assert summary["tests"] == 2 and summary["test_seconds"] == 12.0
     assert summary["backend_seconds"] == 5.5 and summary["compiles"] == 5
+    assert summary["cache_load_seconds"] == 0.3  # the child's: counted with the rest
     # (4 + 1 + 1.5 + 0.5) s of compiling in 12 s of tests; 1 hit of 5 requests.
     assert summary["compile_share"] == round(7.0 / 12.0, 3) and summary["cache_hit_rate"] == 0.2
     assert summary["child_processes"] == 1

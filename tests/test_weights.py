@@ -20,6 +20,8 @@ from fmdepth_jax import checkpointing, config_base, system, training, weights
 from fmdepth_jax.models import ResNetEncoder
 from fmdepth_jax.models import convert as C
 
+from suite_env import load_script
+
 H = W = 64
 
 
@@ -288,13 +290,9 @@ def test_kitti_configs_name_the_imagenet_files():
 def test_predict_on_the_authors_checkpoint_gives_torchs_depth(R, files, tmp_path):
     """The FeatDepth .pth through predict.py's path: depth equals torch's (median-normalised),
     for an image file and a folder of images; the architecture is read from the file."""
-    import importlib.util
-
     import cv2
 
-    spec = importlib.util.spec_from_file_location("predict_entry", pathlib.Path(__file__).parents[1] / "predict.py")
-    predict = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(predict)
+    predict = load_script("predict_entry", pathlib.Path(__file__).parents[1] / "predict.py")
     h, w = 64, 128
     rs = np.random.RandomState(11)
     frames = (rs.rand(3, h // 8, w // 8, 3) * 255).astype(np.uint8)
