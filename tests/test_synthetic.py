@@ -87,6 +87,39 @@ def test_source_deterministic_and_picklable(source, samples):
     assert all(isinstance(v, (np.ndarray, np.generic)) for v in restored.values())
 
 
+def test_view_cache_renders_each_view_once_and_changes_no_sample(monkeypatch):
+    """Neighbouring samples share views: with the cache each view is rendered once, and every sample
+    is byte-identical to one rendered from scratch; the cache stays within its bytes."""
+    kwargs = dict(num_samples=6, height=16, width=48, frame_ids=FRAME_IDS, frames_per_world=3)
+    plain = syn.SyntheticSource("train", view_cache_bytes=0, **kwargs)
+    cached = syn.SyntheticSource("train", **kwargs)
+    renders = []
+    original = syn.SyntheticWorld.render
+    monkeypatch.setattr(syn.SyntheticWorld, "render",
+                        lambda self, frame, side, *a: renders.append((self.seed, frame, side)) or
+                        original(self, frame, side, *a))
+    order = (4, 0, 2, 1, 5, 3, 0)  # shuffled, and sample 0 twice
+    expected = [plain.load(plain[i]) for i in order]
+    assert len(renders) == 4 * len(order)
+    renders.clear()
+    for i, want in zip(order, expected):
+        got = cached.load(cached[i])
+        for key, value in want.items():
+            assert np.asarray(value).tobytes() == np.asarray(got[key]).tobytes(), (i, key)
+    # 2 worlds x 3 targets: left frames 0..4 (targets 1..3 and their neighbours), right frames 1..3.
+    assert len(renders) == len(set(renders)) == 2 * (5 + 3)
+    got["depth_gt"][:] = -1.0  # a caller writing into its sample leaves the cache alone
+    assert cached.load(cached[3])["depth_gt"].min() > 0
+    one_view = 16 * 48 * (3 + 4 + 1)  # uint8 image, float32 depth, bool mask
+    small = syn.SyntheticSource("train", view_cache_bytes=3 * one_view, **kwargs)
+    for i in range(6):
+        small.load(small[i])
+    assert small._views._bytes <= 3 * one_view and len(small._views._views) == 3
+    again = pickle.loads(pickle.dumps(cached))  # a worker process starts with an empty cache
+    assert again._views.max_bytes == cached._views.max_bytes and not again._views._views
+    assert again.load(again[2])["images"].tobytes() == expected[2]["images"].tobytes()
+
+
 def test_train_and_test_splits_differ():
     train = syn.SyntheticSource("train", num_samples=10, height=32, width=96)
     test = syn.SyntheticSource("test", num_samples=10, height=32, width=96)

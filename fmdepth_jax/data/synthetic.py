@@ -45,11 +45,13 @@ about 13 ms of CPU time per 96x320 frame on a busy shared 2-core machine.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
 import os
 import pathlib
+import threading
 from typing import Any, Sequence
 
 import numpy as np
@@ -905,10 +907,52 @@ def world_seed(split: str, world_index: int, seed: int = 0) -> int:
     return int(seed) * 1_000_000 + _SPLIT_OFFSETS[split] + int(world_index)
 
 
-@functools.lru_cache(maxsize=16)
+# 64: the main job's 40 training streets all stay built (5 ms each to build; a few KB each).
+@functools.lru_cache(maxsize=64)
 def _cached_world(seed: int, num_frames: int, far_depth: float, k_bytes: bytes) -> SyntheticWorld:
     k_norm = np.frombuffer(k_bytes, np.float64).reshape(3, 3)
     return SyntheticWorld(seed, num_frames, far_depth, k_norm)
+
+
+#: Bytes of rendered views a ``SyntheticSource`` keeps by default (one view at 64x192: 98 KB; the
+#: main job's 40 training streets x 202 views: 0.8 GB).
+VIEW_CACHE_BYTES = 1 << 30
+
+
+class _ViewCache:
+    """Rendered views (uint8 image, depth, textureless mask) by (world seed, frame, side), least
+    recently used dropped beyond ``max_bytes``; safe for the input pipeline's reader threads.
+
+    Why: a sample renders its target, its temporal neighbours and the stereo view, so over an epoch
+    of shuffled samples every left view is rendered three times (as target, previous and next
+    frame). Kept once, it is rendered once: half the renders of the main job's training epoch.
+    """
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self._views: collections.OrderedDict = collections.OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            view = self._views.get(key)
+            if view is not None:
+                self._views.move_to_end(key)
+            return view
+
+    def put(self, key, view: tuple[np.ndarray, ...]) -> None:
+        size = sum(a.nbytes for a in view)
+        if size > self.max_bytes:
+            return
+        with self._lock:
+            if key in self._views:
+                return
+            self._views[key] = view
+            self._bytes += size
+            while self._bytes > self.max_bytes:
+                _, dropped = self._views.popitem(last=False)
+                self._bytes -= sum(a.nbytes for a in dropped)
 
 
 class SyntheticSource:
@@ -927,12 +971,15 @@ class SyntheticSource:
       right_fraction: share of samples (chosen deterministically from ``seed`` and the index)
         whose target is the right camera (``side_sign`` +1; then 's' is the left camera).
       far_depth: sky / far-plane depth in metres.
+      view_cache_bytes: rendered views kept for the samples that need them again (a view is the
+        target of one sample and a neighbour or stereo partner of others); 0 renders every time.
+        Samples are the same either way.
     """
 
     def __init__(self, split: str = "train", num_samples: int = 1000, height: int = 96,
                  width: int = 320, frame_ids: Sequence[int | str] = (0, -1, 1, "s"), seed: int = 0,
                  frames_per_world: int = 100, right_fraction: float = 0.0,
-                 far_depth: float = FAR_DEPTH_M):
+                 far_depth: float = FAR_DEPTH_M, view_cache_bytes: int = VIEW_CACHE_BYTES):
         world_seed(split, 0, seed)  # validates split
         frame_ids = tuple(frame_ids)
         if not frame_ids or frame_ids[0] != 0:
@@ -965,6 +1012,17 @@ class SyntheticSource:
         self.far_depth = float(far_depth)
         self._margin = max([abs(f) for f in frame_ids if f != "s"] + [0])
         self._k_norm = KITTI_NORMALIZED_K.astype(np.float64)
+        self._views = _ViewCache(view_cache_bytes)
+
+    def __getstate__(self):
+        # Worker processes of the input pipeline receive a pickled source: each starts its own cache.
+        state = dict(self.__dict__)
+        state["_views"] = self._views.max_bytes
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._views = _ViewCache(state["_views"])
 
     def __len__(self) -> int:
         return self.num_samples
@@ -1004,23 +1062,29 @@ class SyntheticSource:
         n, side = int(record["frame"]), record["side"]
         other = "r" if side == "l" else "l"
         views = [(n + f, side) if f != "s" else (n, other) for f in self.frame_ids]
-        images = []
-        target = None
-        for view in views:
-            r = world.render(view[0], view[1], self.height, self.width)
-            if target is None:
-                target = r
-            images.append(_to_uint8(r["image"]))
+        rendered = [self._view(world, int(record["world_seed"]), *view) for view in views]
         poses = [world.relative_pose(views[0], v) for v in views[1:]]
+        _, depth, textureless = rendered[0]
         return dict(
-            images=np.stack(images),
+            images=np.stack([image for image, _, _ in rendered]),
             K_norm=self._k_norm.astype(np.float32),
             side_sign=np.float32(-1.0 if side == "l" else 1.0),
-            depth_gt=target["depth"],
+            depth_gt=depth.copy(),  # the cache keeps its own
             poses_gt=np.asarray(poses, np.float32).reshape(len(views) - 1, 4, 4),
-            textureless=target["textureless"],
+            textureless=textureless.copy(),
             index=np.int64(record["index"]),
         )
+
+    def _view(self, world: SyntheticWorld, seed: int, frame: int, side: str) -> tuple[np.ndarray, ...]:
+        """(uint8 image [H,W,3], depth float32 [H,W], textureless bool [H,W]) of one view, rendered
+        or from the cache."""
+        key = (seed, frame, side)
+        view = self._views.get(key)
+        if view is None:
+            r = world.render(frame, side, self.height, self.width)
+            view = (_to_uint8(r["image"]), r["depth"], r["textureless"])
+            self._views.put(key, view)
+        return view
 
 
 def _to_uint8(image: np.ndarray) -> np.ndarray:
