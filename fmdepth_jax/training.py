@@ -14,6 +14,7 @@ mesh, and handles logging, checkpoints and signals. The networks and the batch o
 
 from __future__ import annotations
 
+import collections
 import math
 import pathlib
 import shutil
@@ -165,6 +166,53 @@ def make_eval_step(nets: Networks) -> Callable[[State, Batch], dict]:
         return {k: v for k, v in terms.items() if jnp.ndim(v) == 0}
 
     return eval_step
+
+
+# ----------------------------------------------------------------------------------------------
+# The jitted functions of train(), kept for the next call in the same process. jax caches a trace
+# and its compilation per function object, and train() would build new ones each call: a notebook,
+# a resumed run or a test calling train() again would trace the step anew (5-10 s for the tiny test
+# model, more for the paper's) and reload it from the persistent cache. The key is everything the
+# functions depend on, so a changed config gets new ones.
+# ----------------------------------------------------------------------------------------------
+_KEPT_FUNCTIONS: collections.OrderedDict = collections.OrderedDict()
+_KEPT_FUNCTIONS_MAX = 4
+
+
+def _trace_settings() -> tuple:
+    """What else a trace depends on: the library's compiler options and convolution paths."""
+    from fmdepth_jax.models import conv
+
+    return tuple(sorted(compiler.options().items())), conv.fast_paths_enabled()
+
+
+def _kept(key: tuple, build: Callable[[], Any]) -> Any:
+    key = key + _trace_settings()
+    if key in _KEPT_FUNCTIONS:
+        _KEPT_FUNCTIONS.move_to_end(key)
+        return _KEPT_FUNCTIONS[key]
+    value = _KEPT_FUNCTIONS[key] = build()
+    while len(_KEPT_FUNCTIONS) > _KEPT_FUNCTIONS_MAX:
+        _KEPT_FUNCTIONS.popitem(last=False)
+    return value
+
+
+def train_functions(config: ml_collections.ConfigDict, nets: Networks, steps_per_epoch: int,
+                    mesh: jax.sharding.Mesh) -> tuple[optax.GradientTransformation, Callable, Callable]:
+    """``(tx, train_step, eval_step)`` as train() runs them: the optimiser, the jitted train step
+    (``jit_train_step``) and the jitted validation step, the same objects for the same networks,
+    optimiser settings and mesh within a process (see above)."""
+    t = config.train
+    key = ("steps", nets, mesh, int(steps_per_epoch), float(t.lr), int(t.warmup_steps),
+           tuple(float(e) for e in t.lr_decay_epochs), float(t.lr_decay_factor), float(t.grad_clip))
+
+    def build():
+        tx, schedule = make_optimizer(config, steps_per_epoch)
+        train_step = jit_train_step(make_train_step(nets, tx, schedule), mesh)
+        eval_step = parallel.compile_then_sync(compiler.jit(make_eval_step(nets)), "eval step")
+        return tx, train_step, eval_step
+
+    return _kept(key, build)
 
 
 def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh) -> Callable:
@@ -340,11 +388,12 @@ def initial_variables(config: ml_collections.ConfigDict, nets: Networks, *, sour
     from fmdepth_jax import weights as weights_lib
 
     d = config.data
+    sizes = (int(d.height), int(d.width), int(d.pose_height), int(d.pose_width))
 
     def init(r):
-        return init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
+        return init_variables(nets, r, *sizes)
 
-    params, batch_stats = variable_shapes(nets, d)
+    params, batch_stats = _kept(("shapes", nets) + sizes, lambda: variable_shapes(nets, d))
     lines = []
     for field, path, targets, encoder_only_ok in initial_weight_sources(config) if sources else ():
         params, batch_stats, line = weights_lib.fill(params, batch_stats, weights_lib.read(path), targets,
@@ -357,7 +406,7 @@ def initial_variables(config: ml_collections.ConfigDict, nets: Networks, *, sour
         print(line, flush=True)
     if not any(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves((params, batch_stats))):
         return params, batch_stats
-    fresh = compiler.jit(init)(jax.random.PRNGKey(config.seed))
+    fresh = _kept(("init", nets) + sizes, lambda: compiler.jit(init))(jax.random.PRNGKey(config.seed))
     return jax.tree.map(lambda mine, new: new if isinstance(mine, jax.ShapeDtypeStruct) else mine,
                         (params, batch_stats), fresh)
 
@@ -423,7 +472,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     val_batches = _validation_batches(config, nets, val_source)
 
     # --- State: fresh, or restored from the workdir ------------------------------------------
-    tx, schedule = make_optimizer(config, spe, params)
+    tx, train_step, eval_step = train_functions(config, nets, spe, mesh)
     state = jax.device_put(create_state(params, batch_stats, tx, rng, config.train.feature_mode),
                            parallel.replicated(mesh))
     history: list[dict] = []
@@ -443,8 +492,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
         print(f"Resumed from {workdir / 'checkpoints'} at step {resumed_step}.", flush=True)
     _save_config(config, workdir, resumed_step, changed=bool(changes))
 
-    train_step = jit_train_step(make_train_step(nets, tx, schedule), mesh)
-    eval_step = parallel.compile_then_sync(compiler.jit(make_eval_step(nets)), "eval step")
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     print(f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "
           f"global batch {config.train.batch_size} on {mesh.devices.size} device(s), "

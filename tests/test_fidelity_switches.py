@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, system
+from fmdepth_jax import config_base, system, training
 from tiny import tiny_config
 
 
@@ -29,8 +29,9 @@ def _batch(config, seed=0):
 
 def _variables(config):
     nets = system.build_networks(config)
-    params, stats = system.init_variables(nets, jax.random.key(0), config.data.height, config.data.width,
-                                          config.data.pose_height, config.data.pose_width)
+    # As train() starts (seed 0), jitted: one program, which the other tests and train.py runs share
+    # through the persistent cache, instead of a few hundred compiled operations.
+    params, stats = training.initial_variables(config, nets)
     return nets, params, stats
 
 

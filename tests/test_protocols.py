@@ -105,18 +105,15 @@ def test_intrinsics_fixed_or_calibrated(shared_data):
 def test_post_processing_adds_its_own_rows(tmp_path):
     """eval.post_process: rows of the flip-averaged prediction beside the plain model's, from the
     same networks (untrained: the two differ, as a network is not mirror-symmetric)."""
-    import jax
-
-    from fmdepth_jax import system
+    from fmdepth_jax import system, training
     from fmdepth_jax.evaluation import run as eval_run
 
     from tiny import tiny_config
 
     config = tiny_config(**{"eval.post_process": True})
     nets = system.build_networks(config)
-    d = config.data
-    params, batch_stats = system.init_variables(nets, jax.random.PRNGKey(0), d.height, d.width,
-                                                d.pose_height, d.pose_width)
+    # As train() starts (seed 0), jitted: the program other tests and train.py runs load from the cache.
+    params, batch_stats = training.initial_variables(config, nets)
     results = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets, baselines=False,
                                            state={"params": params, "batch_stats": batch_stats})
     rows = results["depth"]
@@ -139,9 +136,7 @@ def test_split_refinement_continues_training_with_adam_resumed_and_the_lr_restar
 
     config = tiny_config()  # 8 test samples, batch 2: 4 steps an epoch
     nets = system.build_networks(config)
-    d = config.data
-    params, batch_stats = system.init_variables(nets, jax.random.PRNGKey(0), d.height, d.width,
-                                                d.pose_height, d.pose_width)
+    params, batch_stats = training.initial_variables(config, nets)  # seed 0, as train() starts
     tx, _ = training.make_optimizer(config, 1)
     clip, (adam, schedule) = training.create_state(params, batch_stats, tx, jax.random.PRNGKey(0),
                                                    nets.feature_mode)["opt_state"]

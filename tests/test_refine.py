@@ -38,8 +38,7 @@ def setup():
     config = tiny_config()
     d = config.data
     nets = training.build_networks(config)
-    params, stats = jax.jit(lambda r: training.init_variables(
-        nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(0))
+    params, stats = training.initial_variables(config, nets)  # seed 0: train()'s (cached) program
     source = synthetic.SyntheticSource("test", NUM_SAMPLES, height=d.height, width=d.width,
                                        frame_ids=d.frame_ids, seed=0, frames_per_world=1)
     dataset = pipeline.make_dataset(source, height=d.height, width=d.width, pose_height=d.pose_height,
@@ -134,12 +133,16 @@ def test_refine_split_matches_sequential(setup, loop, vmap_width):
 @pytest.mark.slow
 def test_refine_batch_params_match_sequential(setup):
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
+    # Two of the samples: the per-sample convolutions of a vmapped refinement are unrolled on CPU
+    # (fmdepth_jax.models.conv), so each sample adds to the compilation.
+    two = {k: v[:2] for k, v in refine.select_inputs(setup["batch"], nets).items()}
     batched = jax.jit(lambda p, s, x, r: refine.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC, rng=r))(
-        params, stats, refine.select_inputs(setup["batch"], nets), setup["rng"])
+        params, stats, two, setup["rng"])
     for a, b in zip(jax.tree.leaves(batched["feature"]), jax.tree.leaves(params["feature"])):
         assert a.shape == b.shape  # shared, not copied per sample
     flat = lambda tree: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
-    for i, seq in enumerate(setup["sequential"]):
+    assert jax.tree.leaves(batched["depth"])[0].shape[0] == 2
+    for i, seq in enumerate(setup["sequential"][:2]):
         one = refine.sample_params(batched, i)
         for name in refine.TRAINABLE:
             start = flat(params[name])

@@ -31,26 +31,24 @@ def batches(config, count, batch_size=None):
 def setup():
     """Networks, optimiser, a fresh state and the compiled single-device step, shared by the tests.
 
-    The initial variables and the step are compiled as ``train()`` compiles them (its init function,
-    ``jit_train_step`` on a one-device mesh), so the persistent compilation cache serves the runs of
-    ``train()`` below and in other modules from these compilations. The step donates its state:
-    pass it a copy of ``state``.
+    The initial variables and the step are train()'s own (``training.train_functions`` on a
+    one-device mesh, 32 steps an epoch as train() counts them), so the calls of ``train()`` below
+    run this very step, and those in other processes load its compilation from the persistent
+    cache. The step donates its state: pass it a copy of ``state``.
     """
     config = tiny_config()
     nets = training.build_networks(config)
     params, stats = training.initial_variables(config, nets)
-    tx, schedule = training.make_optimizer(config, 32, params)
     mesh = parallel.make_data_mesh(jax.devices()[:1])
+    tx, jitted, _ = training.train_functions(config, nets, 32, mesh)
     # Placed as train() places them: the mesh's sharding is part of the arrays' types, so a state or
     # batch placed otherwise would be another signature (a second trace, another program).
     state = jax.device_put(training.create_state(params, stats, tx, jax.random.PRNGKey(config.seed),
                                                  config.train.feature_mode), parallel.replicated(mesh))
-    step_fn = training.make_train_step(nets, tx, schedule)
-    traced = chex.assert_max_traces(step_fn, n=1)
-    jitted = training.jit_train_step(traced, mesh)
     data = [training.model_inputs(b, nets) for b in batches(config, 30)]
-    return dict(config=config, nets=nets, state=state, jitted=jitted, data=data, tx=tx,
-                schedule=schedule, step_fn=step_fn, mesh=mesh)
+    _, schedule = training.make_optimizer(config, 32)
+    return dict(config=config, nets=nets, state=state, jitted=jitted, data=data,
+                step_fn=training.make_train_step(nets, tx, schedule), mesh=mesh)
 
 
 def train_step(setup, state, batch):
@@ -64,6 +62,24 @@ def run_steps(setup, state, data):
         state, m = train_step(setup, state, batch)
         metrics.append(jax.device_get(m))
     return state, metrics
+
+
+def test_train_keeps_its_jitted_functions_for_the_same_settings():
+    """A second train() in the process gets the same jitted step (jax then reuses its trace and
+    compilation), and any setting the step depends on gives new ones. Nothing is compiled here."""
+    config = tiny_config()
+    nets = training.build_networks(config)
+    mesh = parallel.make_data_mesh(jax.devices()[:1])
+    first = training.train_functions(config, nets, 32, mesh)
+    again = training.train_functions(tiny_config(), training.build_networks(tiny_config()), 32,
+                                     parallel.make_data_mesh(jax.devices()[:1]))
+    assert all(a is b for a, b in zip(first, again))
+    for other in (training.train_functions(tiny_config(**{"train.lr": 3e-4}), nets, 32, mesh),
+                  training.train_functions(config, nets, 16, mesh),
+                  training.train_functions(config, nets, 32, parallel.make_data_mesh(jax.devices()[:2])),
+                  training.train_functions(config, training.build_networks(
+                      tiny_config(**{"train.feature_mode": "frozen"})), 32, mesh)):
+        assert other[1] is not first[1] and other[2] is not first[2]
 
 
 def test_schedule_warmup_and_halving():
@@ -87,6 +103,7 @@ def test_loss_goes_down_and_compiles_once(setup):
     print(f"total loss: first 5 steps {first:.4f}, last 5 steps {last:.4f}")
     assert last < first
     assert int(state["step"]) == 30 and int(state["nonfinite"]) == 0
+    assert setup["jitted"]._cache_size() == 1  # 30 steps, one trace and compilation
     setup["trained_state"] = state
 
 
@@ -155,24 +172,27 @@ def test_nan_batch_is_skipped_and_counted(setup):
 
 
 @pytest.mark.slow
-def test_eight_devices_match_one_device(setup):
-    assert jax.device_count() >= 8, "conftest should provide 8 fake CPU devices"
-    config = setup["config"]
-    nets = setup["nets"]
-    batch = training.model_inputs(batches(config, 1, batch_size=8)[0], nets)
+def test_two_devices_match_one_device(setup):
+    """The global batch of 2 split over two devices (one sample each) steps as on one device. The
+    one-device side is the module's compiled step, so only the two-device program is compiled here
+    (an eight-device version compiled a one-device batch-8 step as well: 133 s of the suite against
+    about half); more devices per process are the two-process test's (2 x 2)."""
+    assert jax.device_count() >= 2, "conftest should provide 8 fake CPU devices"
+    batch = setup["data"][0]
     results, metrics = [], []
-    for devices in (jax.devices()[:1], jax.devices()[:8]):
+    for devices, step in ((jax.devices()[:1], setup["jitted"]), (jax.devices()[:2], None)):
         mesh = parallel.make_data_mesh(devices)
         state = jax.device_put(jax.tree.map(jnp.array, setup["state"]), parallel.replicated(mesh))
-        step = training.jit_train_step(setup["step_fn"], mesh)
+        step = step or training.jit_train_step(setup["step_fn"], mesh)
         new_state, m = step(state, parallel.to_global(batch, mesh))
         results.append(jax.device_get(new_state["params"]))
         metrics.append(jax.device_get(m))
-    # The loss and the gradient norm see the global batch (BatchNorm statistics included). The
-    # gradient norm's tolerance is its rounding spread: two single-device compilations of the same
-    # step (XLA's default options and the library's, fmdepth_jax.compiler) differed by 1.2e-4
-    # relative, and 1 against 8 devices by 1.2e-4 with the library's options (2.4e-7 with XLA's),
-    # with plain XLA convolutions as with the library's, while the loss agreed to 1e-6.
+    # The loss and the gradient norm see the global batch (BatchNorm statistics included: one sample
+    # per device, so statistics that were not global would show). The gradient norm's tolerance is
+    # its rounding spread: two single-device compilations of the same step (XLA's default options
+    # and the library's, fmdepth_jax.compiler) differed by 1.2e-4 relative, and 1 against 8 devices
+    # by 1.2e-4 with the library's options (2.4e-7 with XLA's), with plain XLA convolutions as with
+    # the library's, while the loss agreed to 1e-6.
     for key, rtol in (("total", 1e-5), ("photometric", 1e-5), ("grad_norm", 5e-4)):
         np.testing.assert_allclose(metrics[0][key], metrics[1][key], rtol=rtol, err_msg=key)
     # Adam's first step is about lr * sign(g): where g is at rounding level its sign may differ
