@@ -16,7 +16,12 @@ seconds, the suite's totals and one JSON line:
 - ``compiles``, ``cache_requests``, ``cache_hits`` and the hit rate (a hit is a program another test
   or process compiled before and wrote to the persistent cache);
 - ``slowest``: the ``--top`` tests by seconds, each with its compile seconds (in the test process and
-  in the processes it started) and compile count.
+  in the processes it started) and compile count;
+- ``functions``: the ``--top`` jitted functions by compile seconds over every process (eager
+  operations go by their primitive's name), each with how often it was compiled or loaded from the
+  persistent cache and in how many processes: a program compiled in many processes, or under many
+  shapes, shows up here. A jitted function's trace seconds include those of the jitted functions it
+  calls (jax times each nested trace too), so the trace column can count a second twice.
 
 The persistent cache is the suite's own (``$TMPDIR/fmdepth_jax_test_jit_cache`` unless
 ``JAX_COMPILATION_CACHE_DIR`` is set): point ``TMPDIR`` at an empty folder to measure a cold run.
@@ -54,6 +59,22 @@ def read_records(folder: Path) -> tuple[list[dict], list[dict]]:
     return tests, children
 
 
+def function_totals(folder: Path, top: int) -> list[dict]:
+    """The ``top`` function names by backend + trace + lower seconds over every process's
+    ``functions-PID.json``, with their compile counts (a persistent-cache load counts as one: jax
+    names no function in its cache-hit events) and the processes they ran in."""
+    totals: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    for path in sorted(folder.glob("functions-*.json")):
+        for name, counts in json.loads(path.read_text(encoding="utf-8"))["functions"].items():
+            totals[name].update(counts)
+            totals[name]["processes"] += 1
+    seconds = lambda c: sum(c[k] for k in COMPILE_KEYS)
+    ranked = sorted(totals.items(), key=lambda kv: -seconds(kv[1]))[:top]
+    return [{"function": name, "seconds": round(seconds(c), 1),
+             **{k: round(c[k], 1) for k in COMPILE_KEYS},
+             "compiles": int(c["compiles"]), "processes": int(c["processes"])} for name, c in ranked]
+
+
 def summarise(folder: Path, top: int) -> dict:
     """The figures of the module docstring from a report folder."""
     tests, children = read_records(folder)
@@ -85,6 +106,7 @@ def summarise(folder: Path, top: int) -> dict:
         "slowest": [{"test": name, "seconds": round(c["seconds"], 1), "compile_seconds": round(compile_seconds(c), 1),
                      "compiles": int(c["compiles"] + c["child_compiles"]),
                      "cache_hits": int(c["cache_hits"] + c["child_cache_hits"])} for name, c in slowest],
+        "functions": function_totals(folder, top),
     }
 
 
@@ -92,6 +114,11 @@ def print_table(summary: dict) -> None:
     print(f"\n{'seconds':>8} {'compile s':>9} {'compiles':>8} {'hits':>5}  test")
     for row in summary["slowest"]:
         print(f"{row['seconds']:8.1f} {row['compile_seconds']:9.1f} {row['compiles']:8d} {row['cache_hits']:5d}  {row['test']}")
+    if summary["functions"]:
+        print(f"\n{'seconds':>8} {'backend':>8} {'trace':>7} {'lower':>7} {'compiles':>8} {'procs':>5}  function")
+        for row in summary["functions"]:
+            print(f"{row['seconds']:8.1f} {row['backend_seconds']:8.1f} {row['trace_seconds']:7.1f} "
+                  f"{row['lower_seconds']:7.1f} {row['compiles']:8d} {row['processes']:5d}  {row['function']}")
     compile_total = sum(summary[k] for k in COMPILE_KEYS)
     print(f"\n{summary['tests']} tests, {summary['test_seconds']:.0f} s of test time; compiling {compile_total:.0f} s "
           f"({summary['compile_share']:.0%}: backend {summary['backend_seconds']:.0f} s of which cache loads "

@@ -87,3 +87,6 @@ if compile_probe is not None:
         delta = {k: after[k] - before.get(k, 0.0) for k in after}
         compile_probe.write_line(f"worker-{os.getpid()}.jsonl",
                                  {"test": item.nodeid, "seconds": _phase_seconds.pop(item.nodeid, 0.0), **delta})
+
+    def pytest_sessionfinish(session, exitstatus):
+        compile_probe.write_functions()

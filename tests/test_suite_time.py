@@ -29,6 +29,10 @@ def test_probe_counts_a_subprocess_without_importing_jax_early(tmp_path):
     records = [json.loads(line) for path in tmp_path.glob("child-*.jsonl") for line in path.read_text().splitlines()]
     assert len(records) == 1 and records[0]["test"] == "some::test"
     assert records[0]["compiles"] >= 1 and records[0]["backend_seconds"] > 0
+    # Its compilations by function: the jitted lambda under its own name, eager ones under theirs.
+    [functions_file] = tmp_path.glob("functions-*.json")
+    functions = json.loads(functions_file.read_text())["functions"]
+    assert functions["<lambda>"]["compiles"] == 1 and functions["<lambda>"]["backend_seconds"] > 0
 
 
 def test_summary_adds_test_and_child_records(tmp_path):
@@ -49,3 +53,16 @@ def test_summary_adds_test_and_child_records(tmp_path):
     assert summary["child_processes"] == 1
     assert [row["test"] for row in summary["slowest"]] == ["a::x", "a::y"]
     assert summary["slowest"][1]["compile_seconds"] == 2.0 and summary["slowest"][1]["compiles"] == 2
+    assert summary["functions"] == []  # no per-function files in this folder
+
+
+def test_function_totals_add_processes(tmp_path):
+    (tmp_path / "functions-1.json").write_text(json.dumps({"argv": ["-c"], "functions": {
+        "train_step": {"backend_seconds": 20.0, "trace_seconds": 8.0, "lower_seconds": 2.0, "compiles": 1},
+        "add": {"backend_seconds": 0.1, "compiles": 3}}}))
+    (tmp_path / "functions-2.json").write_text(json.dumps({"argv": ["train.py"], "functions": {
+        "train_step": {"backend_seconds": 1.5, "trace_seconds": 7.0, "lower_seconds": 2.5, "compiles": 1}}}))
+    rows = load_script("suite_time", ROOT / "bench" / "suite_time.py").function_totals(tmp_path, top=1)
+    # 20 + 8 + 2 + 1.5 + 7 + 2.5 = 41 s over two processes; "add" is cut by top=1.
+    assert rows == [{"function": "train_step", "seconds": 41.0, "backend_seconds": 21.5, "trace_seconds": 15.0,
+                     "lower_seconds": 4.5, "compiles": 2, "processes": 2}]

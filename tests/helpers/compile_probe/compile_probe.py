@@ -36,8 +36,12 @@ _COUNTS = {
     "/jax/compilation_cache/cache_hits": "cache_hits",
 }
 _totals: dict[str, float] = {}
+# The same seconds and compile counts per jitted function name (eager operations go by their
+# primitive's name), over the whole process: which programs the suite compiles, and how often.
+_functions: dict[str, dict[str, float]] = {}
 _lock = threading.Lock()
 _installed = False
+_functions_exit_registered = False
 
 
 def _add(key: str, value: float) -> None:
@@ -45,11 +49,27 @@ def _add(key: str, value: float) -> None:
         _totals[key] = _totals.get(key, 0.0) + value
 
 
-def _on_duration(event: str, duration: float, **_) -> None:
+def _plain_name(fun_name) -> str:
+    """jax names a function ``f`` in its trace events and ``jit(f)`` in its compile events."""
+    name = str(fun_name)
+    return name[4:-1] if name.startswith("jit(") and name.endswith(")") else name
+
+
+def _add_function(name: str, key: str, value: float) -> None:
+    with _lock:
+        counts = _functions.setdefault(name, {})
+        counts[key] = counts.get(key, 0.0) + value
+
+
+def _on_duration(event: str, duration: float, fun_name: str | None = None, **_) -> None:
     if event in _EVENTS:
         _add(_EVENTS[event], duration)
+        if fun_name is not None:
+            _add_function(_plain_name(fun_name), _EVENTS[event], duration)
     if event in _COUNTS:
         _add(_COUNTS[event], 1)
+        if fun_name is not None:
+            _add_function(_plain_name(fun_name), _COUNTS[event], 1)
 
 
 def _on_event(event: str, **_) -> None:
@@ -102,6 +122,7 @@ def install() -> bool:
         _register()
     elif not any(isinstance(f, _RegisterAfterJaxImport) for f in sys.meta_path):
         sys.meta_path.insert(0, _RegisterAfterJaxImport())
+    write_functions_at_exit()
     return True
 
 
@@ -111,6 +132,30 @@ def write_line(file_name: str, record: dict) -> None:
     os.makedirs(folder, exist_ok=True)
     with open(os.path.join(folder, file_name), "a", encoding="utf-8") as f:
         f.write(json.dumps(record) + "\n")
+
+
+def functions() -> dict[str, dict[str, float]]:
+    """Per function name: this process's compile seconds and counts (keys as in ``snapshot``)."""
+    with _lock:
+        return {name: dict(counts) for name, counts in _functions.items()}
+
+
+def write_functions() -> None:
+    """This process's per-function totals (``functions``), in ``functions-PID.json`` (rewritten)."""
+    if _functions:
+        folder = os.environ[REPORT_ENV]
+        os.makedirs(folder, exist_ok=True)
+        with open(os.path.join(folder, f"functions-{os.getpid()}.json"), "w", encoding="utf-8") as f:
+            json.dump({"argv": sys.argv[:2], "functions": functions()}, f)
+
+
+def write_functions_at_exit() -> None:
+    """``write_functions`` when the process exits. (pytest-xdist's workers end without running
+    exit handlers: tests/conftest.py writes theirs when the session finishes.)"""
+    global _functions_exit_registered
+    if not _functions_exit_registered:
+        _functions_exit_registered = True
+        atexit.register(write_functions)
 
 
 def write_totals_at_exit() -> None:
