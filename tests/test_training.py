@@ -175,8 +175,8 @@ def test_nan_batch_is_skipped_and_counted(setup):
 def test_two_devices_match_one_device(setup):
     """The global batch of 2 split over two devices (one sample each) steps as on one device. The
     one-device side is the module's compiled step, so only the two-device program is compiled here
-    (an eight-device version compiled a one-device batch-8 step as well: 133 s of the suite against
-    about half); more devices per process are the two-process test's (2 x 2)."""
+    (the eight-device version compiled a one-device batch-8 step as well: 111 s against 52 s, one
+    after the other on one host); more devices per process are the two-process test's (2 x 2)."""
     assert jax.device_count() >= 2, "conftest should provide 8 fake CPU devices"
     batch = setup["data"][0]
     results, metrics = [], []
