@@ -86,12 +86,18 @@ def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int, para
                    ) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """Adam (no weight decay) with global-norm clipping, acting on the trainable parameters
     flattened into one vector (see ``make_train_step``)."""
-    train = config.train
-    schedule = learning_rate_schedule(train.lr, steps_per_epoch, warmup_steps=train.warmup_steps,
-                                      decay_epochs=tuple(train.lr_decay_epochs),
-                                      decay_factor=train.lr_decay_factor)
-    tx = optax.chain(optax.clip_by_global_norm(train.grad_clip), optax.adam(schedule))
+    lr, warmup_steps, decay_epochs, decay_factor, grad_clip = _optimizer_settings(config)
+    schedule = learning_rate_schedule(lr, steps_per_epoch, warmup_steps=warmup_steps,
+                                      decay_epochs=decay_epochs, decay_factor=decay_factor)
+    tx = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(schedule))
     return tx, schedule
+
+
+def _optimizer_settings(config: ml_collections.ConfigDict) -> tuple:
+    """Every config value ``make_optimizer`` reads (hashable: ``train_functions`` keys on it)."""
+    t = config.train
+    return (float(t.lr), int(t.warmup_steps), tuple(float(e) for e in t.lr_decay_epochs),
+            float(t.lr_decay_factor), float(t.grad_clip))
 
 
 def create_state(params: dict, batch_stats: dict, tx: optax.GradientTransformation, rng: jax.Array,
@@ -202,9 +208,7 @@ def train_functions(config: ml_collections.ConfigDict, nets: Networks, steps_per
     """``(tx, train_step, eval_step)`` as train() runs them: the optimiser, the jitted train step
     (``jit_train_step``) and the jitted validation step, the same objects for the same networks,
     optimiser settings and mesh within a process (see above)."""
-    t = config.train
-    key = ("steps", nets, mesh, int(steps_per_epoch), float(t.lr), int(t.warmup_steps),
-           tuple(float(e) for e in t.lr_decay_epochs), float(t.lr_decay_factor), float(t.grad_clip))
+    key = ("steps", nets, mesh, int(steps_per_epoch)) + _optimizer_settings(config)
 
     def build():
         tx, schedule = make_optimizer(config, steps_per_epoch)

@@ -44,32 +44,26 @@ _installed = False
 _functions_exit_registered = False
 
 
-def _add(key: str, value: float) -> None:
-    with _lock:
-        _totals[key] = _totals.get(key, 0.0) + value
-
-
 def _plain_name(fun_name) -> str:
     """jax names a function ``f`` in its trace events and ``jit(f)`` in its compile events."""
     name = str(fun_name)
     return name[4:-1] if name.startswith("jit(") and name.endswith(")") else name
 
 
-def _add_function(name: str, key: str, value: float) -> None:
+def _add(key: str, value: float, fun_name=None) -> None:
+    """Adds to the process's totals and, for an event that names its function, to that one's."""
     with _lock:
-        counts = _functions.setdefault(name, {})
-        counts[key] = counts.get(key, 0.0) + value
+        _totals[key] = _totals.get(key, 0.0) + value
+        if fun_name is not None:
+            counts = _functions.setdefault(_plain_name(fun_name), {})
+            counts[key] = counts.get(key, 0.0) + value
 
 
 def _on_duration(event: str, duration: float, fun_name: str | None = None, **_) -> None:
     if event in _EVENTS:
-        _add(_EVENTS[event], duration)
-        if fun_name is not None:
-            _add_function(_plain_name(fun_name), _EVENTS[event], duration)
+        _add(_EVENTS[event], duration, fun_name)
     if event in _COUNTS:
-        _add(_COUNTS[event], 1)
-        if fun_name is not None:
-            _add_function(_plain_name(fun_name), _COUNTS[event], 1)
+        _add(_COUNTS[event], 1, fun_name)
 
 
 def _on_event(event: str, **_) -> None:
@@ -126,11 +120,15 @@ def install() -> bool:
     return True
 
 
-def write_line(file_name: str, record: dict) -> None:
-    """Appends one JSON line to ``$FMDEPTH_COMPILE_REPORT/file_name``."""
+def _report_file(file_name: str, mode: str):
     folder = os.environ[REPORT_ENV]
     os.makedirs(folder, exist_ok=True)
-    with open(os.path.join(folder, file_name), "a", encoding="utf-8") as f:
+    return open(os.path.join(folder, file_name), mode, encoding="utf-8")
+
+
+def write_line(file_name: str, record: dict) -> None:
+    """Appends one JSON line to ``$FMDEPTH_COMPILE_REPORT/file_name``."""
+    with _report_file(file_name, "a") as f:
         f.write(json.dumps(record) + "\n")
 
 
@@ -143,9 +141,7 @@ def functions() -> dict[str, dict[str, float]]:
 def write_functions() -> None:
     """This process's per-function totals (``functions``), in ``functions-PID.json`` (rewritten)."""
     if _functions:
-        folder = os.environ[REPORT_ENV]
-        os.makedirs(folder, exist_ok=True)
-        with open(os.path.join(folder, f"functions-{os.getpid()}.json"), "w", encoding="utf-8") as f:
+        with _report_file(f"functions-{os.getpid()}.json", "w") as f:
             json.dump({"argv": sys.argv[:2], "functions": functions()}, f)
 
 
