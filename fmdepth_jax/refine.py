@@ -186,6 +186,23 @@ def _add_batch_axis(samples: dict) -> dict:
     return {k: v[:, None] for k, v in samples.items()}
 
 
+def _refine_each(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, keys: jax.Array,
+                 *, steps: int, lr: float | jax.Array, train: bool) -> tuple[dict, jax.Array]:
+    """``refine_with_losses`` of N samples at once (vmap), sample i with key ``keys[i]``.
+
+    ``samples``: model inputs with leading axis N. Returns (trainable: ``depth`` and ``pose`` with
+    a leading axis N, losses [N, steps + 1]). The one body of ``refine_batch`` and of
+    ``refine_chunk``'s fully vmapped form.
+    """
+
+    def one(sample, key):
+        refined, losses = refine_with_losses(nets, params, batch_stats, sample, steps=steps, lr=lr,
+                                             rng=key, train=train)
+        return {k: refined[k] for k in TRAINABLE}, losses
+
+    return jax.vmap(one)(_add_batch_axis(samples), keys)
+
+
 def refine_batch(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, *,
                  steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False) -> dict:
     """``refine`` of N samples at once with ``jax.vmap``, each with its own parameter copy.
@@ -200,13 +217,9 @@ def refine_batch(nets: system.Networks, params: dict, batch_stats: dict, samples
     """
     samples = select_inputs(samples, nets)
     n = jax.tree.leaves(samples)[0].shape[0]
-    keys = sample_keys(rng, jnp.arange(n))
-
-    def one(sample, key):
-        refined = refine(nets, params, batch_stats, sample, steps=steps, lr=lr, rng=key, train=train)
-        return {k: refined[k] for k in TRAINABLE}
-
-    trainable = jax.vmap(one)(_add_batch_axis(samples), keys)
+    # The losses go unused, so XLA drops their last forward pass.
+    trainable, _ = _refine_each(nets, params, batch_stats, samples, sample_keys(rng, jnp.arange(n)),
+                                steps=steps, lr=lr, train=train)
     return dict(trainable, feature=params["feature"])
 
 
@@ -244,12 +257,19 @@ def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, 
     ``final_loss=False`` skips the forward pass of the objective at the refined parameters (the
     last losses column is then NaN).
     """
+    chunk = select_inputs(chunk, nets)
+    if vmap_width is None:  # refine_batch's program, then the predictions
+        trainable, losses = _refine_each(nets, params, batch_stats, chunk, keys, steps=steps, lr=lr,
+                                         train=train)
+        if not final_loss:
+            losses = losses.at[:, -1].set(jnp.nan)
+        predict = lambda p, image: system.predict_depth(nets, dict(p, feature=params["feature"]),
+                                                        batch_stats, image[None])[0]
+        return jax.vmap(predict)(trainable, chunk["images_aug"][:, 0]), losses
     body = functools.partial(_refine_and_predict, nets, steps=steps, lr=lr, train=train,
                              final_loss=final_loss)
     one = lambda args: body(params, batch_stats, args[0], args[1])
-    xs = (_add_batch_axis(select_inputs(chunk, nets)), keys)
-    if vmap_width is None:
-        return jax.vmap(one)(xs)
+    xs = (_add_batch_axis(chunk), keys)
     if vmap_width == 1:  # a plain loop inside the call: unbatched convolutions
         return jax.lax.map(one, xs)
     return jax.lax.map(one, xs, batch_size=vmap_width)

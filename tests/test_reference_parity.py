@@ -233,11 +233,17 @@ def ms_case(reference, tmp_path_factory):
 
     trainable = {"depth": params["depth"], "pose": params["pose"]}
     (our_total, (terms, new_stats)), our_grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(trainable)
-    our_eval_disp = nets.depth.apply({"params": params["depth"], "batch_stats": stats["depth"]},
-                                     batch["images_aug"][:, 0], train=False)
-    our_eval_T, _ = system.predict_poses(nets, params, stats, batch["pose_images_aug"], train=False)
-    our_train_disp, _ = nets.depth.apply({"params": params["depth"], "batch_stats": stats["depth"]},
-                                         batch["images_aug"][:, 0], train=True, mutable=["batch_stats"])
+
+    def forward(params, stats, batch):
+        """The networks' outputs in eval and train mode, one program (not hundreds of eager ones)."""
+        depth_vars = {"params": params["depth"], "batch_stats": stats["depth"]}
+        eval_disp = nets.depth.apply(depth_vars, batch["images_aug"][:, 0], train=False)
+        eval_T, _ = system.predict_poses(nets, params, stats, batch["pose_images_aug"], train=False)
+        train_disp, _ = nets.depth.apply(depth_vars, batch["images_aug"][:, 0], train=True,
+                                         mutable=["batch_stats"])
+        return eval_disp, eval_T, train_disp
+
+    our_eval_disp, our_eval_T, our_train_disp = jax.jit(forward)(params, stats, batch)
     return types.SimpleNamespace(
         model=model, opts=opts, inputs=inputs, batch=batch, config=config, nets=nets, params=params,
         stats=stats, eval_disp=eval_disp, eval_poses=eval_poses, outputs=outputs, loss_dict=loss_dict,

@@ -109,6 +109,7 @@ def test_only_depth_and_pose_change(setup):
 @pytest.mark.slow
 # The two defaults (accelerators: one call per chunk, scan over steps, vmap over samples; CPU: steps
 # from Python, one sample at a time); the mixed forms share their pieces and cost 2 more minutes.
+# scan_vmap runs refine_batch's program (refine._refine_each) too, so it checks its numbers.
 @pytest.mark.parametrize("loop,vmap_width", [("scan", None), ("host", 1)],
                          ids=["scan_vmap", "host_per_sample"])
 def test_refine_split_matches_sequential(setup, loop, vmap_width):
@@ -130,28 +131,23 @@ def test_refine_split_matches_sequential(setup, loop, vmap_width):
         assert np.max(np.abs(expected - initial) / initial) > 0.02
 
 
-@pytest.mark.slow
-def test_refine_batch_params_match_sequential(setup):
+def test_refine_batch_gives_each_sample_its_own_networks(setup):
+    # refine_batch's numbers are checked by test_refine_split_matches_sequential[scan_vmap]:
+    # refine_chunk's fully vmapped form runs refine_batch's program (refine._refine_each) and then
+    # predicts, so a sample refined with another's inputs or networks fails there. Here: the
+    # layout of its result, traced without compiling.
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
-    # Two of the samples: the per-sample convolutions of a vmapped refinement are unrolled on CPU
-    # (fmdepth_jax.models.conv), so each sample adds to the compilation.
     two = {k: v[:2] for k, v in refine.select_inputs(setup["batch"], nets).items()}
-    batched = jax.jit(lambda p, s, x, r: refine.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC, rng=r))(
-        params, stats, two, setup["rng"])
+    batched = jax.eval_shape(lambda p, s, x, r: refine.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC,
+                                                                      rng=r), params, stats, two, setup["rng"])
+    assert jax.tree.structure(batched) == jax.tree.structure(params)
+    for name in refine.TRAINABLE:
+        for a, b in zip(jax.tree.leaves(batched[name]), jax.tree.leaves(params[name])):
+            assert a.shape == (2,) + b.shape and a.dtype == b.dtype
     for a, b in zip(jax.tree.leaves(batched["feature"]), jax.tree.leaves(params["feature"])):
         assert a.shape == b.shape  # shared, not copied per sample
-    flat = lambda tree: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
-    assert jax.tree.leaves(batched["depth"])[0].shape[0] == 2
-    for i, seq in enumerate(setup["sequential"][:2]):
-        one = refine.sample_params(batched, i)
-        for name in refine.TRAINABLE:
-            start = flat(params[name])
-            change_batched = flat(one[name]) - start
-            change_sequential = flat(seq["params_spec"][name]) - start
-            # Same update up to the rounding amplification described at LR_SPEC, and a real update.
-            rel = np.linalg.norm(change_batched - change_sequential) / np.linalg.norm(change_sequential)
-            assert rel < 0.02, (i, name, rel)
-            assert np.max(np.abs(change_sequential)) > 0.5 * STEPS * LR_SPEC
+    one = jax.eval_shape(refine.sample_params, batched, 1)
+    assert jax.tree.map(lambda x: x.shape, one) == jax.tree.map(lambda x: x.shape, params)
 
 
 def _cheap_inputs():
