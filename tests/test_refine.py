@@ -131,6 +131,7 @@ def test_refine_split_matches_sequential(setup, loop, vmap_width):
         assert np.max(np.abs(expected - initial) / initial) > 0.02
 
 
+@pytest.mark.slow  # the module's set-up compiles the sequential refinement
 def test_refine_batch_gives_each_sample_its_own_networks(setup):
     # refine_batch's numbers are checked by test_refine_split_matches_sequential[scan_vmap]:
     # refine_chunk's fully vmapped form runs refine_batch's program (refine._refine_each) and then
