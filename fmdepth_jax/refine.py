@@ -4,7 +4,7 @@ For one test sample (target, temporal neighbours and, in MS mode, the stereo par
 batch dict with leading batch 1, un-augmented) ``refine`` runs K Adam steps of
 ``system.batch_objective`` — the very function the train step differentiates — on that sample
 alone and returns the refined parameters. Because parameters are a pytree and the loop is a pure
-``lax.scan``, the same function is ``jax.vmap``ped over many test samples at once
+``lax.scan``, the same loop (``refine_with_losses``) is ``jax.vmap``ped over many test samples at once
 (``refine_batch``: each sample gets its own copy of the parameters and its own optimiser state),
 and ``refine_split`` refines a whole test split chunk by chunk: on accelerators in one compiled
 call per chunk (``refine_chunk``: scan over steps, vmap over samples); on CPU, where XLA runs
@@ -217,9 +217,12 @@ def refine_batch(nets: system.Networks, params: dict, batch_stats: dict, samples
     """
     samples = select_inputs(samples, nets)
     n = jax.tree.leaves(samples)[0].shape[0]
-    # The losses go unused, so XLA drops their last forward pass.
-    trainable, _ = _refine_each(nets, params, batch_stats, samples, sample_keys(rng, jnp.arange(n)),
-                                steps=steps, lr=lr, train=train)
+    if int(steps) == 0:  # as refine: nothing to compute, the given networks for every sample
+        trainable = {k: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params[k])
+                     for k in TRAINABLE}
+    else:  # the losses go unused: under jit, XLA drops their last forward pass
+        trainable, _ = _refine_each(nets, params, batch_stats, samples, sample_keys(rng, jnp.arange(n)),
+                                    steps=steps, lr=lr, train=train)
     return dict(trainable, feature=params["feature"])
 
 
@@ -229,14 +232,20 @@ def sample_params(batched: dict, i: int) -> dict:
                 feature=batched["feature"])
 
 
+def _without_final_loss(losses: jax.Array) -> jax.Array:
+    """losses [..., steps + 1] with the last column NaN, built so that XLA can drop the forward
+    pass that computed it (a slice of the concatenation; an in-place set keeps it)."""
+    return jnp.concatenate([losses[..., :-1], jnp.full_like(losses[..., -1:], jnp.nan)], axis=-1)
+
+
 def _refine_and_predict(nets: system.Networks, params: dict, batch_stats: dict, sample: dict,
                         key: jax.Array, *, steps: int, lr: float, train: bool, final_loss: bool
                         ) -> tuple[jax.Array, jax.Array]:
     """One sample (batch 1): (depth [H,W] after refinement, losses [steps + 1])."""
     refined, losses = refine_with_losses(nets, params, batch_stats, sample, steps=steps, lr=lr,
                                          rng=key, train=train)
-    if not final_loss:  # XLA then drops the extra forward pass
-        losses = losses.at[-1].set(jnp.nan)
+    if not final_loss:
+        losses = _without_final_loss(losses)
     depth = system.predict_depth(nets, refined, batch_stats, sample["images_aug"][:, 0])
     return depth[0], losses
 
@@ -262,7 +271,7 @@ def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, 
         trainable, losses = _refine_each(nets, params, batch_stats, chunk, keys, steps=steps, lr=lr,
                                          train=train)
         if not final_loss:
-            losses = losses.at[:, -1].set(jnp.nan)
+            losses = _without_final_loss(losses)
         predict = lambda p, image: system.predict_depth(nets, dict(p, feature=params["feature"]),
                                                         batch_stats, image[None])[0]
         return jax.vmap(predict)(trainable, chunk["images_aug"][:, 0]), losses

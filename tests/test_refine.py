@@ -151,6 +151,32 @@ def test_refine_batch_gives_each_sample_its_own_networks(setup):
     assert jax.tree.map(lambda x: x.shape, one) == jax.tree.map(lambda x: x.shape, params)
 
 
+def test_refine_batch_passes_its_settings_and_per_sample_keys(monkeypatch):
+    # What refine_batch adds to _refine_each (whose numbers scan_vmap checks): the steps, lr and
+    # mode it was given, sample i's key fold_in(rng, i), and the given networks for steps=0.
+    nets, sample = _cheap_inputs()
+    two = {k: np.concatenate([v, v]) for k, v in sample.items()}
+    params = {"depth": {"w": np.ones(3)}, "pose": {"w": np.ones(2)}, "feature": {"w": np.zeros(1)}}
+    seen = {}
+
+    def recording(nets_, params_, stats_, samples, keys, *, steps, lr, train):
+        seen.update(keys=np.asarray(keys), steps=steps, lr=lr, train=train, n=len(samples["images"]))
+        return {k: jax.tree.map(lambda x: np.stack([x + 1, x + 2]), params_[k]) for k in refine.TRAINABLE}, None
+
+    monkeypatch.setattr(refine, "_refine_each", recording)
+    rng = jax.random.PRNGKey(3)
+    out = refine.refine_batch(nets, params, {}, two, steps=7, lr=0.25, rng=rng, train=True)
+    assert (seen["steps"], seen["lr"], seen["train"], seen["n"]) == (7, 0.25, True, 2)
+    want = np.stack([np.asarray(jax.random.fold_in(rng, i)) for i in range(2)])
+    np.testing.assert_array_equal(seen["keys"], want)
+    np.testing.assert_array_equal(out["depth"]["w"], [[2, 2, 2], [3, 3, 3]])
+    assert out["feature"] is params["feature"]
+    seen.clear()
+    still = refine.refine_batch(nets, params, {}, two, steps=0, rng=rng)
+    assert not seen  # nothing refined
+    np.testing.assert_array_equal(still["pose"]["w"], np.ones((2, 2)))
+
+
 def _cheap_inputs():
     """Nets and a zero sample of the tiny config (no compilation: the checks run before tracing)."""
     config = tiny_config()
