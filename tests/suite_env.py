@@ -14,7 +14,10 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # (28 s against 43 s) with the same step time and the same numbers (gradient norm equal to 2e-6
 # relative); the default synthetic model's step ran 5 % slower. Level 0 compiles faster still but
 # ran the tiny step 4.6x slower, and one of its compilations returned a zero gradient.
-FAST_COMPILE_FLAG = "--xla_backend_optimization_level=1"
+# XLA:CPU's older loop emitters instead of its fusion emitters (MLIR-based) cut the tiny train
+# step's compile from 45 s to 31 s of CPU time (44.7 / 30.8, one process, cache off) with the same
+# step time; the gradient norm moved by 3e-5 relative (another summation order), the loss by 1e-7.
+FAST_COMPILE_FLAG = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
 
 
 def pythonpath_with(folder: str | os.PathLike) -> str:
