@@ -17,6 +17,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # XLA:CPU's older loop emitters instead of its fusion emitters (MLIR-based) cut the tiny train
 # step's compile from 45 s to 31 s of CPU time (44.7 / 30.8, one process, cache off) with the same
 # step time; the gradient norm moved by 3e-5 relative (another summation order), the loss by 1e-7.
+# They pay only at a low LLVM level: at XLA's default level they doubled the compile, which is one
+# reason the library keeps XLA's defaults (docs/performance.md, 2026-12-18 fifth session).
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
 
 
