@@ -1,4 +1,4 @@
-"""Where the paper train step's time goes, by kind of operation; prints one JSON line.
+"""Where a train step's time goes (the paper configuration, or any config), by kind of operation; prints one JSON line.
 
 Traces one step of the paper configuration (``bench/train_step.py``'s: ResNet-50 DepthNet and frozen
 FeatureNet, ResNet-18 PoseNet, MS, batch 2, 192x640) with ``jax.profiler`` after a warm-up, and
@@ -25,6 +25,7 @@ FLOP at the float32 matmul's rate (measured in this process) into the time of op
 such FLOPs and the time the FLOP-carrying ones spend above that rate.
 
     python bench/profile_train_step.py [--height 192 --width 640 --batch 2 --top 12]
+    python bench/profile_train_step.py --config configs/synthetic.py   # the main job's step
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ if __name__ == "__main__":  # as train.py runs
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import parallel, training  # noqa: E402
+from fmdepth_jax import config_base, parallel, training  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_step as train_step_bench  # noqa: E402
@@ -186,18 +187,24 @@ def wall_shares(events: list[dict]) -> list[float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--height", type=int, default=192)
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--batch", type=int, default=2)
+    parser.add_argument("--config", default=None,
+                        help="config file[:variant] to profile instead of the paper configuration, "
+                             "e.g. configs/synthetic.py (the main job); its sizes unless overridden")
+    parser.add_argument("--height", type=int, default=None, help="default 192, or the config's")
+    parser.add_argument("--width", type=int, default=None, help="default 640, or the config's")
+    parser.add_argument("--batch", type=int, default=None, help="default 2, or the config's")
     parser.add_argument("--top", type=int, default=12, help="the slowest instructions to list")
     args = parser.parse_args()
 
-    config = train_step_bench.paper_config()
-    config.data.height = config.data.pose_height = args.height
-    config.data.width = config.data.pose_width = args.width
-    config.train.batch_size = args.batch
+    config = config_base.load_config(args.config) if args.config else train_step_bench.paper_config()
+    if args.height is not None:
+        config.data.height = config.data.pose_height = args.height
+    if args.width is not None:
+        config.data.width = config.data.pose_width = args.width
+    if args.batch is not None:
+        config.train.batch_size = args.batch
     nets, tx, schedule, mesh, fresh_state, host_batch = train_step_bench.setup(config)
-    state, batch = fresh_state(), parallel.to_global(host_batch(args.batch), mesh)
+    state, batch = fresh_state(), parallel.to_global(host_batch(config.train.batch_size), mesh)
     step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
     compiled = step.lower(state, batch).compile()
     cost = compiled.cost_analysis()
@@ -253,8 +260,11 @@ def main() -> None:
     result = {
         "bench": "profile_train_step",
         "device": jax.devices()[0].device_kind,
-        "config": {"height": args.height, "width": args.width, "batch": args.batch, "mode": "MS",
-                   "depth_layers": 50, "feature_layers": 50, "pose_layers": 18},
+        "config": {"file": args.config or "the paper configuration",
+                   "height": config.data.height, "width": config.data.width,
+                   "batch": config.train.batch_size, "frames": list(config.data.frame_ids),
+                   "feature_mode": config.train.feature_mode, "depth_layers": config.model.depth_layers,
+                   "feature_layers": config.model.feature_layers, "pose_layers": config.model.pose_layers},
         "step_seconds_untraced": [round(t, 3) for t in times[1:]],
         "step_seconds_traced": round(traced_s, 3),
         "matmul_gflops": round(peak / 1e9, 1),
