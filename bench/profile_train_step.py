@@ -1,7 +1,7 @@
 """Where a train step's time goes (the paper configuration, or any config), by kind of operation; prints one JSON line.
 
 Traces one step of the paper configuration (``bench/train_step.py``'s: ResNet-50 DepthNet and frozen
-FeatureNet, ResNet-18 PoseNet, MS, batch 2, 192x640) with ``jax.profiler`` after a warm-up, and
+FeatureNet, ResNet-18 PoseNet, MS, batch 2, 192x640; or of ``--config``'s) with ``jax.profiler`` after a warm-up, and
 sums the duration of every XLA:CPU thunk (one event per executed HLO instruction of the compiled
 step, on the thread that runs them) by the instruction it ran, read from the compiled HLO text:
 
