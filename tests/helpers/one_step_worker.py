@@ -12,8 +12,8 @@ import sys
 out, num_processes, process_id, port, local_devices = (
     sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
 # LLVM's optimisation off and XLA:CPU's older loop emitters: each process compiles the step for one
-# execution, and so the tiny step's compile takes 11 s of CPU time instead of 45 s at the suite's
-# level 1 (every process compiles, so this is most of the test's time).
+# execution, and so the tiny step's compile takes 11 s of CPU time instead of 26 s at level 0 alone
+# and 31 s with the suite's flags (every process compiles, so this is most of the test's time).
 os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={local_devices} "
                            "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
 os.environ["JAX_PLATFORMS"] = "cpu"
