@@ -20,8 +20,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # They pay only at a low LLVM level: at XLA's default level they doubled the compile, which is one
 # reason the library keeps XLA's defaults (docs/performance.md, 2026-12-18 fifth session).
 # XLA aborts at start-up ("Flag parsing failed") on a flag its jaxlib does not know: should a later
-# jaxlib drop one of these, delete it here and in tests/helpers/one_step_worker.py.
-FAST_COMPILE_FLAG = "--xla_backend_optimization_level=1 --xla_cpu_use_fusion_emitters=false"
+# jaxlib drop one of these, delete it here (tests/helpers/one_step_worker.py imports LOOP_EMITTERS).
+LOOP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+FAST_COMPILE_FLAG = f"--xla_backend_optimization_level=1 {LOOP_EMITTERS}"
 
 
 def pythonpath_with(folder: str | os.PathLike) -> str:

@@ -7,7 +7,11 @@ over gloo); each feeds only its own rows of the global batch.
 """
 
 import os
+import pathlib
 import sys
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # tests/, for suite_env
+from suite_env import LOOP_EMITTERS  # noqa: E402 (standard library only: before jax)
 
 out, num_processes, process_id, port, local_devices = (
     sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
@@ -15,10 +19,8 @@ out, num_processes, process_id, port, local_devices = (
 # execution, and so the tiny step's compile takes 11 s of CPU time instead of 26 s at level 0 alone
 # and 31 s with the suite's flags (every process compiles, so this is most of the test's time).
 os.environ["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={local_devices} "
-                           "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false")
+                           f"--xla_backend_optimization_level=0 {LOOP_EMITTERS}")
 os.environ["JAX_PLATFORMS"] = "cpu"
-
-import pathlib  # noqa: E402
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
