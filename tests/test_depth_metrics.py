@@ -220,3 +220,8 @@ def test_comparison_sentence_states_the_ratios_and_the_verdict():
     settings["model (median scaling)"] = row(0.18, 0.70)  # better abs_rel than the prior, worse δ1
     assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")
     assert depth.comparison_sentence({"other": row(1, 1)}) is None
+    settings["model, textureless pixels"] = row(0.171, 0.72)
+    assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")
+    settings["layout prior, textureless pixels"] = row(0.2049, 0.70)
+    assert depth.comparison_sentence(settings).endswith(
+        "in abs_rel and δ1; textureless pixels: abs_rel 0.171 against 0.205 for the layout prior.")

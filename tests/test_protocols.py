@@ -102,9 +102,10 @@ def test_intrinsics_fixed_or_calibrated(shared_data):
     assert "data.intrinsics='true': must be one of fixed, calibrated" in config_base.config_problems(config)
 
 
-def test_post_processing_adds_its_own_rows(tmp_path):
+def test_post_processing_adds_its_own_rows(tmp_path, capsys):
     """eval.post_process: rows of the flip-averaged prediction beside the plain model's, from the
-    same networks (untrained: the two differ, as a network is not mirror-symmetric)."""
+    same networks (untrained: the two differ, as a network is not mirror-symmetric). The baselines'
+    rows include the layout prior on the textureless pixels, scored here by hand."""
     from fmdepth_jax import system, training
     from fmdepth_jax.evaluation import run as eval_run
 
@@ -114,13 +115,29 @@ def test_post_processing_adds_its_own_rows(tmp_path):
     nets = system.build_networks(config)
     # As train() starts (seed 0), jitted: the program other tests and train.py runs load from the cache.
     params, batch_stats = training.initial_variables(config, nets)
-    results = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets, baselines=False,
+    results = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets,
                                            state={"params": params, "batch_stats": batch_stats})
     rows = results["depth"]
     assert set(rows) >= {"model (median scaling)", "model + flip post-processing (median scaling)",
                          "model + post-processing (x36 stereo scale)"}
     assert rows["model + flip post-processing (median scaling)"]["abs_rel"] != rows["model (median scaling)"]["abs_rel"]
     assert results["ground_truth"]["ground_truth"].startswith("rendered")
+
+    # The layout prior's textureless row: per image, median scaling over the textureless pixels with
+    # ground truth in (1e-3, 80) m, the scaled prior clamped to [1e-3, 80], images with > 10 pixels.
+    test = eval_run.collect_test_set(config)
+    prior = eval_run.layout_prior(config, test["depth_gt"].shape[1:])
+    prior = np.where(prior > 0, prior, 80.0)
+    per_image = []
+    for gt, mask in zip(test["depth_gt"], test["textureless"]):
+        valid = mask & (gt > 1e-3) & (gt < 80.0)
+        if valid.sum() > 10:
+            scaled = np.clip(prior[valid] * np.median(gt[valid]) / np.median(prior[valid]), 1e-3, 80.0)
+            per_image.append(np.mean(np.abs(scaled - gt[valid]) / gt[valid]))
+    assert per_image, "no test image with textureless pixels"
+    assert rows["layout prior, textureless pixels"]["abs_rel"] == pytest.approx(np.mean(per_image), rel=1e-5)
+    assert (f"textureless pixels: abs_rel {rows['model, textureless pixels']['abs_rel']:.3f} against "
+            f"{np.mean(per_image):.3f} for the layout prior.") in capsys.readouterr().out
 
 
 @pytest.mark.slow

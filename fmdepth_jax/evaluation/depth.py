@@ -251,11 +251,15 @@ def format_depth_table(results_by_setting: Mapping[str, Mapping[str, float]], di
 def comparison_sentence(results_by_setting: Mapping[str, Mapping[str, float]],
                         model: str = "model (median scaling)",
                         baselines: Sequence[tuple[str, str]] = (("constant depth (median scaling)", "the constant map"),
-                                                               ("layout prior (median scaling)", "the layout prior"))
+                                                               ("layout prior (median scaling)", "the layout prior")),
+                        textureless: tuple[str, str] = ("model, textureless pixels",
+                                                        "layout prior, textureless pixels")
                         ) -> str | None:
     """One plain sentence comparing the model's abs_rel and δ1 with the trivial baselines present, e.g.
     "abs_rel 0.138: 0.28x the constant map's, 0.72x the layout prior's; δ1 0.815 against 0.741
-    for the layout prior: better than both." None when the model's row is missing."""
+    for the layout prior: better than both." When both ``textureless`` rows (model, prior) are
+    present a clause on those pixels follows: "; textureless pixels: abs_rel 0.150 against 0.201
+    for the layout prior". None when the model's row is missing."""
     if model not in results_by_setting:
         return None
     mine = results_by_setting[model]
@@ -271,5 +275,10 @@ def comparison_sentence(results_by_setting: Mapping[str, Mapping[str, float]],
     verdict = ("better than both in abs_rel and δ1" if len(beats) == len(present) == 2
                else f"better than {' and '.join(beats)} in abs_rel and δ1" if beats
                else "not better than any baseline in both abs_rel and δ1")
+    clause = ""
+    if all(key in results_by_setting for key in textureless):
+        mine_t, prior_t = (results_by_setting[key] for key in textureless)
+        clause = (f"; textureless pixels: abs_rel {mine_t['abs_rel']:.3f} against {prior_t['abs_rel']:.3f} "
+                  f"for the layout prior")
     return (f"abs_rel {mine['abs_rel']:.3f}: {ratios}; δ1 {mine['a1']:.3f} against "
-            f"{other['a1']:.3f} for {strongest}: {verdict}.")
+            f"{other['a1']:.3f} for {strongest}: {verdict}{clause}.")

@@ -345,7 +345,11 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
         try:
             prior = layout_prior(config, gts.shape[1:])
             prior_maps = np.repeat(np.where(prior > 0, prior, MAX_EVAL_DEPTH)[None], len(gts), axis=0)
-            settings["layout prior (median scaling)"] = depth_results(gts, prior_maps, crop=crop)["median"]
+            prior_results = depth_results(gts, prior_maps, textureless=textureless, crop=crop)
+            settings["layout prior (median scaling)"] = prior_results["median"]
+            if "median_textureless" in prior_results:
+                # The model's textureless row needs the prior on the same pixels to be read against.
+                settings["layout prior, textureless pixels"] = prior_results["median_textureless"]
         except ValueError:
             pass
     table = depth_eval.format_depth_table(settings)
