@@ -21,14 +21,18 @@ def get_config(variant: str | None = None):
     c.model.pose_layers = 18
     c.model.feature_layers = 18
     # Half-width ResNet-18 encoders and narrow decoders: the whole run fits ~10 minutes on 2 cores.
-    c.model.depth_kwargs = {"width": 32, "decoder_channels": 64}
+    # No dropout in DepthNet's decoder (the authors' 0.5 on f3 and f4 regularises a run that sees each
+    # sample once and ends under-fitted: training images score as the test images do). Without it
+    # abs_rel went 0.164 -> 0.150 (seed 1) and 0.149 -> 0.145 (seed 2), and moves far less between
+    # checkpoints 50 steps apart (docs/results.md, issue 20).
+    c.model.depth_kwargs = {"width": 32, "decoder_channels": 64, "dropout_rate": 0.0}
     c.model.pose_kwargs = {"width": 32, "decoder_channels": 64}
     c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
     c.train.feature_mode = "joint"
     c.train.batch_size = 4
     # 1000 steps at a high lr, halved at 60 % and 85 % of the run (epochs of the 4000 training
-    # samples: 1000 steps of 4): abs_rel 0.138-0.164 over three seeds against 0.174-0.215 for 600
-    # steps at a constant 2e-4 (docs/results.md, issue 20).
+    # samples: 1000 steps of 4): abs_rel 0.145-0.150 over three seeds (0.146-0.164 with the decoder's
+    # dropout) against 0.174-0.215 for 600 steps at a constant 2e-4 (docs/results.md, issue 20).
     c.train.lr = 1e-3
     c.train.warmup_steps = 100
     c.train.num_steps = 1000
