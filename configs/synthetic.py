@@ -1,8 +1,9 @@
 """The built-in default: FeatDepth (MS) on the procedural synthetic street world.
 
 Variants: ``configs/synthetic.py`` (the README's main job, under 10 minutes on a 2-core CPU),
-``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (3000 steps at 96x320: 61 minutes
-with the evaluation on a 2-core CPU, 1.07 steps/s unloaded; docs/results.md).
+``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (3000 steps at 96x320 with the
+authors' decoder dropout: 61 minutes with the evaluation on a 2-core CPU, 1.07 steps/s unloaded;
+docs/results.md).
 """
 
 from fmdepth_jax.config_base import base_config
@@ -20,23 +21,26 @@ def get_config(variant: str | None = None):
     c.model.depth_layers = 18
     c.model.pose_layers = 18
     c.model.feature_layers = 18
-    # Half-width ResNet-18 encoders and narrow decoders: the whole run fits ~10 minutes on 2 cores.
+    # DepthNet: a half-width ResNet-18 encoder and a narrow decoder (the whole run: ~8 minutes on 2 cores).
     # No dropout in DepthNet's decoder (the authors' 0.5 on f3 and f4 regularises a run that sees each
     # sample once and ends under-fitted: training images score as the test images do). Without it
-    # abs_rel went 0.164 -> 0.150 (seed 1) and 0.149 -> 0.145 (seed 2), and moves far less between
-    # checkpoints 50 steps apart (docs/results.md, issue 20).
+    # abs_rel went 0.146 -> 0.147 (seed 0), 0.164 -> 0.150 (seed 1) and 0.149 -> 0.145 (seed 2), and
+    # seed 1's moved far less between checkpoints 50 steps apart (docs/results.md, issue 20).
     c.model.depth_kwargs = {"width": 32, "decoder_channels": 64, "dropout_rate": 0.0}
-    c.model.pose_kwargs = {"width": 32, "decoder_channels": 64}
-    c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
+    # PoseNet and FeatureNet at quarter width: the step costs about 0.75x, which buys 1300 steps in
+    # about the time 1000 took at width 32. Seeds 0 / 1 / 2: abs_rel 0.135 / 0.147 / 0.142 in 7.5-8
+    # minutes, against 0.147 / 0.150 / 0.145 in 9-10 minutes for 1000 steps at width 32.
+    c.model.pose_kwargs = {"width": 16, "decoder_channels": 32}
+    c.model.feature_kwargs = {"width": 16, "decoder_channels": (4, 8, 16, 32, 64)}
     c.train.feature_mode = "joint"
     c.train.batch_size = 4
-    # 1000 steps at a high lr, halved at 60 % and 85 % of the run (epochs of the 4000 training
-    # samples: 1000 steps of 4): abs_rel 0.145-0.150 over three seeds (0.146-0.164 with the decoder's
-    # dropout) against 0.174-0.215 for 600 steps at a constant 2e-4 (docs/results.md, issue 20).
+    # A high lr, halved at 60 % and 85 % of the run (in epochs of the 4000 training samples: 1300
+    # steps of 4 are 1.3): 1000 steps of it gave 0.146-0.164 over three seeds with the decoder's
+    # dropout, against 0.174-0.215 for 600 steps at a constant 2e-4 (docs/results.md, issue 20).
     c.train.lr = 1e-3
     c.train.warmup_steps = 100
-    c.train.num_steps = 1000
-    c.train.lr_decay_epochs = (0.6, 0.85)
+    c.train.num_steps = 1300
+    c.train.lr_decay_epochs = (0.78, 1.105)  # steps 780 and 1105: 60 % and 85 % of the run
     c.train.log_every = 25
     # No validation or picture during the run (their compiles and passes are 50 s of a 9-minute
     # job); the evaluation at the end scores the test world and writes the depth pictures.
@@ -76,6 +80,10 @@ def get_config(variant: str | None = None):
         c.train.num_steps = 3000
         c.train.lr = 2e-4  # the recipe of the measured :full run (docs/results.md)
         c.train.lr_decay_epochs = (1e9,)
+        # The networks of the measured run: the authors' decoder dropout, PoseNet and FeatureNet at width 32.
+        c.model.depth_kwargs = {**c.model.depth_kwargs, "dropout_rate": 0.5}
+        c.model.pose_kwargs = {"width": 32, "decoder_channels": 64}
+        c.model.feature_kwargs = {"width": 32, "decoder_channels": (8, 16, 32, 64, 128)}
         c.train.val_batches = 4
         c.train.val_every = 1000
         c.train.checkpoint_every = 1000

@@ -225,3 +225,5 @@ def test_comparison_sentence_states_the_ratios_and_the_verdict():
     settings["layout prior, textureless pixels"] = row(0.2049, 0.70)
     assert depth.comparison_sentence(settings).endswith(
         "in abs_rel and δ1; textureless pixels: abs_rel 0.171 against 0.205 for the layout prior.")
+    del settings["model, textureless pixels"]  # the prior's row alone adds nothing
+    assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")

@@ -257,9 +257,10 @@ def comparison_sentence(results_by_setting: Mapping[str, Mapping[str, float]],
                         ) -> str | None:
     """One plain sentence comparing the model's abs_rel and δ1 with the trivial baselines present, e.g.
     "abs_rel 0.138: 0.28x the constant map's, 0.72x the layout prior's; δ1 0.815 against 0.741
-    for the layout prior: better than both." When both ``textureless`` rows (model, prior) are
-    present a clause on those pixels follows: "; textureless pixels: abs_rel 0.150 against 0.201
-    for the layout prior". None when the model's row is missing."""
+    for the layout prior: better than both in abs_rel and δ1." When a baseline row and both
+    ``textureless`` rows (the model's, then the layout prior's) are present, a clause on those
+    pixels ends it: "...; textureless pixels: abs_rel 0.150 against 0.201 for the layout prior".
+    None when the model's row is missing."""
     if model not in results_by_setting:
         return None
     mine = results_by_setting[model]
