@@ -27,9 +27,9 @@ def get_config(variant: str | None = None):
     # abs_rel went 0.146 -> 0.147 (seed 0), 0.164 -> 0.150 (seed 1) and 0.149 -> 0.145 (seed 2), and
     # seed 1's moved far less between checkpoints 50 steps apart (docs/results.md, issue 20).
     c.model.depth_kwargs = {"width": 32, "decoder_channels": 64, "dropout_rate": 0.0}
-    # PoseNet and FeatureNet at quarter width: the step costs about 0.75x, which buys 1300 steps in
-    # about the time 1000 took at width 32. Seeds 0 / 1 / 2: abs_rel 0.135 / 0.147 / 0.142 in 7.5-8
-    # minutes, against 0.147 / 0.150 / 0.145 in 9-10 minutes for 1000 steps at width 32.
+    # PoseNet and FeatureNet at quarter width: 1000 steps took 690 s of CPU instead of 1,007 s, which
+    # buys 1300 steps in less time than 1000 took at width 32. Seeds 0 / 1 / 2: abs_rel 0.135 / 0.147 / 0.142 in 7 min 27 s
+    # to 8 min 6 s, against 0.147 / 0.150 / 0.145 in 9-10 minutes for 1000 steps at width 32.
     c.model.pose_kwargs = {"width": 16, "decoder_channels": 32}
     c.model.feature_kwargs = {"width": 16, "decoder_channels": (4, 8, 16, 32, 64)}
     c.train.feature_mode = "joint"
