@@ -28,19 +28,20 @@ def get_config(variant: str | None = None):
     # seed 1's moved far less between checkpoints 50 steps apart (docs/results.md, issue 20).
     c.model.depth_kwargs = {"width": 32, "decoder_channels": 64, "dropout_rate": 0.0}
     # PoseNet and FeatureNet at quarter width: 1000 steps took 690 s of CPU instead of 1,007 s, which
-    # buys 1300 steps in less time than 1000 took at width 32. Seeds 0 / 1 / 2: abs_rel 0.135 / 0.147 / 0.142 in 7 min 27 s
-    # to 8 min 6 s, against 0.147 / 0.150 / 0.145 in 9-10 minutes for 1000 steps at width 32.
+    # buys 1500 steps in less time than 1000 took at width 32. Seeds 0 / 1 / 2: abs_rel 0.134 / 0.142 /
+    # 0.131 in about 8 minutes, against 0.147 / 0.150 / 0.145 in 9-10 minutes for 1000 steps at width 32
+    # (1300 steps: 0.135 / 0.147 / 0.142).
     c.model.pose_kwargs = {"width": 16, "decoder_channels": 32}
     c.model.feature_kwargs = {"width": 16, "decoder_channels": (4, 8, 16, 32, 64)}
     c.train.feature_mode = "joint"
     c.train.batch_size = 4
-    # A high lr, halved at 60 % and 85 % of the run (in epochs of the 4000 training samples: 1300
-    # steps of 4 are 1.3): 1000 steps of it gave 0.146-0.164 over three seeds with the decoder's
+    # A high lr, halved at 60 % and 85 % of the run (in epochs of the 4000 training samples: 1500
+    # steps of 4 are 1.5): 1000 steps of it gave 0.146-0.164 over three seeds with the decoder's
     # dropout, against 0.174-0.215 for 600 steps at a constant 2e-4 (docs/results.md, issue 20).
     c.train.lr = 1e-3
     c.train.warmup_steps = 100
-    c.train.num_steps = 1300
-    c.train.lr_decay_epochs = (0.78, 1.105)  # steps 780 and 1105: 60 % and 85 % of the run
+    c.train.num_steps = 1500
+    c.train.lr_decay_epochs = (0.9, 1.275)  # steps 900 and 1275: 60 % and 85 % of the run
     c.train.log_every = 25
     # No validation or picture during the run (their compiles and passes are 50 s of a 9-minute
     # job); the evaluation at the end scores the test world and writes the depth pictures.
