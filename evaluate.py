@@ -13,15 +13,16 @@ odometry/<sequence>_trajectory.png) into the workdir. ``eval.refine_steps`` > 0 
 model after online refinement (SPEC §5); ``eval.odometry_sequences`` names the odometry sequences.
 """
 
-from fmdepth_jax import hugepages
+from fmdepth_jax.runtime import hugepages
 
 if __name__ == "__main__":
-    hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
+    hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/runtime/hugepages.py
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax import cli, config_base, files
+from fmdepth_jax.runtime import cli, files
+from fmdepth_jax import config_base
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
                                           lock_config=True)
@@ -47,4 +48,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    cli.run(main)  # user errors as one line (fmdepth_jax.cli)
+    cli.run(main)  # user errors as one line (fmdepth_jax.runtime.cli)

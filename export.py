@@ -23,7 +23,8 @@ from collections.abc import Sequence
 def main(argv: Sequence[str]) -> None:
     from absl import logging
 
-    from fmdepth_jax import errors, export
+    from fmdepth_jax.runtime import errors
+    from fmdepth_jax.deploy import export
 
     logging.set_verbosity(logging.WARNING)
     if len(argv) > 1:
@@ -36,7 +37,7 @@ def main(argv: Sequence[str]) -> None:
 if __name__ == "__main__":
     from absl import flags
 
-    from fmdepth_jax import cli
+    from fmdepth_jax.runtime import cli
 
     _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "The file to write: *.onnx or *.jaxexport.")
@@ -46,4 +47,4 @@ if __name__ == "__main__":
     _WHAT = flags.DEFINE_string("what", "depth", "depth (image -> disparity, depth), pose (frame_a, "
                                 "frame_b -> transform) or both.")
     flags.mark_flags_as_required(["checkpoint", "out"])
-    cli.run(main)  # user errors as one line (fmdepth_jax.cli)
+    cli.run(main)  # user errors as one line (fmdepth_jax.runtime.cli)

@@ -10,17 +10,18 @@ the traceback), 143 / 130 stopped by SIGTERM / SIGINT after saving a checkpoint 
 command to go on).
 """
 
-from fmdepth_jax import hugepages
+from fmdepth_jax.runtime import hugepages
 
 if __name__ == "__main__":
-    hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/hugepages.py
+    hugepages.reexec_with_huge_pages()  # first, before the heavy imports: fmdepth_jax/runtime/hugepages.py
 
 import sys
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax import cli, config_base, files
+from fmdepth_jax.runtime import cli, files
+from fmdepth_jax import config_base
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
                                           lock_config=True)
@@ -34,7 +35,7 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
     config_base.check(_CONFIG.value)  # before jax is imported: a wrong number fails at once
     files.check_run_folder(_WORKDIR.value, "--workdir")
-    from fmdepth_jax import experiment
+    from fmdepth_jax.train import experiment
 
     result = experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     if result["stopped_by"]:  # preempted, not done: a scheduler can tell the two apart

@@ -33,7 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
-from fmdepth_jax import config_base, experiment  # noqa: E402
+from fmdepth_jax import config_base  # noqa: E402
+from fmdepth_jax.train import experiment
 
 # Loss overrides of each setting, applied to configs/synthetic.py.
 SETTINGS = {

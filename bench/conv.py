@@ -1,10 +1,10 @@
-"""Benchmark of fmdepth_jax.models.conv against lax.conv_general_dilated, layer by layer.
+"""Benchmark of fmdepth_jax.models.ops.conv against lax.conv_general_dilated, layer by layer.
 
 For convolution shapes of the paper's networks at 192x640 (ResNet-50 encoder layers and decoder
 layers, 6 images: a batch of 2 with 3 frames), the GFLOP/s of the forward pass, of the input
 gradient and of the kernel gradient, each jitted alone: plain lax compiled with XLA's default
 options (``lax_xla_options``), plain lax and the module (its 1x1 matmul path) compiled with the
-options of ``fmdepth_jax.compiler``. Prints one JSON line: per layer, the three rates of each and
+options of ``fmdepth_jax.runtime.compiler``. Prints one JSON line: per layer, the three rates of each and
 the speed-ups on forward + backward (``speedup``: module against lax, both with the library's
 options; ``speedup_vs_xla_options``: module against lax with XLA's defaults).
 
@@ -26,8 +26,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
-from fmdepth_jax import compiler  # noqa: E402
-from fmdepth_jax.models import conv  # noqa: E402
+from fmdepth_jax.runtime import compiler  # noqa: E402
+from fmdepth_jax.models.ops import conv  # noqa: E402
 from networks import time_compiled  # noqa: E402  (bench/networks.py)
 
 LAYOUT = ("NHWC", "HWIO", "NHWC")

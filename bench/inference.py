@@ -9,7 +9,7 @@ compiled GFLOP per image, and the compile seconds of a fresh process without and
 persistent compilation cache (``jax_compilation_cache_dir``): the first child process compiles and
 fills an empty cache, the second finds it there. Peak RSS of this process is reported too.
 
-Deployment (``export.py``, ``fmdepth_jax.export``), side by side in the same process: the same
+Deployment (``export.py``, ``fmdepth_jax.deploy.export``), side by side in the same process: the same
 model exported with a dynamic batch to ONNX (run by onnxruntime on the CPU) and to a serialised
 ``jax.export`` artefact (``jax.export.deserialize`` then ``jax.jit(exported.call)``); for each of
 ``--deploy_batches`` the images/s of predict.py's jitted function, of onnxruntime and of the
@@ -43,7 +43,9 @@ def build_model(height: int, width: int, depth_layers: int):
     """(config, nets, params, batch_stats) of the networks with random weights at height x width."""
     import jax
 
-    from fmdepth_jax import compiler, config_base, training
+    from fmdepth_jax.runtime import compiler
+    from fmdepth_jax import config_base
+    from fmdepth_jax.train import training
 
     config = config_base.base_config()
     config.data.height, config.data.width = height, width
@@ -57,7 +59,8 @@ def build_model(height: int, width: int, depth_layers: int):
 
 def build(height: int, width: int, depth_layers: int):
     """(jitted predict, params, batch_stats) for a DepthNet at height x width."""
-    from fmdepth_jax import compiler, training
+    from fmdepth_jax.runtime import compiler
+    from fmdepth_jax.train import training
 
     _, nets, params, stats = build_model(height, width, depth_layers)
     predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
@@ -84,8 +87,10 @@ def deploy_rows(built, height: int, width: int, batches, calls: int, ort_threads
     import jax
     import numpy as np
 
-    from fmdepth_jax import compiler, training, weights
-    from fmdepth_jax import export as E
+    from fmdepth_jax.runtime import compiler
+    from fmdepth_jax.train import training
+    from fmdepth_jax import weights
+    from fmdepth_jax.deploy import export as E
 
     config, nets, params, stats = built
     model = E.Model(config, nets, params, stats, weights.Weights(Path("random"), "random weights"))
@@ -191,7 +196,8 @@ def main() -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from fmdepth_jax import compiler, training
+    from fmdepth_jax.runtime import compiler
+    from fmdepth_jax.train import training
 
     result = {"bench": "inference", "device": jax.devices()[0].platform, "batch": args.batch,
               "depth_layers": args.depth_layers, "dtype": "float32"}

@@ -30,7 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fmdepth_jax import compiler  # noqa: E402
+from fmdepth_jax.runtime import compiler  # noqa: E402
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet, ResNetEncoder  # noqa: E402
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}

@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import compiler, geometry
+from fmdepth_jax.runtime import compiler
+from fmdepth_jax import geometry
 from fmdepth_jax.objective import ObjectiveConfig, featdepth_objective
 
 B, H, W, S, C_PHI = 2, 192, 640, 3, 64

@@ -44,7 +44,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fmdepth_jax import hugepages  # noqa: E402
+from fmdepth_jax.runtime import hugepages  # noqa: E402
 
 if __name__ == "__main__":  # as train.py runs
     hugepages.reexec_with_huge_pages()
@@ -52,7 +52,9 @@ if __name__ == "__main__":  # as train.py runs
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base, parallel, training  # noqa: E402
+from fmdepth_jax import config_base  # noqa: E402
+from fmdepth_jax.runtime import parallel
+from fmdepth_jax.train import training
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_step as train_step_bench  # noqa: E402

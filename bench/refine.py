@@ -1,6 +1,6 @@
 """Benchmark of online refinement (SPEC §5): vmapped chunks against a per-sample Python loop.
 
-All forms run the same math (``refine.make_refine_step``: K Adam steps of the training objective
+All forms run the same math (``per_sample.make_refine_step``: K Adam steps of the training objective
 per test sample from the same trained parameters, then a depth prediction) on the same synthetic
 test samples in the same process:
 - loop:       written here: for each sample, K calls of one jitted update step, then a jitted
@@ -17,7 +17,7 @@ change of machine load hits all forms alike. Prints one JSON line: the median sa
 form over the rounds (compilation excluded and reported separately),
 their ratio to the loop, the largest relative difference of the predicted depths, and settings.
 
-    python bench/refine.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4 --rounds 3]
+    python bench/per_sample.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4 --rounds 3]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from fmdepth_jax import hugepages  # noqa: E402
+from fmdepth_jax.runtime import hugepages  # noqa: E402
 
 if __name__ == "__main__":  # as train.py runs; FMDEPTH_HUGE_PAGES=0 measures without
     hugepages.reexec_with_huge_pages()
@@ -41,7 +41,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import compiler, config_base, refine, training  # noqa: E402
+from fmdepth_jax.runtime import compiler  # noqa: E402
+from fmdepth_jax import config_base
+from fmdepth_jax.refinement import per_sample
+from fmdepth_jax.train import training
 
 
 STRATEGIES = {
@@ -65,7 +68,7 @@ def test_samples(config, count: int) -> dict:
 
 def loop_form(nets, params, stats, samples, *, steps, lr, rng):
     """Per-sample Python loop over a jitted single update: (run() -> depths [N,H,W], compile s)."""
-    fns = refine.make_refine_step(nets, lr=lr)
+    fns = per_sample.make_refine_step(nets, lr=lr)
     update = compiler.jit(fns.update)
     init = compiler.jit(fns.init)
     predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
@@ -76,7 +79,7 @@ def loop_form(nets, params, stats, samples, *, steps, lr, rng):
     def one(i, num_steps):
         sample = {k: v[i:i + 1] for k, v in on_device.items()}
         key = jax.random.fold_in(rng, i)
-        trainable = {k: params[k] for k in refine.TRAINABLE}
+        trainable = {k: params[k] for k in per_sample.TRAINABLE}
         opt_state = init(trainable)
         for k in range(num_steps):
             trainable, opt_state, _ = update(trainable, opt_state, feature, stats, sample,
@@ -92,15 +95,15 @@ def loop_form(nets, params, stats, samples, *, steps, lr, rng):
 
 
 def split_form(nets, params, stats, samples, *, steps, lr, rng, chunk_size, **strategy):
-    """``refine.refine_split``: (run() -> depths [N,H,W], compile s)."""
+    """``per_sample.refine_split``: (run() -> depths [N,H,W], compile s)."""
     kwargs = dict(chunk_size=chunk_size, steps=steps, lr=lr, rng=rng, **strategy)
     first = {k: v[:chunk_size] for k, v in samples.items()}
     t = time.perf_counter()
-    refine.refine_split(nets, params, stats, first, **kwargs)  # compiles the chunk call
+    per_sample.refine_split(nets, params, stats, first, **kwargs)  # compiles the chunk call
     compile_and_one_chunk_s = time.perf_counter() - t
 
     def run():
-        return refine.refine_split(nets, params, stats, samples, **kwargs)
+        return per_sample.refine_split(nets, params, stats, samples, **kwargs)
 
     t = time.perf_counter()
     run()
@@ -127,7 +130,7 @@ def main() -> None:
     nets = training.build_networks(config)
     params, stats = compiler.jit(lambda r: training.init_variables(
         nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(0))
-    keys = refine.select_inputs(test_samples(config, args.samples), nets)
+    keys = per_sample.select_inputs(test_samples(config, args.samples), nets)
     samples = {k: np.asarray(v, np.float32) for k, v in keys.items()}
     rng = jax.random.PRNGKey(1)
     n = args.samples
@@ -136,11 +139,11 @@ def main() -> None:
         "bench": "refine", "config": args.config, "height": d.height, "width": d.width,
         "pose_height": d.pose_height, "pose_width": d.pose_width, "frame_ids": list(d.frame_ids),
         "depth_layers": m.depth_layers, "pose_layers": m.pose_layers, "feature_layers": m.feature_layers,
-        "trainable_params_M": round(sum(x.size for k in refine.TRAINABLE
+        "trainable_params_M": round(sum(x.size for k in per_sample.TRAINABLE
                                         for x in jax.tree.leaves(params[k])) / 1e6, 2),
         "steps": args.steps, "samples": n, "chunk_size": args.chunk_size, "lr": args.lr,
         "backend": jax.default_backend(), "devices": jax.device_count(), "huge_pages": hugepages.active(),
-        "default_strategy": list(refine.default_strategy()),
+        "default_strategy": list(per_sample.default_strategy()),
     }
     runs = {}
     for form in forms:  # compile every form first, then time them in interleaved rounds

@@ -15,7 +15,7 @@ reports its step time and images/s as ``largest_*``. The memory is the accelerat
 
 ``--conv xla`` is a direct port: the networks traced with plain XLA ops (``lax.conv_general_dilated``,
 ``reduce_window`` max pooling) and compiled with XLA's default options, instead of
-``fmdepth_jax.models.conv`` / ``models.pooling`` and the options of ``fmdepth_jax.compiler``; the
+``fmdepth_jax.models.ops.conv`` / ``models.pooling`` and the options of ``fmdepth_jax.runtime.compiler``; the
 baseline of those modules' speed-up. ``--conv both`` compiles both and alternates their steps in one
 process (the figures then carry an ``xla_`` / ``fast_`` prefix); ``--conv all`` adds
 ``fast_xla_options`` (the library's ops with XLA's default options), which separates the two effects.
@@ -39,7 +39,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fmdepth_jax import hugepages  # noqa: E402
+from fmdepth_jax.runtime import hugepages  # noqa: E402
 
 if __name__ == "__main__":  # as train.py runs; FMDEPTH_HUGE_PAGES=0 measures without
     hugepages.reexec_with_huge_pages()
@@ -48,8 +48,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import compiler, config_base, geometry, parallel, training  # noqa: E402
-from fmdepth_jax.models import conv  # noqa: E402
+from fmdepth_jax.runtime import compiler, parallel  # noqa: E402
+from fmdepth_jax import config_base, geometry
+from fmdepth_jax.train import training
+from fmdepth_jax.models.ops import conv  # noqa: E402
 
 def matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
     """FLOP/s of an n x n float32 matmul: the better of XLA's default and the library's options."""

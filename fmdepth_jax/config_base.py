@@ -282,7 +282,7 @@ def _video_problems(config: ml_collections.ConfigDict, number, integer) -> list[
             problems.append("data.frame_ids has 's': set data.stereo_root to the right camera's frames")
         within("data.stereo_baseline", lambda v: v > 0 and v != float("inf"),
                "stereo needs the cameras' distance in metres (> 0)")
-    from fmdepth_jax import errors
+    from fmdepth_jax.runtime import errors
     from fmdepth_jax.data import video
 
     try:
@@ -304,7 +304,7 @@ def stereo_scale(config: ml_collections.ConfigDict) -> float:
 
 def check(config: ml_collections.ConfigDict) -> None:
     """Raises ``errors.ConfigError`` naming every field whose value breaks its rule."""
-    from fmdepth_jax import errors
+    from fmdepth_jax.runtime import errors
 
     problems = config_problems(config)
     if problems:

@@ -9,7 +9,7 @@ arrays with the configuration as a static (hashable) argument:
 
     loss_fn = jax.jit(featdepth_objective, static_argnames="config")
 
-(or ``fmdepth_jax.compiler.jit``, the same with the XLA options the library compiles with).
+(or ``fmdepth_jax.runtime.compiler.jit``, the same with the XLA options the library compiles with).
 
 Averaging: every map is averaged over *all* pixels, as the reference does. Warps that leave the
 source image are not masked out (SPEC §1 samples with border clamping and the reference never

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing
+from fmdepth_jax.train import checkpointing
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""fmdepth_jax.compiler: jax.jit with the library's XLA options, and the ways to turn them off."""
+"""fmdepth_jax.runtime.compiler: jax.jit with the library's XLA options, and the ways to turn them off."""
 
 import functools
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import compiler
+from fmdepth_jax.runtime import compiler
 
 
 def _dot_and_reduce(a, b):

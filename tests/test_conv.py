@@ -1,4 +1,4 @@
-"""fmdepth_jax.models.conv against lax.conv_general_dilated (values, gradients, vmap, flax)."""
+"""fmdepth_jax.models.ops.conv against lax.conv_general_dilated (values, gradients, vmap, flax)."""
 
 import flax.linen as nn
 import jax
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from jax import lax
 
-from fmdepth_jax.models import conv
+from fmdepth_jax.models.ops import conv
 
 LAYOUT = ("NHWC", "HWIO", "NHWC")
 

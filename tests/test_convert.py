@@ -1,4 +1,4 @@
-"""Weight import (fmdepth_jax.models.convert) checked against PyTorch reference modules.
+"""Weight import (fmdepth_jax.weights.convert) checked against PyTorch reference modules.
 
 The parity tests build the reference networks in PyTorch (tests/torch_reference.py: same module
 names, hence the same state-dict keys as the FeatDepth / Monodepth2 / torchvision checkpoints),
@@ -32,7 +32,7 @@ import jax
 import flax.linen as nn
 
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet, ResNetEncoder
-from fmdepth_jax.models import convert as C
+from fmdepth_jax.weights import convert as C
 
 B, H, W = 2, 64, 64
 RTOL = 1e-4
@@ -619,7 +619,7 @@ def test_cli_round_trip_featdepth_pth(R, featdepth18, featdepth18_vars, tmp_path
     torch.save({"meta": {"epoch": 40, "iter": 1000}, "state_dict": featdepth18.state_dict()}, src)
     dst = tmp_path / "featdepth.msgpack"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, "-m", "fmdepth_jax.models.convert", str(src), str(dst)],
+    proc = subprocess.run([sys.executable, "-m", "fmdepth_jax.weights.convert", str(src), str(dst)],
                           capture_output=True, text=True, env=env, timeout=300)
     assert proc.returncode == 0, proc.stderr
     loaded, meta = C.load_variables(dst, with_meta=True)

@@ -1,4 +1,4 @@
-"""export.py / fmdepth_jax.export: the exported files give predict.py's depth, and bad exports or
+"""export.py / fmdepth_jax.deploy.export: the exported files give predict.py's depth, and bad exports or
 options are refused.
 
 A tiny stereo-trained run folder (the test-sized ResNet-18 of configs/synthetic.py:tiny, seeded
@@ -21,12 +21,14 @@ import jax
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing, errors, system
-from fmdepth_jax import export as E
-from fmdepth_jax.models import convert
+from fmdepth_jax.train import checkpointing
+from fmdepth_jax.runtime import errors
+from fmdepth_jax import system
+from fmdepth_jax.deploy import export as E
+from fmdepth_jax.weights import convert
 
 import tiny
-from suite_env import load_script, subprocess_env
+from suite_env import subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SIZES = ((64, 96), (96, 160))  # the tiny config's own size and another, both multiples of 32
@@ -88,7 +90,7 @@ def models(tmp_path_factory):
 def predicted(models):
     """{(H, W): (images float32 [3,H,W,3] in [0,1], predict.py's depth [3,H,W])}: PNGs at the
     model size, so that predict.py resizes nothing and both sides see the same pixels."""
-    predict = load_script("predict_entry_for_export", ROOT / "predict.py")
+    from fmdepth_jax.deploy import predict
     results = {}
     for height, width in SIZES:
         folder = models["base"] / f"images_{height}x{width}"

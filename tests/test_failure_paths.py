@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing
+from fmdepth_jax.train import checkpointing
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = f"--config={ROOT / 'configs' / 'synthetic.py'}:tiny"

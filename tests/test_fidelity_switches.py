@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, system, training
+from fmdepth_jax import config_base, system
+from fmdepth_jax.train import training
 from tiny import tiny_config
 
 

@@ -1,4 +1,4 @@
-"""fmdepth_jax.hugepages: parsing, and that the re-executed process really gets huge pages from glibc."""
+"""fmdepth_jax.runtime.hugepages: parsing, and that the re-executed process really gets huge pages from glibc."""
 
 import os
 import signal
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from fmdepth_jax import hugepages
+from fmdepth_jax.runtime import hugepages
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +34,7 @@ def test_thp_modes():
 # and prints the minor page faults; the script re-executes itself first, as train.py does.
 _PROBE = textwrap.dedent("""
     import ctypes, os, resource
-    from fmdepth_jax import hugepages
+    from fmdepth_jax.runtime import hugepages
     pid = os.getpid()
     hugepages.reexec_with_huge_pages()
     libc = ctypes.CDLL("libc.so.6")
@@ -78,7 +78,7 @@ def test_reexec_gives_huge_pages_and_the_switch_turns_it_off(tmp_path):
 def test_no_reexec_for_stdin_scripts():
     environ = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", hugepages._ENV_DONE)}
     environ["PYTHONPATH"] = str(ROOT)
-    code = "from fmdepth_jax import hugepages; hugepages.reexec_with_huge_pages(); print('ran once')"
+    code = "from fmdepth_jax.runtime import hugepages; hugepages.reexec_with_huge_pages(); print('ran once')"
     out = subprocess.run([sys.executable, "-"], input=code, env=environ, capture_output=True,
                          text=True, check=True, timeout=60).stdout
     assert out.strip() == "ran once"
@@ -91,7 +91,7 @@ def test_a_stop_signal_during_the_re_exec_reaches_the_new_process():
     code = f"""
 import os, signal, sys
 sys.path.insert(0, {root!r})
-from fmdepth_jax import hugepages
+from fmdepth_jax.runtime import hugepages
 if os.environ.get("FMDEPTH_HUGE_PAGES_REEXECUTED"):
     hugepages.reexec_with_huge_pages()  # the new process: delivers what was held
     print("went on")

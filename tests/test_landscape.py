@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import geometry
-from fmdepth_jax import landscape
+from fmdepth_jax.analysis import landscape
 from fmdepth_jax import losses
 from fmdepth_jax.data.synthetic import FAR_DEPTH_M, SyntheticSource
 

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax.models import norm
+from fmdepth_jax.models.ops import norm
 
 
 @pytest.mark.parametrize("shape", [(2, 6, 10, 8), (1, 3, 5, 4), (3, 4, 7, 5)])
@@ -112,7 +112,7 @@ def test_bfloat16_inputs_keep_their_dtype_and_float32_statistics():
 
 
 def test_plain_ops_inside_xla_convolutions_allow_forward_mode():
-    from fmdepth_jax.models import conv
+    from fmdepth_jax.models.ops import conv
 
     x, variables, ours, ref = _both((2, 4, 6, 3))
     tangent = jnp.ones_like(x)

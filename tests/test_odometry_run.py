@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, training
+from fmdepth_jax import config_base
+from fmdepth_jax.train import training
 from fmdepth_jax.data import synthetic
 from fmdepth_jax.evaluation import odometry, odometry_run
 

@@ -16,7 +16,8 @@ import pathlib
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, training
+from fmdepth_jax import config_base
+from fmdepth_jax.train import training
 from fmdepth_jax.evaluation import run as eval_run
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "overfit_kitti_tiny.py"

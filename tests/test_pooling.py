@@ -1,4 +1,4 @@
-"""fmdepth_jax.models.pooling.max_pool against a loop reference, XLA's reduce_window and PyTorch."""
+"""fmdepth_jax.models.ops.pooling.max_pool against a loop reference, XLA's reduce_window and PyTorch."""
 
 import flax.linen as nn
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax.models import conv, pooling
+from fmdepth_jax.models.ops import conv, pooling
 
 # (map H, W, window, stride, padding): the decoder's 5x5/1 pad 2, the ResNet stem's 3x3/2 pad 1,
 # no padding, an even window, a stride larger than the padding, odd sizes throughout.

@@ -13,13 +13,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fmdepth_jax.deploy import predict
 from suite_env import load_script, subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIG_FILE = ROOT / "configs" / "synthetic.py"
-
-
-predict = load_script("predict_entry", ROOT / "predict.py")
 
 
 def tiny_config():
@@ -104,7 +102,7 @@ def test_command_line_writes_depth_and_pictures(run):
     assert np.abs(frame[h:].astype(np.float32) - first).mean() < 12  # MPEG-4's loss, not another picture
 
     # Independent expectation: restore the checkpoint here, resize as the pipeline does, predict.
-    from fmdepth_jax import checkpointing, training
+    from fmdepth_jax.train import checkpointing, training
     from fmdepth_jax.data import pipeline
 
     raw = checkpointing.Checkpointer(run["workdir"] / "checkpoints", async_save=False).restore_raw()

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import config_base
-from fmdepth_jax.errors import DataError
+from fmdepth_jax.runtime.errors import DataError
 from fmdepth_jax.data import kitti, make_source
 from fmdepth_jax.evaluation import depth as depth_eval
 
@@ -106,7 +106,8 @@ def test_post_processing_adds_its_own_rows(tmp_path, capsys):
     """eval.post_process: rows of the flip-averaged prediction beside the plain model's, from the
     same networks (untrained: the two differ, as a network is not mirror-symmetric). The baselines'
     rows include the layout prior on the textureless pixels, scored here by hand."""
-    from fmdepth_jax import system, training
+    from fmdepth_jax import system
+    from fmdepth_jax.train import training
     from fmdepth_jax.evaluation import run as eval_run
 
     from tiny import tiny_config
@@ -147,7 +148,9 @@ def test_split_refinement_continues_training_with_adam_resumed_and_the_lr_restar
     import jax
     import optax
 
-    from fmdepth_jax import split_refinement, system, training
+    from fmdepth_jax.refinement import on_split
+    from fmdepth_jax import system
+    from fmdepth_jax.train import training
 
     from tiny import tiny_config
 
@@ -162,7 +165,7 @@ def test_split_refinement_continues_training_with_adam_resumed_and_the_lr_restar
     trained = (clip, (adam._replace(count=adam.count + 600, mu=adam.mu + 1e-3, nu=adam.nu + 1e-6),
                       schedule._replace(count=schedule.count + 600)))
 
-    new_params, _, info = split_refinement.continue_training(config, nets, params, batch_stats, epochs=1,
+    new_params, _, info = on_split.continue_training(config, nets, params, batch_stats, epochs=1,
                                                              opt_state=trained, progress=False)
     assert info["steps"] == 4 and info["samples"] == 8 and info["resumed_optimizer"]
     base = config.train.lr

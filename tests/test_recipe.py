@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from jax import monitoring
 
-from fmdepth_jax import checkpointing, training, weights
+from fmdepth_jax.train import checkpointing, training
+from fmdepth_jax import weights
 from fmdepth_jax.evaluation import run as eval_run
-from fmdepth_jax.models import convert as C
+from fmdepth_jax.weights import convert as C
 
 from tiny import tiny_config
 

@@ -32,8 +32,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, objective, system, training, weights
-from fmdepth_jax.models import convert as C
+from fmdepth_jax import config_base, objective, system, weights
+from fmdepth_jax.train import training
+from fmdepth_jax.weights import convert as C
 
 torch = pytest.importorskip("torch")
 REFERENCE = pathlib.Path(os.environ.get("FMDEPTH_REFERENCE",

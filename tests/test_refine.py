@@ -11,7 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, refine, training
+from fmdepth_jax import config_base
+from fmdepth_jax.refinement import per_sample
+from fmdepth_jax.train import training
 from fmdepth_jax.data import pipeline, synthetic
 from fmdepth_jax.evaluation import depth as depth_eval
 
@@ -47,7 +49,7 @@ def setup():
     batch = next(iter(dataset))
     rng = jax.random.PRNGKey(7)
     predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
-    # The objective as training computes it (not through refine.py), FeatureNet's own losses left
+    # The objective as training computes it (not through per_sample.py), FeatureNet's own losses left
     # out as refinement does (they do not depend on depth or pose parameters).
     frozen = dataclasses.replace(nets, feature_mode="frozen")
     objective = jax.jit(lambda p, s, x, r: training.batch_objective(frozen, p, s, x, r, train=False)[0])
@@ -55,12 +57,12 @@ def setup():
     # Sequential reference: sample i alone, key fold_in(rng, i) (the documented per-sample key).
     sequential = []
     for i in range(NUM_SAMPLES):
-        sample = {k: jnp.asarray(v[i:i + 1]) for k, v in refine.select_inputs(batch, nets).items()}
+        sample = {k: jnp.asarray(v[i:i + 1]) for k, v in per_sample.select_inputs(batch, nets).items()}
         key = jax.random.fold_in(rng, i)
-        refined, losses = refine.refine_with_losses_jit(nets, params, stats, sample, steps=STEPS, lr=LR,
+        refined, losses = per_sample.refine_with_losses_jit(nets, params, stats, sample, steps=STEPS, lr=LR,
                                                         rng=key)
         # lr is traced: the second learning rate reuses the compilation.
-        refined_spec, losses_spec = refine.refine_with_losses_jit(nets, params, stats, sample, steps=STEPS,
+        refined_spec, losses_spec = per_sample.refine_with_losses_jit(nets, params, stats, sample, steps=STEPS,
                                                                   lr=LR_SPEC, rng=key)
         sequential.append(dict(sample=sample, key=key, params=refined, losses=np.asarray(losses),
                                params_spec=refined_spec, losses_spec=np.asarray(losses_spec)))
@@ -99,7 +101,7 @@ def test_only_depth_and_pose_change(setup):
     refined = setup["sequential"][0]["params"]
     for leaf_a, leaf_b in zip(jax.tree.leaves(refined["feature"]), jax.tree.leaves(setup["params"]["feature"])):
         np.testing.assert_array_equal(np.asarray(leaf_a), np.asarray(leaf_b))
-    for name in refine.TRAINABLE:
+    for name in per_sample.TRAINABLE:
         delta = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
             jax.tree.leaves(refined[name]), jax.tree.leaves(setup["params"][name])))
         assert delta > 0, name
@@ -109,13 +111,13 @@ def test_only_depth_and_pose_change(setup):
 @pytest.mark.slow
 # The two defaults (accelerators: one call per chunk, scan over steps, vmap over samples; CPU: steps
 # from Python, one sample at a time); the mixed forms share their pieces and cost 2 more minutes.
-# scan_vmap runs refine_batch's program (refine._refine_each) too, so it checks its numbers.
+# scan_vmap runs refine_batch's program (per_sample._refine_each) too, so it checks its numbers.
 @pytest.mark.parametrize("loop,vmap_width", [("scan", None), ("host", 1)],
                          ids=["scan_vmap", "host_per_sample"])
 def test_refine_split_matches_sequential(setup, loop, vmap_width):
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
     # chunk_size 2 over 3 samples: one full chunk and one padded chunk, one compilation.
-    depths, losses = refine.refine_split(nets, params, stats, setup["batch"], chunk_size=2, steps=STEPS,
+    depths, losses = per_sample.refine_split(nets, params, stats, setup["batch"], chunk_size=2, steps=STEPS,
                                          lr=LR_SPEC, rng=setup["rng"], with_losses=True, loop=loop,
                                          vmap_width=vmap_width)
     assert depths.shape == (NUM_SAMPLES,) + setup["batch"]["images"].shape[2:4]
@@ -134,20 +136,20 @@ def test_refine_split_matches_sequential(setup, loop, vmap_width):
 @pytest.mark.slow  # the module's set-up compiles the sequential refinement
 def test_refine_batch_gives_each_sample_its_own_networks(setup):
     # refine_batch's numbers are checked by test_refine_split_matches_sequential[scan_vmap]:
-    # refine_chunk's fully vmapped form runs refine_batch's program (refine._refine_each) and then
+    # refine_chunk's fully vmapped form runs refine_batch's program (per_sample._refine_each) and then
     # predicts, so a sample refined with another's inputs or networks fails there. Here: the
     # layout of its result, traced without compiling.
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
-    two = {k: v[:2] for k, v in refine.select_inputs(setup["batch"], nets).items()}
-    batched = jax.eval_shape(lambda p, s, x, r: refine.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC,
+    two = {k: v[:2] for k, v in per_sample.select_inputs(setup["batch"], nets).items()}
+    batched = jax.eval_shape(lambda p, s, x, r: per_sample.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC,
                                                                       rng=r), params, stats, two, setup["rng"])
     assert jax.tree.structure(batched) == jax.tree.structure(params)
-    for name in refine.TRAINABLE:
+    for name in per_sample.TRAINABLE:
         for a, b in zip(jax.tree.leaves(batched[name]), jax.tree.leaves(params[name])):
             assert a.shape == (2,) + b.shape and a.dtype == b.dtype
     for a, b in zip(jax.tree.leaves(batched["feature"]), jax.tree.leaves(params["feature"])):
         assert a.shape == b.shape  # shared, not copied per sample
-    one = jax.eval_shape(refine.sample_params, batched, 1)
+    one = jax.eval_shape(per_sample.sample_params, batched, 1)
     assert jax.tree.map(lambda x: x.shape, one) == jax.tree.map(lambda x: x.shape, params)
 
 
@@ -161,18 +163,18 @@ def test_refine_batch_passes_its_settings_and_per_sample_keys(monkeypatch):
 
     def recording(nets_, params_, stats_, samples, keys, *, steps, lr, train):
         seen.update(keys=np.asarray(keys), steps=steps, lr=lr, train=train, n=len(samples["images"]))
-        return {k: jax.tree.map(lambda x: np.stack([x + 1, x + 2]), params_[k]) for k in refine.TRAINABLE}, None
+        return {k: jax.tree.map(lambda x: np.stack([x + 1, x + 2]), params_[k]) for k in per_sample.TRAINABLE}, None
 
-    monkeypatch.setattr(refine, "_refine_each", recording)
+    monkeypatch.setattr(per_sample, "_refine_each", recording)
     rng = jax.random.PRNGKey(3)
-    out = refine.refine_batch(nets, params, {}, two, steps=7, lr=0.25, rng=rng, train=True)
+    out = per_sample.refine_batch(nets, params, {}, two, steps=7, lr=0.25, rng=rng, train=True)
     assert (seen["steps"], seen["lr"], seen["train"], seen["n"]) == (7, 0.25, True, 2)
     want = np.stack([np.asarray(jax.random.fold_in(rng, i)) for i in range(2)])
     np.testing.assert_array_equal(seen["keys"], want)
     np.testing.assert_array_equal(out["depth"]["w"], [[2, 2, 2], [3, 3, 3]])
     assert out["feature"] is params["feature"]
     seen.clear()
-    still = refine.refine_batch(nets, params, {}, two, steps=0, rng=rng)
+    still = per_sample.refine_batch(nets, params, {}, two, steps=0, rng=rng)
     assert not seen  # nothing refined
     np.testing.assert_array_equal(still["pose"]["w"], np.ones((2, 2)))
 
@@ -196,22 +198,22 @@ def _cheap_inputs():
 def test_zero_steps_returns_the_given_params_and_inputs_are_checked():
     nets, sample = _cheap_inputs()
     params = {"depth": {"w": np.ones(3)}, "pose": {"w": np.ones(2)}, "feature": {"w": np.zeros(1)}}
-    assert refine.refine(nets, params, {}, sample, steps=0, rng=jax.random.PRNGKey(0)) is params
+    assert per_sample.refine(nets, params, {}, sample, steps=0, rng=jax.random.PRNGKey(0)) is params
     two = {k: np.concatenate([v, v]) for k, v in sample.items()}
     with pytest.raises(ValueError, match="leading batch 1"):
-        refine.refine(nets, None, None, two, rng=jax.random.PRNGKey(0))
+        per_sample.refine(nets, None, None, two, rng=jax.random.PRNGKey(0))
     with pytest.raises(KeyError, match="pose_images_aug"):
-        refine.refine(nets, None, None, {k: v for k, v in sample.items() if k != "pose_images_aug"},
+        per_sample.refine(nets, None, None, {k: v for k, v in sample.items() if k != "pose_images_aug"},
                       rng=jax.random.PRNGKey(0))
     with pytest.raises(KeyError, match="stereo_T"):
-        refine.refine_split(nets, None, None, {k: v for k, v in sample.items() if k != "stereo_T"})
+        per_sample.refine_split(nets, None, None, {k: v for k, v in sample.items() if k != "stereo_T"})
     with pytest.raises(ValueError, match="vmap_width"):
-        refine.refine_split(nets, None, None, two, chunk_size=2, vmap_width=3)
+        per_sample.refine_split(nets, None, None, two, chunk_size=2, vmap_width=3)
     with pytest.raises(ValueError, match="loop="):
-        refine.refine_split(nets, None, None, two, loop="python")
-    assert refine.default_strategy("cpu") == ("host", 1)
-    assert refine.default_strategy("gpu") == ("scan", None)
-    assert set(refine.select_inputs(sample, nets)) == {"images", "images_aug", "pose_images_aug", "K",
+        per_sample.refine_split(nets, None, None, two, loop="python")
+    assert per_sample.default_strategy("cpu") == ("host", 1)
+    assert per_sample.default_strategy("gpu") == ("scan", None)
+    assert set(per_sample.select_inputs(sample, nets)) == {"images", "images_aug", "pose_images_aug", "K",
                                                         "stereo_T"}
 
 
@@ -228,7 +230,7 @@ def test_evaluate_adds_refined_rows(setup, tmp_path):
     refined_row = depth["model + 3-step online refinement per sample (median scaling)"]
     # The same refinement called directly on the test samples gives the row's numbers.
     test = eval_run.collect_test_set(config)
-    direct = refine.refine_split(setup["nets"], setup["params"], setup["stats"], test, chunk_size=1,
+    direct = per_sample.refine_split(setup["nets"], setup["params"], setup["stats"], test, chunk_size=1,
                                  steps=3, lr=LR, rng=jax.random.PRNGKey(config.seed))
     expected = eval_run.depth_results(test["depth_gt"], direct, stereo_scale=None)["median"]
     np.testing.assert_allclose(refined_row["abs_rel"], expected["abs_rel"], rtol=1e-5)

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing, parallel, training
+from fmdepth_jax.train import checkpointing, training
+from fmdepth_jax.runtime import parallel
 from fmdepth_jax.data import make_source, pipeline
 
 from tiny import CONFIG_FILE, tiny_config
@@ -190,7 +191,7 @@ def test_two_devices_match_one_device(setup):
     # The loss and the gradient norm see the global batch (BatchNorm statistics included: one sample
     # per device, so statistics that were not global would show). The gradient norm's tolerance is
     # its rounding spread: two single-device compilations of the same step (XLA's default options
-    # and the library's, fmdepth_jax.compiler) differed by 1.2e-4 relative, and 1 against 8 devices
+    # and the library's, fmdepth_jax.runtime.compiler) differed by 1.2e-4 relative, and 1 against 8 devices
     # by 1.2e-4 with the library's options (2.4e-7 with XLA's), with plain XLA convolutions as with
     # the library's, while the loss agreed to 1e-6.
     for key, rtol in (("total", 1e-5), ("photometric", 1e-5), ("grad_norm", 5e-4)):

@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base, errors
+from fmdepth_jax import config_base
+from fmdepth_jax.runtime import errors
 from fmdepth_jax.data import make_source, video
 
 from suite_env import subprocess_env

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fmdepth_jax import viz
+from fmdepth_jax.analysis import viz
 
 
 def _reference_pca(phi: np.ndarray) -> np.ndarray:

@@ -10,17 +10,16 @@ the converter's own output for the same file, the tensors written, or torch's fo
 from __future__ import annotations
 
 import json
-import pathlib
 
 import jax
 import numpy as np
 import pytest
 
-from fmdepth_jax import checkpointing, config_base, system, training, weights
+from fmdepth_jax.train import checkpointing, training
+from fmdepth_jax import config_base, system, weights
 from fmdepth_jax.models import ResNetEncoder
-from fmdepth_jax.models import convert as C
+from fmdepth_jax.weights import convert as C
 
-from suite_env import load_script
 
 H = W = 64
 
@@ -292,7 +291,7 @@ def test_predict_on_the_authors_checkpoint_gives_torchs_depth(R, files, tmp_path
     for an image file and a folder of images; the architecture is read from the file."""
     import cv2
 
-    predict = load_script("predict_entry", pathlib.Path(__file__).parents[1] / "predict.py")
+    from fmdepth_jax.deploy import predict
     h, w = 64, 128
     rs = np.random.RandomState(11)
     frames = (rs.rand(3, h // 8, w // 8, 3) * 255).astype(np.uint8)

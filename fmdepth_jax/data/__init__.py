@@ -28,7 +28,7 @@ def make_source(data: ml_collections.ConfigDict, split: str, *, ground_truth: st
     ``ground_truth`` (``eval.ground_truth``: "velodyne" | "improved") pins where a KITTI raw source
     takes depth from; None: wherever it is (training's layout prior). ``gt_root`` (``eval.gt_root``):
     the depth maps of own footage (``data.name="video"``; its test split is the held-out part)."""
-    from fmdepth_jax.errors import ConfigError
+    from fmdepth_jax.runtime.errors import ConfigError
 
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -87,7 +87,7 @@ def check_files(source, split: str, *, skip_unreadable: bool = False, progress_o
     import os
     import time
 
-    from fmdepth_jax import errors, logs
+    from fmdepth_jax.runtime import errors, logs
 
     entries = getattr(source, "entries", None)
     if entries is None:

@@ -28,7 +28,7 @@ from typing import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 _log = logging.getLogger(__name__)
 

@@ -37,7 +37,7 @@ import grain
 import numpy as np
 from absl import logging
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 # Nominal stereo baseline of the reference (SPEC §1): metric depth = 36 x predicted depth.
 STEREO_BASELINE = 0.015

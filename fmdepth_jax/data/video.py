@@ -51,7 +51,7 @@ from typing import Iterator, Sequence
 import cv2
 import numpy as np
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
@@ -473,7 +473,7 @@ def prepare_sequence(seq: SequenceInput, out_hw: tuple[int, int], *, crop: Seque
                     names.append(name)
                     segments.append(segment)
                 if progress and stated > _PROGRESS_EVERY and count % _PROGRESS_EVERY == 0:
-                    from fmdepth_jax import logs
+                    from fmdepth_jax.runtime import logs
 
                     logs.print_progress(f"decoding {seq.name}", count, max(stated, count), start, "frames")
         if geometry is None:

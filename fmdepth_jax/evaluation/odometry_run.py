@@ -21,7 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import compiler, geometry, logs
+from fmdepth_jax.runtime import compiler, logs
+from fmdepth_jax import geometry
 from fmdepth_jax.evaluation import odometry
 
 
@@ -129,7 +130,7 @@ def evaluate_transforms(target_to_next: np.ndarray, gt_poses: np.ndarray, *,
     result["rot_err_deg"] = float(_rotation_angles_deg(step_error[:, :3, :3]).mean())
 
     if out_dir is not None:
-        from fmdepth_jax import viz
+        from fmdepth_jax.analysis import viz
 
         out_dir = pathlib.Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,8 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax import compiler, config_base, errors, files, logs
+from fmdepth_jax.runtime import compiler, errors, files, logs
+from fmdepth_jax import config_base
 from fmdepth_jax.evaluation import depth as depth_eval
 
 # Rows of depth_examples.png.
@@ -187,9 +188,9 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
             source, config, needs=networks_needed(config),
             what="--checkpoint" if checkpoint else "evaluation")
         if _split_refinement(config):
-            from fmdepth_jax import split_refinement
+            from fmdepth_jax.refinement import on_split
 
-            opt_state = split_refinement.saved_optimizer_state(config, nets, params, batch_stats, source)
+            opt_state = on_split.saved_optimizer_state(config, nets, params, batch_stats, source)
     else:
         nets = nets or system.build_networks(config)
         params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
@@ -254,7 +255,8 @@ def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathli
     """Own footage without ground truth: the training objective's terms on the held-out frames
     (running statistics, no augmentation) and a picture of their predicted disparity. No depth
     metric is printed: without ground truth every one would be made up."""
-    from fmdepth_jax import system, training
+    from fmdepth_jax import system
+    from fmdepth_jax.train import training
     from fmdepth_jax.data import make_source, pipeline
 
     d = config.data
@@ -318,22 +320,22 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     steps = int(config.eval.refine_steps)
     refinement = {}
     if _split_refinement(config):
-        from fmdepth_jax import split_refinement
+        from fmdepth_jax.refinement import on_split
 
         epochs = int(config.eval.refine_epochs)
         print(f"Refining on the test split as the authors' code does: {epochs} epochs, Adam "
               f"{'resumed from the checkpoint' if opt_state is not None else 'fresh (the weights hold no optimiser state)'}",
               flush=True)
-        refined_params, refined_stats, info = split_refinement.continue_training(
+        refined_params, refined_stats, info = on_split.continue_training(
             config, nets, params, batch_stats, epochs=epochs, opt_state=opt_state)
         add_rows(f"model + {epochs}-epoch split refinement",
                  predict_test_depths(nets, refined_params, refined_stats, target_images, config.eval.batch_size))
         refinement = {"mode": "split", "epochs": epochs, "steps": info["steps"],
                       "resumed_optimizer": info["resumed_optimizer"], "seconds": info["seconds"]}
     if _sample_refinement(config):
-        from fmdepth_jax import refine
+        from fmdepth_jax.refinement import per_sample
 
-        refined = refine.refine_split(nets, params, batch_stats, test, chunk_size=config.eval.refine_chunk,
+        refined = per_sample.refine_split(nets, params, batch_stats, test, chunk_size=config.eval.refine_chunk,
                                       steps=steps, lr=config.eval.refine_lr,
                                       rng=jax.random.PRNGKey(config.seed), progress=True)
         add_rows(f"model + {steps}-step online refinement per sample", refined,
@@ -378,7 +380,7 @@ def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray
         return
     import cv2
 
-    from fmdepth_jax import viz
+    from fmdepth_jax.analysis import viz
 
     rows = []
     for i in range(min(count, len(images))):

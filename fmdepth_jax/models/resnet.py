@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from fmdepth_jax.models.conv import conv_general_dilated
-from fmdepth_jax.models import norm, pooling
+from fmdepth_jax.models.ops.conv import conv_general_dilated
+from fmdepth_jax.models.ops import norm, pooling
 
 Dtype = Any
 

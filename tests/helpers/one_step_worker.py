@@ -25,7 +25,9 @@ os.environ["JAX_PLATFORMS"] = "cpu"
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base, parallel, training  # noqa: E402
+from fmdepth_jax import config_base  # noqa: E402
+from fmdepth_jax.runtime import parallel
+from fmdepth_jax.train import training
 
 if num_processes > 1:
     # On a loaded 2-core machine a long compile can starve the heartbeat threads past the default

@@ -9,7 +9,7 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import checkpointing
+from fmdepth_jax.train import checkpointing
 
 directory = sys.argv[1]
 ckpt = checkpointing.Checkpointer(directory, keep=3, keep_best=0, async_save=True)

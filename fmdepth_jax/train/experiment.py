@@ -10,7 +10,7 @@ import pathlib
 
 import ml_collections
 
-from fmdepth_jax import training
+from fmdepth_jax.train import training
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:

@@ -40,7 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import compiler, geometry
+from fmdepth_jax.runtime import compiler
+from fmdepth_jax import geometry
 from fmdepth_jax import losses
 
 __all__ = [

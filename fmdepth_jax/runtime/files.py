@@ -36,7 +36,7 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 def check_run_folder(path: str | os.PathLike, flag: str) -> None:
     """Raises a UserError when ``path`` cannot be a run folder: it, or the nearest of its parents
     that exists, is a file."""
-    from fmdepth_jax.errors import UserError
+    from fmdepth_jax.runtime.errors import UserError
 
     path = pathlib.Path(path)
     for candidate in (path, *path.parents):

@@ -1,6 +1,6 @@
 """What the entry points (train.py, evaluate.py, predict.py) share: how they fail.
 
-- A user error (``fmdepth_jax.errors.USER_ERRORS``: a bad flag, config value, file or checkpoint)
+- A user error (``fmdepth_jax.runtime.errors.USER_ERRORS``: a bad flag, config value, file or checkpoint)
   prints one ``error: ...`` line on stderr and exits with status 1, without a traceback.
 - Ctrl-C prints one line and exits with 130; train.py's run stopped by SIGTERM / SIGINT (saved,
   resumable) exits with 143 / 130 (128 + the signal's number), so a scheduler can tell "preempted"
@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 
 from absl import app, flags
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 EXIT_ERROR = 1
 EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130, as a shell reports a process that Ctrl-C ended

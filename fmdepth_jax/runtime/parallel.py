@@ -75,7 +75,7 @@ def check_batch_size(global_batch_size: int, mesh: jax.sharding.Mesh) -> int:
     """Returns the per-process batch size, or raises if the global batch does not split evenly."""
     num_devices = mesh.devices.size
     if global_batch_size % num_devices:
-        from fmdepth_jax import errors
+        from fmdepth_jax.runtime import errors
 
         raise errors.ConfigError(
             f"train.batch_size={global_batch_size} is not divisible by the {num_devices} devices of the "

@@ -22,7 +22,7 @@ import orbax.checkpoint as ocp
 from absl import logging as absl_logging
 from orbax.checkpoint import checkpoint_managers
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 _ITEMS = ("state", "data", "meta")
 

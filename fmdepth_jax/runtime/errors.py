@@ -1,6 +1,6 @@
 """The exceptions that mean "the user asked for something that cannot work", not "a bug".
 
-The entry points (``fmdepth_jax.cli``) print these as one ``error: ...`` line without a traceback;
+The entry points (``fmdepth_jax.runtime.cli``) print these as one ``error: ...`` line without a traceback;
 anything else keeps its traceback. This module imports nothing, so every layer can raise them.
 """
 

@@ -3,7 +3,7 @@
 ``conv_general_dilated`` is a drop-in for the function of the same name that ``flax.linen.Conv``
 calls (its ``conv_general_dilated`` attribute); it computes the same convolution, differently:
 - 1x1 kernels are a matrix product (``dot_general`` over channels after the stride's subsampling).
-  With the library's compiler options (``fmdepth_jax.compiler``: YNNPACK off), XLA:CPU's 1x1
+  With the library's compiler options (``fmdepth_jax.runtime.compiler``: YNNPACK off), XLA:CPU's 1x1
   convolution is as fast as the matmul forward and for the input gradient but not for the kernel
   gradient (a 6x48x160x256->64 layer, ms forward / input / kernel gradient: 9.9 / 28.4 / 63.3 as a
   convolution, 11.0 / 27.6 / 28.6 as a matmul; with YNNPACK the convolution took 55 / 51 / 226),
@@ -14,7 +14,7 @@ calls (its ``conv_general_dilated`` attribute); it computes the same convolution
 - Larger kernels are XLA's forward, input-gradient and kernel-gradient convolutions behind a
   ``custom_vjp``, so that each of the three carries the batching rule below. (An im2col matmul
   for the kernel gradient was tried and removed: it only beat XLA's kernel gradient while XLA:CPU
-  ran convolutions through YNNPACK, which ``fmdepth_jax.compiler`` now turns off; without it XLA's
+  ran convolutions through YNNPACK, which ``fmdepth_jax.runtime.compiler`` now turns off; without it XLA's
   kernel gradient was 1.4-2.9x faster than the im2col matmul at the decoder's and encoder's 3x3
   shapes.)
 - Per-sample kernels (``jax.vmap`` over parameters, as online refinement does: each test sample

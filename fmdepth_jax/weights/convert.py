@@ -20,10 +20,10 @@ Files: `.pth`/`.pt` need torch and are read with `weights_only=True` (no arbitra
 `.safetensors` and `.npz` are read without torch. The CLI writes the converted variables as a
 flax msgpack file read back by `load_variables`:
 
-    python -m fmdepth_jax.models.convert featdepth.pth featdepth.msgpack            # kind=auto
-    python -m fmdepth_jax.models.convert resnet18.pth pose_encoder.msgpack \
+    python -m fmdepth_jax.weights.convert featdepth.pth featdepth.msgpack            # kind=auto
+    python -m fmdepth_jax.weights.convert resnet18.pth pose_encoder.msgpack \
         --kind=torchvision --num_input_images=2
-    python -m fmdepth_jax.models.convert encoder.pth md2_depth.msgpack --depth_decoder=depth.pth
+    python -m fmdepth_jax.weights.convert encoder.pth md2_depth.msgpack --depth_decoder=depth.pth
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 log = logging.getLogger(__name__)
 
@@ -864,7 +864,7 @@ def load_variables(path: str | pathlib.Path, *, with_meta: bool = False):
     payload = serialization.msgpack_restore(path.read_bytes())
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
         raise ConversionError(f"{path}: not a {FORMAT_NAME} file (write it with "
-                              "`python -m fmdepth_jax.models.convert IN OUT`)")
+                              "`python -m fmdepth_jax.weights.convert IN OUT`)")
     if payload.get("version") != FORMAT_VERSION:
         raise ConversionError(f"{path}: format version {payload.get('version')}, this code reads {FORMAT_VERSION}")
     variables = payload["variables"]
@@ -892,9 +892,9 @@ def summarize(variables: Mapping[str, Any]) -> dict[str, dict[str, int]]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m fmdepth_jax.models.convert",
+        prog="python -m fmdepth_jax.weights.convert",
         description="Convert a PyTorch checkpoint (.pth/.pt via torch, .safetensors/.npz without) into a flax "
-                    "msgpack variables file (read it with fmdepth_jax.models.convert.load_variables).",
+                    "msgpack variables file (read it with fmdepth_jax.weights.convert.load_variables).",
     )
     parser.add_argument("input", type=pathlib.Path)
     parser.add_argument("output", type=pathlib.Path)

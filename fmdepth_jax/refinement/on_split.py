@@ -1,6 +1,6 @@
 """The authors' online refinement: keep training the one model on the whole test split.
 
-``fmdepth_jax.refine`` follows the paper's text (SPEC §5: each test sample refined alone from the
+``fmdepth_jax.refinement.per_sample`` follows the paper's text (SPEC §5: each test sample refined alone from the
 trained weights). The authors' code produced the paper's starred rows differently
 (``config/cfg_kitti_fm_refine.py``): it resumes the final training checkpoint and trains on the
 test split for 20 more epochs with everything of training: the augmentation, BatchNorm and dropout
@@ -22,7 +22,9 @@ import ml_collections
 import numpy as np
 import optax
 
-from fmdepth_jax import logs, parallel, system, training
+from fmdepth_jax.runtime import logs, parallel
+from fmdepth_jax import system
+from fmdepth_jax.train import training
 
 
 def refinement_schedule_config(config: ml_collections.ConfigDict, epochs: int) -> ml_collections.ConfigDict:
@@ -96,7 +98,7 @@ def saved_optimizer_state(config: ml_collections.ConfigDict, nets: system.Networ
     weights (a converted or PyTorch file holds none)."""
     import pathlib
 
-    from fmdepth_jax import checkpointing
+    from fmdepth_jax.train import checkpointing
 
     path = pathlib.Path(path)
     step = None

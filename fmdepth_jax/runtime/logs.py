@@ -88,7 +88,7 @@ def drop_records_after(path: pathlib.Path, step: int) -> int:
         else:
             dropped += 1
     if dropped:
-        from fmdepth_jax import files
+        from fmdepth_jax.runtime import files
 
         files.write_text(path, "".join(f"{line}\n" for line in kept))
     return dropped

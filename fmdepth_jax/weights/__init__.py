@@ -5,7 +5,7 @@ One reader for every form that ``init_from``, ``train.feature_init``, ``init.*_e
 
 - a run folder (the ``--workdir`` of ``train.py``: its ``checkpoints/`` and ``config.json``),
   an orbax checkpoint folder (numbered step folders), or one step folder;
-- a ``.msgpack`` written by ``python -m fmdepth_jax.models.convert`` (any kind);
+- a ``.msgpack`` written by ``python -m fmdepth_jax.weights.convert`` (any kind);
 - an original PyTorch file (``.pth``/``.pt``/... via torch, ``.safetensors``/``.npz`` without):
   the authors' FeatDepth or auto-encoder checkpoint, or a torchvision ResNet, converted on the fly;
 - a Monodepth2 weights folder (``encoder.pth`` + ``depth.pth``).
@@ -28,13 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from fmdepth_jax import checkpointing, errors
-from fmdepth_jax.models import convert
+from fmdepth_jax.train import checkpointing
+from fmdepth_jax.runtime import errors
+from fmdepth_jax.weights import convert
 
 NETWORKS = ("depth", "pose", "feature")
 TORCH_FILE_SUFFIXES = convert.TORCH_SUFFIXES + (".safetensors", ".npz")
 ACCEPTED = ("pass a run folder (train.py's --workdir), an orbax checkpoint folder or step folder, a "
-            ".msgpack written by `python -m fmdepth_jax.models.convert`, a PyTorch checkpoint (FeatDepth, "
+            ".msgpack written by `python -m fmdepth_jax.weights.convert`, a PyTorch checkpoint (FeatDepth, "
             "its auto-encoder or a torchvision ResNet: " + "/".join(TORCH_FILE_SUFFIXES) + ") or a "
             "Monodepth2 weights folder (encoder.pth + depth.pth)")
 
@@ -198,7 +199,7 @@ def _guess_kind(variables: Mapping[str, Any], p: pathlib.Path) -> str:
     if "decoder" in params and "encoder" in params:
         return "monodepth2" if "dispconv_0" in params["decoder"] else "depth"
     raise WeightsError(f"{p}: cannot tell which network these variables belong to (top-level keys "
-                       f"{sorted(variables)}); write the file with `python -m fmdepth_jax.models.convert`.")
+                       f"{sorted(variables)}); write the file with `python -m fmdepth_jax.weights.convert`.")
 
 
 def config_from_json(path: str | pathlib.Path):

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from fmdepth_jax.models import conv
+from fmdepth_jax.models.ops import conv
 
 
 def _output_size(size: int, window: int, stride: int, padding: int) -> int:

@@ -54,7 +54,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fmdepth_jax import compiler, logs, system
+from fmdepth_jax.runtime import compiler, logs
+from fmdepth_jax import system
 
 # The networks refinement updates; FeatureNet stays frozen.
 TRAINABLE = ("depth", "pose")
@@ -380,7 +381,7 @@ def default_strategy(backend: str | None = None) -> tuple[str, int | None]:
 
     On accelerators one compiled call per chunk (``lax.scan`` over steps, ``vmap`` over samples) is
     the fast form. On CPU, convolutions inside compiled loops are slow (see above), so the steps
-    stay in Python. Vmapping over samples there gains nothing: ``fmdepth_jax.models.conv`` runs
+    stay in Python. Vmapping over samples there gains nothing: ``fmdepth_jax.models.ops.conv`` runs
     per-sample kernels as separate convolutions and matmuls instead of XLA's grouped and batched
     ones, but the vmapped steps still ran at 0.86x the samples/s of a per-sample loop
     (``bench/refine.py``, default synthetic model, chunks of 4, 2-core CPU; 0.76-0.97x in earlier

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from fmdepth_jax import errors
+from fmdepth_jax.runtime import errors
 
 FORMATS = {".onnx": "onnx", ".jaxexport": "jaxexport"}
 WHATS = ("depth", "pose", "both")
@@ -396,7 +396,7 @@ def export_onnx(pred: Predictor, path: str | os.PathLike, batch: int | None) -> 
     """Writes ``pred`` as one self-contained ONNX file (weights inside, no ``.data`` sidecar)."""
     import onnx
 
-    from fmdepth_jax import files
+    from fmdepth_jax.runtime import files
 
     path = pathlib.Path(path)
     model = onnx_model(pred, batch)
@@ -444,11 +444,11 @@ def exported(pred: Predictor, batch: int | None, platforms: Sequence[str] = PLAT
     except Exception as error:  # e.g. a platform this jax cannot lower for
         raise ExportError(f"jax.export cannot lower this model for {', '.join(platforms)} "
                           f"({errors.first_line(error)}); export to .onnx instead, or call "
-                          f"fmdepth_jax.export.export(..., platforms=('cpu',)) (--debug shows the "
+                          f"fmdepth_jax.deploy.export.export(..., platforms=('cpu',)) (--debug shows the "
                           f"traceback)") from error
 
 
-#: What to pass as ``jax.jit(exported.call, compiler_options=...)`` on a CPU: ``fmdepth_jax.compiler``'s
+#: What to pass as ``jax.jit(exported.call, compiler_options=...)`` on a CPU: ``fmdepth_jax.runtime.compiler``'s
 #: options (XLA:CPU's YNNPACK fusions off), with which the library compiles predict.py's function.
 #: The artefact does not carry compiler options; with XLA's defaults it ran 2.6-3.7x slower on the
 #: project's CPU (bench/inference.py, ResNet-50 DepthNet). Other backends ignore the option.
@@ -464,7 +464,7 @@ def sidecar_path(path: str | os.PathLike) -> pathlib.Path:
 def export_jax(pred: Predictor, path: str | os.PathLike, batch: int | None,
                platforms: Sequence[str] = PLATFORMS) -> pathlib.Path:
     """Writes ``pred`` as ``Exported.serialize()`` bytes, and its metadata as ``<path>.json``."""
-    from fmdepth_jax import files
+    from fmdepth_jax.runtime import files
 
     path = pathlib.Path(path)
     artefact = exported(pred, batch, platforms)
@@ -532,7 +532,7 @@ def verification_inputs(pred: Predictor, batch: int) -> dict[str, np.ndarray]:
 
 def reference_outputs(reference: Predictor, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The JAX function's outputs (jitted with the library's compiler options, as predict.py)."""
-    from fmdepth_jax import compiler
+    from fmdepth_jax.runtime import compiler
 
     out = compiler.jit(reference.fn)(*(inputs[name] for name in reference.inputs))
     return {k: np.asarray(v) for k, v in out.items()}

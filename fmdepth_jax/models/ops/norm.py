@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import linen as nn
 from jax import lax
 
-from fmdepth_jax.models import conv
+from fmdepth_jax.models.ops import conv
 
 Dtype = jnp.dtype
 

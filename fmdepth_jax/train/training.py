@@ -9,7 +9,7 @@ The state is an explicit pytree (DESIGN.md §4)::
 ``train`` jits it once with the state replicated and the batch sharded over the ``('data',)``
 mesh, and handles logging, checkpoints and signals. The networks and the batch objective live in
 ``fmdepth_jax.system`` (re-exported here); the evaluation after training is ``train.py``'s
-(``fmdepth_jax.experiment``), so this module imports nothing above it.
+(``fmdepth_jax.train.experiment``), so this module imports nothing above it.
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ import numpy as np
 import optax
 from absl import logging
 
-from fmdepth_jax import compiler, files, parallel
-from fmdepth_jax.errors import ConfigError, DataError, UserError
+from fmdepth_jax.runtime import compiler, files, parallel
+from fmdepth_jax.runtime.errors import ConfigError, DataError, UserError
 # The system's names stay importable from here (DESIGN.md's public API and older notebooks).
 from fmdepth_jax.system import (  # noqa: F401
     Batch,
@@ -187,7 +187,7 @@ _KEPT_FUNCTIONS_MAX = 4
 
 def _trace_settings() -> tuple:
     """What else a trace depends on: the library's compiler options and convolution paths."""
-    from fmdepth_jax.models import conv
+    from fmdepth_jax.models.ops import conv
 
     return tuple(sorted(compiler.options().items())), conv.fast_paths_enabled()
 
@@ -447,7 +447,9 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     checkpoint has been restored; a signal at any moment leaves a run that the same call finishes.
     The evaluation on the test split after training is ``experiment.train_and_evaluate``'s.
     """
-    from fmdepth_jax import checkpointing, config_base, logs
+    from fmdepth_jax.train import checkpointing
+    from fmdepth_jax import config_base
+    from fmdepth_jax.runtime import logs
     from fmdepth_jax.data import check_files, make_source
 
     workdir = pathlib.Path(workdir)
@@ -595,7 +597,7 @@ def training_dataset(config: ml_collections.ConfigDict, source, local_batch: int
 
 def latest_saved_step(workdir: pathlib.Path) -> int | None:
     """The newest complete checkpoint step of a run folder, or None (read-only: nothing is created)."""
-    from fmdepth_jax import checkpointing
+    from fmdepth_jax.train import checkpointing
 
     directory = workdir / "checkpoints"
     if not directory.is_dir():
@@ -674,7 +676,7 @@ def _validate(eval_step: Callable, state: State, batches: list[dict]) -> dict:
 
 def _picture_row(nets: Networks, state: State, batch: dict) -> dict:
     """Target, predicted disparity (magma-like) and, when FeatureNet is trained, its reconstruction."""
-    from fmdepth_jax import viz
+    from fmdepth_jax.analysis import viz
 
     image = np.asarray(batch["images"][:1, 0], np.float32)
     params, stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])

@@ -1,0 +1,1 @@
+"""Research tools: loss landscapes and pictures."""

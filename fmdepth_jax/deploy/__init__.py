@@ -1,0 +1,1 @@
+"""Deployment: exported artefacts (ONNX, jax.export) and prediction on files and videos."""

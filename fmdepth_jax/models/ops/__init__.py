@@ -1,0 +1,1 @@
+"""The networks' building blocks: convolution, max pooling and BatchNorm."""

@@ -1,0 +1,1 @@
+"""How the library runs: compiler options, devices, errors, the command line, files and logs."""
