@@ -21,17 +21,25 @@ if __name__ == "__main__":
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax.runtime import cli, files
 from fmdepth_jax import config_base
+from fmdepth_jax.runtime import cli, files
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Run folder (checkpoints are read from it; "
-                               "results.json is written into it).")
-_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Weights to evaluate instead of <workdir>'s latest "
-                                  "checkpoint: a run, checkpoint or step folder, a converted .msgpack, or "
-                                  "the authors' / Monodepth2's PyTorch weights (fmdepth_jax.weights).")
-_BASELINES = flags.DEFINE_bool("baselines", True, "Also print the constant-map and layout-prior rows.")
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Experiment config file[:variant].", lock_config=True
+)
+_WORKDIR = flags.DEFINE_string(
+    "workdir", None, "Run folder (checkpoints are read from it; results.json is written into it)."
+)
+_CHECKPOINT = flags.DEFINE_string(
+    "checkpoint",
+    None,
+    "Weights to evaluate instead of <workdir>'s latest "
+    "checkpoint: a run, checkpoint or step folder, a converted .msgpack, or "
+    "the authors' / Monodepth2's PyTorch weights (fmdepth_jax.weights).",
+)
+_BASELINES = flags.DEFINE_bool(
+    "baselines", True, "Also print the constant-map and layout-prior rows."
+)
 flags.mark_flags_as_required(["config", "workdir"])
 
 
@@ -43,8 +51,9 @@ def main(argv):
     files.check_run_folder(_WORKDIR.value, "--workdir")
     from fmdepth_jax.evaluation import run as eval_run
 
-    eval_run.evaluate_checkpoint(_CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value,
-                                 baselines=_BASELINES.value)
+    eval_run.evaluate_checkpoint(
+        _CONFIG.value, _WORKDIR.value, checkpoint=_CHECKPOINT.value, baselines=_BASELINES.value
+    )
 
 
 if __name__ == "__main__":

@@ -23,15 +23,24 @@ from collections.abc import Sequence
 def main(argv: Sequence[str]) -> None:
     from absl import logging
 
-    from fmdepth_jax.runtime import errors
     from fmdepth_jax.deploy import export
+    from fmdepth_jax.runtime import errors
 
     logging.set_verbosity(logging.WARNING)
     if len(argv) > 1:
-        raise errors.UsageError(f"unexpected arguments {' '.join(argv[1:])}; export.py takes only flags "
-                                f"(--checkpoint, --out, --height, --width, --batch, --what, --config)")
-    export.export(_CHECKPOINT.value, _OUT.value, config=_CONFIG.value, height=_HEIGHT.value,
-                  width=_WIDTH.value, batch=_BATCH.value, what=_WHAT.value)
+        raise errors.UsageError(
+            f"unexpected arguments {' '.join(argv[1:])}; export.py takes only flags "
+            f"(--checkpoint, --out, --height, --width, --batch, --what, --config)"
+        )
+    export.export(
+        _CHECKPOINT.value,
+        _OUT.value,
+        config=_CONFIG.value,
+        height=_HEIGHT.value,
+        width=_WIDTH.value,
+        batch=_BATCH.value,
+        what=_WHAT.value,
+    )
 
 
 if __name__ == "__main__":
@@ -41,10 +50,19 @@ if __name__ == "__main__":
 
     _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "The file to write: *.onnx or *.jaxexport.")
-    _HEIGHT = flags.DEFINE_integer("height", None, "Input height, a multiple of 32 (default: the config's).")
-    _WIDTH = flags.DEFINE_integer("width", None, "Input width, a multiple of 32 (default: the config's).")
-    _BATCH = flags.DEFINE_string("batch", "dynamic", "Images per call: a number, or 'dynamic' (any).")
-    _WHAT = flags.DEFINE_string("what", "depth", "depth (image -> disparity, depth), pose (frame_a, "
-                                "frame_b -> transform) or both.")
+    _HEIGHT = flags.DEFINE_integer(
+        "height", None, "Input height, a multiple of 32 (default: the config's)."
+    )
+    _WIDTH = flags.DEFINE_integer(
+        "width", None, "Input width, a multiple of 32 (default: the config's)."
+    )
+    _BATCH = flags.DEFINE_string(
+        "batch", "dynamic", "Images per call: a number, or 'dynamic' (any)."
+    )
+    _WHAT = flags.DEFINE_string(
+        "what",
+        "depth",
+        "depth (image -> disparity, depth), pose (frame_a, frame_b -> transform) or both.",
+    )
     flags.mark_flags_as_required(["checkpoint", "out"])
     cli.run(main)  # user errors as one line (fmdepth_jax.runtime.cli)

@@ -31,9 +31,16 @@ def main(argv: Sequence[str]) -> None:
     from fmdepth_jax.deploy import predict
 
     logging.set_verbosity(logging.WARNING)
-    predict.predict_files(_CHECKPOINT.value, list(argv[1:]), _OUT.value, config=_CONFIG.value,
-                          batch_size=_BATCH_SIZE.value, native_size=_NATIVE.value,
-                          height=_HEIGHT.value, width=_WIDTH.value)
+    predict.predict_files(
+        _CHECKPOINT.value,
+        list(argv[1:]),
+        _OUT.value,
+        config=_CONFIG.value,
+        batch_size=_BATCH_SIZE.value,
+        native_size=_NATIVE.value,
+        height=_HEIGHT.value,
+        width=_WIDTH.value,
+    )
 
 
 if __name__ == "__main__":
@@ -43,10 +50,15 @@ if __name__ == "__main__":
 
     _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "Output folder (created).")
-    _BATCH_SIZE = flags.DEFINE_integer("batch_size", None, "Images per jitted call (default: "
-                                       "config.eval.batch_size).")
-    _NATIVE = flags.DEFINE_bool("native_size", False, "Write depth at each input's own size (disparity "
-                                "resized bilinearly) instead of the model resolution.")
+    _BATCH_SIZE = flags.DEFINE_integer(
+        "batch_size", None, "Images per jitted call (default: config.eval.batch_size)."
+    )
+    _NATIVE = flags.DEFINE_bool(
+        "native_size",
+        False,
+        "Write depth at each input's own size (disparity "
+        "resized bilinearly) instead of the model resolution.",
+    )
     _HEIGHT = flags.DEFINE_integer("height", None, "Network input height (default: the config's).")
     _WIDTH = flags.DEFINE_integer("width", None, "Network input width (default: the config's).")
     flags.mark_flags_as_required(["checkpoint", "out"])

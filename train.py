@@ -20,11 +20,12 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from fmdepth_jax.runtime import cli, files
 from fmdepth_jax import config_base
+from fmdepth_jax.runtime import cli, files
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file[:variant].",
-                                          lock_config=True)
+_CONFIG = config_flags.DEFINE_config_file(
+    "config", None, "Experiment config file[:variant].", lock_config=True
+)
 _WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints, logs and results.")
 flags.mark_flags_as_required(["config", "workdir"])
 
@@ -39,8 +40,11 @@ def main(argv):
 
     result = experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     if result["stopped_by"]:  # preempted, not done: a scheduler can tell the two apart
-        print(f"stopped by {result['stopped_by']} at step {result['step']}; run the same command to go on",
-              file=sys.stderr, flush=True)
+        print(
+            f"stopped by {result['stopped_by']} at step {result['step']}; run the same command to go on",
+            file=sys.stderr,
+            flush=True,
+        )
         sys.exit(cli.exit_status_for_signal(result["stopped_by"]))
 
 

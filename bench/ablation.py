@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 import jax  # noqa: E402
 
 from fmdepth_jax import config_base  # noqa: E402
-from fmdepth_jax.train import experiment
+from fmdepth_jax.train import experiment  # noqa: E402
 
 # Loss overrides of each setting, applied to configs/synthetic.py.
 SETTINGS = {
@@ -98,35 +98,60 @@ def main() -> None:
     workdir = Path(args.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     # Seeds of one setting compile the same programs: keep them across runs (and re-runs).
-    jax.config.update("jax_compilation_cache_dir", os.environ.get(
-        "JAX_COMPILATION_CACHE_DIR", str(workdir / "jit_cache")))
+    jax.config.update(
+        "jax_compilation_cache_dir",
+        os.environ.get("JAX_COMPILATION_CACHE_DIR", str(workdir / "jit_cache")),
+    )
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
     log = workdir / "runs.jsonl"
     done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     done = [r for r in done if r["steps"] == args.steps]
-    todo = [(s, seed) for s in settings for seed in seeds
-            if not any(r["setting"] == s and r["seed"] == seed for r in done)]
+    todo = [
+        (s, seed)
+        for s in settings
+        for seed in seeds
+        if not any(r["setting"] == s and r["seed"] == seed for r in done)
+    ]
     start = time.time()
     for index, (setting, seed) in enumerate(todo):
         if index:
             eta = (time.time() - start) / index * (len(todo) - index)
-            print(f"[ablation] run {index + 1}/{len(todo)}: {setting} seed {seed}, ETA {eta / 60:.0f} min",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[ablation] run {index + 1}/{len(todo)}: {setting} seed {seed}, ETA {eta / 60:.0f} min",
+                file=sys.stderr,
+                flush=True,
+            )
         t = time.time()
-        result = experiment.train_and_evaluate(run_config(setting, seed, args.steps),
-                                               workdir / f"{setting}_seed{seed}")
+        result = experiment.train_and_evaluate(
+            run_config(setting, seed, args.steps), workdir / f"{setting}_seed{seed}"
+        )
         depth = result["eval"]["depth"]
-        record = {"setting": setting, "seed": seed, "steps": args.steps,
-                  "seconds": round(time.time() - t, 1),
-                  **{row: {m: depth[name][m] for m in ("abs_rel", "a1")} for row, name in ROWS.items()}}
+        record = {
+            "setting": setting,
+            "seed": seed,
+            "steps": args.steps,
+            "seconds": round(time.time() - t, 1),
+            **{row: {m: depth[name][m] for m in ("abs_rel", "a1")} for row, name in ROWS.items()},
+        }
         with log.open("a") as f:
             f.write(json.dumps(record) + "\n")
         done.append(record)
     runs = [r for r in done if r["setting"] in settings and r["seed"] in seeds]
-    print(json.dumps({"bench": "ablation", "world": "synthetic", "config": "configs/synthetic.py",
-                      "steps": args.steps, "seeds": seeds, "test_images": 64,
-                      "summary": summarise(runs)}), flush=True)
+    print(
+        json.dumps(
+            {
+                "bench": "ablation",
+                "world": "synthetic",
+                "config": "configs/synthetic.py",
+                "steps": args.steps,
+                "seeds": seeds,
+                "test_images": 64,
+                "summary": summarise(runs),
+            }
+        ),
+        flush=True,
+    )
 
 
 if __name__ == "__main__":

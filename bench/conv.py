@@ -22,13 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
-
-from fmdepth_jax.runtime import compiler  # noqa: E402
-from fmdepth_jax.models.ops import conv  # noqa: E402
 from networks import time_compiled  # noqa: E402  (bench/networks.py)
+
+from fmdepth_jax.models.ops import conv  # noqa: E402
+from fmdepth_jax.runtime import compiler  # noqa: E402
 
 LAYOUT = ("NHWC", "HWIO", "NHWC")
 
@@ -52,8 +51,10 @@ def rates(conv_fn, x, w, dy, stride, pads, repeats):
     flops = 2.0 * dy.size * w.shape[0] * w.shape[1] * w.shape[2]
     input_grad = lambda x, w, dy: jax.vjp(lambda x: f(x, w), x)[1](dy)[0]
     kernel_grad = lambda x, w, dy: jax.vjp(lambda w: f(x, w), w)[1](dy)[0]
-    t = [time_compiled(fn, args, repeats, warmup=1)["ms"] / 1e3
-         for fn, args in ((f, (x, w)), (input_grad, (x, w, dy)), (kernel_grad, (x, w, dy)))]
+    t = [
+        time_compiled(fn, args, repeats, warmup=1)["ms"] / 1e3
+        for fn, args in ((f, (x, w)), (input_grad, (x, w, dy)), (kernel_grad, (x, w, dy)))
+    ]
     return [round(flops / s / 1e9, 1) for s in t], sum(t)
 
 
@@ -74,14 +75,32 @@ def main() -> None:
             plain_rates, plain_s = rates(lax.conv_general_dilated, x, w, dy, s, pads, args.repeats)
         lax_rates, lax_s = rates(lax.conv_general_dilated, x, w, dy, s, pads, args.repeats)
         ours_rates, ours_s = rates(conv.conv_general_dilated, x, w, dy, s, pads, args.repeats)
-        layers.append({"layer": name, "lax_xla_options_gflops_fwd_dx_dw": plain_rates,
-                       "lax_gflops_fwd_dx_dw": lax_rates, "module_gflops_fwd_dx_dw": ours_rates,
-                       "speedup": round(lax_s / ours_s, 2),
-                       "speedup_vs_xla_options": round(plain_s / ours_s, 2)})
-        print(f"{name}: lax (XLA options) {plain_rates} lax {lax_rates} module {ours_rates} GFLOP/s",
-              file=sys.stderr, flush=True)
-    print(json.dumps({"bench": "conv", "device": jax.devices()[0].device_kind, "images": args.images,
-                      "compiler_options": compiler.OPTIONS, "layers": layers}))
+        layers.append(
+            {
+                "layer": name,
+                "lax_xla_options_gflops_fwd_dx_dw": plain_rates,
+                "lax_gflops_fwd_dx_dw": lax_rates,
+                "module_gflops_fwd_dx_dw": ours_rates,
+                "speedup": round(lax_s / ours_s, 2),
+                "speedup_vs_xla_options": round(plain_s / ours_s, 2),
+            }
+        )
+        print(
+            f"{name}: lax (XLA options) {plain_rates} lax {lax_rates} module {ours_rates} GFLOP/s",
+            file=sys.stderr,
+            flush=True,
+        )
+    print(
+        json.dumps(
+            {
+                "bench": "conv",
+                "device": jax.devices()[0].device_kind,
+                "images": args.images,
+                "compiler_options": compiler.OPTIONS,
+                "layers": layers,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -43,8 +43,8 @@ def build_model(height: int, width: int, depth_layers: int):
     """(config, nets, params, batch_stats) of the networks with random weights at height x width."""
     import jax
 
-    from fmdepth_jax.runtime import compiler
     from fmdepth_jax import config_base
+    from fmdepth_jax.runtime import compiler
     from fmdepth_jax.train import training
 
     config = config_base.base_config()
@@ -52,8 +52,9 @@ def build_model(height: int, width: int, depth_layers: int):
     config.data.pose_height, config.data.pose_width = height, width
     config.model.depth_layers = depth_layers
     nets = training.build_networks(config)
-    params, stats = compiler.jit(lambda r: training.init_variables(nets, r, height, width, height, width))(
-        jax.random.PRNGKey(0))
+    params, stats = compiler.jit(
+        lambda r: training.init_variables(nets, r, height, width, height, width)
+    )(jax.random.PRNGKey(0))
     return config, nets, params, stats
 
 
@@ -77,8 +78,16 @@ def median_seconds(call, calls: int) -> float:
     return statistics.median(times)
 
 
-def deploy_rows(built, height: int, width: int, batches, calls: int, ort_threads: int, workdir: str,
-                compiled: dict) -> dict:
+def deploy_rows(
+    built,
+    height: int,
+    width: int,
+    batches,
+    calls: int,
+    ort_threads: int,
+    workdir: str,
+    compiled: dict,
+) -> dict:
     """The jitted function, onnxruntime and the deserialised jax.export side by side at ``batches``.
 
     ``built``: ``build_model``'s result; ``compiled``: {batch: predict.py's function compiled}
@@ -87,18 +96,22 @@ def deploy_rows(built, height: int, width: int, batches, calls: int, ort_threads
     import jax
     import numpy as np
 
-    from fmdepth_jax.runtime import compiler
-    from fmdepth_jax.train import training
     from fmdepth_jax import weights
     from fmdepth_jax.deploy import export as E
+    from fmdepth_jax.runtime import compiler
+    from fmdepth_jax.train import training
 
     config, nets, params, stats = built
     model = E.Model(config, nets, params, stats, weights.Weights(Path("random"), "random weights"))
-    files = {"onnx": Path(workdir) / f"depth_{height}x{width}.onnx",
-             "jaxexport": Path(workdir) / f"depth_{height}x{width}.jaxexport"}
+    files = {
+        "onnx": Path(workdir) / f"depth_{height}x{width}.onnx",
+        "jaxexport": Path(workdir) / f"depth_{height}x{width}.jaxexport",
+    }
     row: dict = {}
     start = time.perf_counter()
-    E.export_onnx(E.predictor(model, height=height, width=width, upsample="slices"), files["onnx"], None)
+    E.export_onnx(
+        E.predictor(model, height=height, width=width, upsample="slices"), files["onnx"], None
+    )
     row["onnx"] = {"export_s": round(time.perf_counter() - start, 1)}
     start = time.perf_counter()
     E.export_jax(E.predictor(model, height=height, width=width), files["jaxexport"], None)
@@ -112,34 +125,53 @@ def deploy_rows(built, height: int, width: int, batches, calls: int, ort_threads
     exported = E.load_jax(files["jaxexport"])
     row["jaxexport"]["load_s"] = round(time.perf_counter() - start, 3)
     # As docs/deploy.md says to call it on a CPU, and with XLA's defaults (what a plain jax.jit gives).
-    artefacts = {"jaxexport": jax.jit(exported.call, compiler_options=E.CPU_COMPILER_OPTIONS),
-                 "jaxexport_xla_defaults": jax.jit(exported.call)}
+    artefacts = {
+        "jaxexport": jax.jit(exported.call, compiler_options=E.CPU_COMPILER_OPTIONS),
+        "jaxexport_xla_defaults": jax.jit(exported.call),
+    }
 
     predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     for batch in batches:
-        images = np.random.default_rng(batch).uniform(size=(batch, height, width, 3)).astype(np.float32)
+        images = (
+            np.random.default_rng(batch).uniform(size=(batch, height, width, 3)).astype(np.float32)
+        )
         if batch not in compiled:
             compiled[batch] = predict.lower(params, stats, images).compile()
         run_jit = compiled[batch]
-        want = np.asarray(run_jit(params, stats, images)) * np.float32(model.scale)  # the warm-up call;
+        want = np.asarray(run_jit(params, stats, images)) * np.float32(
+            model.scale
+        )  # the warm-up call;
         # the artefacts' depth is in metres for a stereo-trained config (the base config is), as predict.py's
         jit_s = median_seconds(lambda: jax.block_until_ready(run_jit(params, stats, images)), calls)
         start = time.perf_counter()
         got_onnx = session.run(["depth"], {"image": images})[0]
         row["onnx"][f"first_call_s_batch_{batch}"] = round(time.perf_counter() - start, 2)
         ort_s = median_seconds(lambda: session.run(["depth"], {"image": images}), calls)
-        figures = {"jit_images_per_s": round(batch / jit_s, 3), "onnxruntime_images_per_s": round(batch / ort_s, 3)}
-        differences = {"onnx_max_rel_diff": float(f"{E.max_relative_difference(got_onnx, want):.3g}")}
+        figures = {
+            "jit_images_per_s": round(batch / jit_s, 3),
+            "onnxruntime_images_per_s": round(batch / ort_s, 3),
+        }
+        differences = {
+            "onnx_max_rel_diff": float(f"{E.max_relative_difference(got_onnx, want):.3g}")
+        }
         for name, artefact in artefacts.items():
             start = time.perf_counter()
             got = np.asarray(artefact(images)["depth"])
             if name == "jaxexport":
-                row["jaxexport"][f"first_call_s_batch_{batch}"] = round(time.perf_counter() - start, 2)
+                row["jaxexport"][f"first_call_s_batch_{batch}"] = round(
+                    time.perf_counter() - start, 2
+                )
             seconds = median_seconds(lambda: jax.block_until_ready(artefact(images)), calls)
             figures[f"{name}_images_per_s"] = round(batch / seconds, 3)
-            differences[f"{name}_max_rel_diff"] = float(f"{E.max_relative_difference(got, want):.3g}")
+            differences[f"{name}_max_rel_diff"] = float(
+                f"{E.max_relative_difference(got, want):.3g}"
+            )
         row[f"batch_{batch}"] = {**figures, **differences}
-        print(f"[inference] {height}x{width} batch {batch}: {row[f'batch_{batch}']}", file=sys.stderr, flush=True)
+        print(
+            f"[inference] {height}x{width} batch {batch}: {row[f'batch_{batch}']}",
+            file=sys.stderr,
+            flush=True,
+        )
     return row
 
 
@@ -185,11 +217,21 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--calls", type=int, default=3, help="timed calls after the warm-up")
     parser.add_argument("--depth_layers", type=int, default=50)
-    parser.add_argument("--no_cache_test", action="store_true", help="skip the compile-cache children")
-    parser.add_argument("--deploy_batches", default="1,4", help="batches of the deployment comparison")
-    parser.add_argument("--ort_threads", type=int, default=0, help="onnxruntime intra-op threads (0: its "
-                        "default, one per core)")
-    parser.add_argument("--no_deploy", action="store_true", help="skip the ONNX / jax.export comparison")
+    parser.add_argument(
+        "--no_cache_test", action="store_true", help="skip the compile-cache children"
+    )
+    parser.add_argument(
+        "--deploy_batches", default="1,4", help="batches of the deployment comparison"
+    )
+    parser.add_argument(
+        "--ort_threads",
+        type=int,
+        default=0,
+        help="onnxruntime intra-op threads (0: its default, one per core)",
+    )
+    parser.add_argument(
+        "--no_deploy", action="store_true", help="skip the ONNX / jax.export comparison"
+    )
     args = parser.parse_args()
 
     import jax
@@ -199,20 +241,29 @@ def main() -> None:
     from fmdepth_jax.runtime import compiler
     from fmdepth_jax.train import training
 
-    result = {"bench": "inference", "device": jax.devices()[0].platform, "batch": args.batch,
-              "depth_layers": args.depth_layers, "dtype": "float32"}
+    result = {
+        "bench": "inference",
+        "device": jax.devices()[0].platform,
+        "batch": args.batch,
+        "depth_layers": args.depth_layers,
+        "dtype": "float32",
+    }
     if not args.no_deploy:
         import onnxruntime
 
-        result["deploy_versions"] = {"onnxruntime": onnxruntime.__version__, "jax": jax.__version__,
-                                     "jax2onnx": _version("jax2onnx")}
+        result["deploy_versions"] = {
+            "onnxruntime": onnxruntime.__version__,
+            "jax": jax.__version__,
+            "jax2onnx": _version("jax2onnx"),
+        }
     for size in args.sizes.split(","):
         height, width = (int(v) for v in size.lower().split("x"))
         built = build_model(height, width, args.depth_layers)
         _, nets, params, stats = built
         predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
-        images = jnp.asarray(np.random.default_rng(0).uniform(size=(args.batch, height, width, 3)),
-                             jnp.float32)
+        images = jnp.asarray(
+            np.random.default_rng(0).uniform(size=(args.batch, height, width, 3)), jnp.float32
+        )
         start = time.perf_counter()
         compiled = predict.lower(params, stats, images).compile()
         in_process_compile = time.perf_counter() - start
@@ -225,21 +276,34 @@ def main() -> None:
             jax.block_until_ready(compiled(params, stats, images))
             times.append(time.perf_counter() - start)
         step = statistics.median(times)
-        row = {"images_per_s": round(args.batch / step, 3), "seconds_per_call": round(step, 3),
-               "gflop_per_image": round(float(cost.get("flops", float("nan"))) / args.batch / 1e9, 2),
-               "compile_s_in_process": round(in_process_compile, 2)}
+        row = {
+            "images_per_s": round(args.batch / step, 3),
+            "seconds_per_call": round(step, 3),
+            "gflop_per_image": round(float(cost.get("flops", float("nan"))) / args.batch / 1e9, 2),
+            "compile_s_in_process": round(in_process_compile, 2),
+        }
         if not args.no_cache_test:
             with tempfile.TemporaryDirectory() as cache_dir:
                 row["compile_s_fresh_process_empty_cache"] = round(
-                    child_compile(height, width, args.batch, args.depth_layers, cache_dir), 2)
+                    child_compile(height, width, args.batch, args.depth_layers, cache_dir), 2
+                )
                 row["compile_s_fresh_process_warm_cache"] = round(
-                    child_compile(height, width, args.batch, args.depth_layers, cache_dir), 2)
+                    child_compile(height, width, args.batch, args.depth_layers, cache_dir), 2
+                )
         print(f"[inference] {height}x{width}: {row}", file=sys.stderr, flush=True)
         if not args.no_deploy:
             batches = [int(b) for b in args.deploy_batches.split(",")]
             with tempfile.TemporaryDirectory() as workdir:
-                row["deploy"] = deploy_rows(built, height, width, batches, args.calls, args.ort_threads,
-                                            workdir, {args.batch: compiled})
+                row["deploy"] = deploy_rows(
+                    built,
+                    height,
+                    width,
+                    batches,
+                    args.calls,
+                    args.ort_threads,
+                    workdir,
+                    {args.batch: compiled},
+                )
         result[f"{height}x{width}"] = row
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     print(json.dumps(result), flush=True)

@@ -25,8 +25,14 @@ HEIGHT, WIDTH = 96, 320
 def samples_per_second(source, *, num_workers: int, batches: int, batch_size: int) -> float:
     """Steady-state samples/s of the augmented training pipeline over ``batches`` batches."""
     ds = pipeline.make_dataset(
-        source, height=HEIGHT, width=WIDTH, pose_height=HEIGHT, pose_width=WIDTH,
-        batch_size=batch_size, seed=0, num_workers=num_workers,
+        source,
+        height=HEIGHT,
+        width=WIDTH,
+        pose_height=HEIGHT,
+        pose_width=WIDTH,
+        batch_size=batch_size,
+        seed=0,
+        num_workers=num_workers,
     )
     it = iter(ds)
     try:
@@ -62,7 +68,9 @@ def main() -> None:
     else:
         src = SyntheticSource("train", num_samples=100, height=HEIGHT, width=WIDTH, seed=0)
         out["synthetic"] = {
-            f"workers_{n}": samples_per_second(src, num_workers=n, batches=args.batches, batch_size=args.batch_size)
+            f"workers_{n}": samples_per_second(
+                src, num_workers=n, batches=args.batches, batch_size=args.batch_size
+            )
             for n in (0, 2)
         }
     try:
@@ -73,10 +81,18 @@ def main() -> None:
     else:
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
-            exported = export_kitti_layout(tmp, num_train_drives=1, num_test_drives=0, frames_per_drive=12,
-                                           height=2 * HEIGHT, width=2 * WIDTH)
+            exported = export_kitti_layout(
+                tmp,
+                num_train_drives=1,
+                num_test_drives=0,
+                frames_per_drive=12,
+                height=2 * HEIGHT,
+                width=2 * WIDTH,
+            )
             export_s = time.perf_counter() - start
-            src = KittiRawSource(exported["root"], exported["train_files"], frame_ids=(0, -1, 1, "s"))
+            src = KittiRawSource(
+                exported["root"], exported["train_files"], frame_ids=(0, -1, 1, "s")
+            )
             out["kitti_layout"] = {
                 "native": [2 * HEIGHT, 2 * WIDTH],
                 "num_samples": len(src),

@@ -30,8 +30,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fmdepth_jax.runtime import compiler  # noqa: E402
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet, ResNetEncoder  # noqa: E402
+from fmdepth_jax.runtime import compiler  # noqa: E402
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
 
@@ -40,7 +40,9 @@ def random_variables(model, x_shape, seed=0):
     """Variables shaped like model.init (drawn with numpy: compiling flax's init costs more than the
     forward pass on CPU, and the values do not matter for timing)."""
     abstract = jax.eval_shape(
-        lambda x: model.init({"params": jax.random.key(0), "dropout": jax.random.key(0)}, x, train=False),
+        lambda x: model.init(
+            {"params": jax.random.key(0), "dropout": jax.random.key(0)}, x, train=False
+        ),
         jax.ShapeDtypeStruct(x_shape, jnp.float32),
     )
     rng = np.random.default_rng(seed)
@@ -102,9 +104,11 @@ def bench_net(model, x, repeats: int, warmup: int) -> dict:
 
     def fwd_bwd(params, rest, x, key):
         def loss(p):
-            out, upd = model.apply({"params": p, **rest}, x, train=True, rngs={"dropout": key},
-                                   mutable=["batch_stats"])
+            out, upd = model.apply(
+                {"params": p, **rest}, x, train=True, rngs={"dropout": key}, mutable=["batch_stats"]
+            )
             return mean_of_outputs(out), upd
+
         return jax.value_and_grad(loss, has_aux=True)(params)
 
     return {
@@ -119,24 +123,36 @@ def bench_phi(dtype, x, repeats: int, warmup: int) -> dict:
     enc = ResNetEncoder(50, 1, normalize_input=False, dtype=dtype)
     enc_v = {"params": v["params"]["encoder"], "batch_stats": v["batch_stats"]["encoder"]}
     return {
-        "phi": time_compiled(lambda v, x: model.apply(v, x, method=FeatureNet.features), (v, x), repeats, warmup),
-        "encoder": time_compiled(lambda v, x: enc.apply(v, x, train=False), (enc_v, x), repeats, warmup),
+        "phi": time_compiled(
+            lambda v, x: model.apply(v, x, method=FeatureNet.features), (v, x), repeats, warmup
+        ),
+        "encoder": time_compiled(
+            lambda v, x: enc.apply(v, x, train=False), (enc_v, x), repeats, warmup
+        ),
     }
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--large", action="store_true", help="also benchmark 320x1024")
     parser.add_argument("--batch", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=1, help="timed runs per entry")
-    parser.add_argument("--warmup", type=int, default=None,
-                        help="untimed runs before timing (default 0 on CPU, where a run takes seconds and "
-                             "the first one costs nothing extra worth excluding, 1 on accelerators)")
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=None,
+        help="untimed runs before timing (default 0 on CPU, where a run takes seconds and "
+        "the first one costs nothing extra worth excluding, 1 on accelerators)",
+    )
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--nets", default="depth,feature,pose,phi")
     args = parser.parse_args(argv)
 
-    warmup = args.warmup if args.warmup is not None else (0 if jax.default_backend() == "cpu" else 1)
+    warmup = (
+        args.warmup if args.warmup is not None else (0 if jax.default_backend() == "cpu" else 1)
+    )
     sizes = [(192, 640)] + ([(320, 1024)] if args.large else [])
     nets = args.nets.split(",")
     results = {}
@@ -150,24 +166,32 @@ def main(argv=None) -> None:
             dtype = DTYPES[dname]
             entry = {}
             if "depth" in nets:
-                entry["depth_net"] = bench_net(DepthNet(50, "featdepth", dtype=dtype), x3, args.repeats, warmup)
+                entry["depth_net"] = bench_net(
+                    DepthNet(50, "featdepth", dtype=dtype), x3, args.repeats, warmup
+                )
             if "feature" in nets:
-                entry["feature_net"] = bench_net(FeatureNet(50, dtype=dtype), x3, args.repeats, warmup)
+                entry["feature_net"] = bench_net(
+                    FeatureNet(50, dtype=dtype), x3, args.repeats, warmup
+                )
             if "pose" in nets:
                 entry["pose_net"] = bench_net(PoseNet(18, 2, dtype=dtype), x6, args.repeats, warmup)
             if "phi" in nets:
                 entry["feature_net_phi_vs_encoder"] = bench_phi(dtype, x3, args.repeats, warmup)
             results[f"{h}x{w}/{dname}"] = entry
-    print(json.dumps({
-        "bench": "networks",
-        "backend": jax.default_backend(),
-        "device": str(jax.devices()[0].device_kind),
-        "batch": args.batch,
-        "repeats": args.repeats,
-        "warmup": warmup,
-        "total_s": round(time.perf_counter() - t_start, 1),
-        "results": results,
-    }))
+    print(
+        json.dumps(
+            {
+                "bench": "networks",
+                "backend": jax.default_backend(),
+                "device": str(jax.devices()[0].device_kind),
+                "batch": args.batch,
+                "repeats": args.repeats,
+                "warmup": warmup,
+                "total_s": round(time.perf_counter() - t_start, 1),
+                "results": results,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax.runtime import compiler
 from fmdepth_jax import geometry
 from fmdepth_jax.objective import ObjectiveConfig, featdepth_objective
+from fmdepth_jax.runtime import compiler
 
 B, H, W, S, C_PHI = 2, 192, 640, 3, 64
 
@@ -40,14 +40,20 @@ def _inputs(seed: int):
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
     target = f32(rng.uniform(0, 1, (B, H, W, 3)))
     sources = f32(rng.uniform(0, 1, (B, S, H, W, 3)))
-    K = f32(np.broadcast_to(geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, H, W), (B, 3, 3)))
+    K = f32(
+        np.broadcast_to(geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, H, W), (B, 3, 3))
+    )
     temporal = [
-        geometry.pose_to_matrix(f32(rng.normal(0, 0.01, (B, 3))), f32(rng.normal(0, 0.1, (B, 3))), invert=inv)
+        geometry.pose_to_matrix(
+            f32(rng.normal(0, 0.01, (B, 3))), f32(rng.normal(0, 0.1, (B, 3))), invert=inv
+        )
         for inv in (True, False)
     ]
     stereo = geometry.stereo_transform(jnp.array([-1.0, 1.0]), jnp.array([1.0, -1.0]))
     source_T = jnp.stack(temporal + [stereo], axis=1)  # [B,S,4,4]
-    disparities = tuple(f32(rng.uniform(0.01, 0.2, (B, H // 2 ** (s + 1), W // 2 ** (s + 1), 1))) for s in range(4))
+    disparities = tuple(
+        f32(rng.uniform(0.01, 0.2, (B, H // 2 ** (s + 1), W // 2 ** (s + 1), 1))) for s in range(4)
+    )
     phi_target = f32(rng.normal(size=(B, H // 2, W // 2, C_PHI)))
     phi_sources = f32(rng.normal(size=(B, S, H // 2, W // 2, C_PHI)))
     return disparities, (target, sources, source_T, K, phi_target, phi_sources)

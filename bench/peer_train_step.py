@@ -46,11 +46,15 @@ def _import_reference():
     torch.Tensor.cuda = lambda self, *a, **k: self
     folder = REFERENCE / "featdepth"
     if not (folder / "mono" / "model").is_dir():
-        sys.exit(f"error: the authors' code is not at {folder}; set FMDEPTH_REFERENCE to the folder holding featdepth/")
+        sys.exit(
+            f"error: the authors' code is not at {folder}; set FMDEPTH_REFERENCE to the folder holding featdepth/"
+        )
     sys.path.insert(0, str(folder))
     # importlib: mono/model/__init__.py rebinds the package names mono_fm, ... to the classes
-    return (importlib.import_module("mono.model.mono_fm.net"),
-            importlib.import_module("mono.model.mono_baseline.net"))
+    return (
+        importlib.import_module("mono.model.mono_fm.net"),
+        importlib.import_module("mono.model.mono_baseline.net"),
+    )
 
 
 def torch_matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
@@ -76,11 +80,24 @@ def theirs(args) -> dict:
     fm = args.model == "fm"
     frame_ids = [0, -1, 1, "s"] if fm else [0, -1, 1]
     opts = types.SimpleNamespace(
-        depth_num_layers=50 if fm else 18, pose_num_layers=18, depth_pretrained_path=None,
-        pose_pretrained_path=None, extractor_pretrained_path=None, imgs_per_gpu=args.batch,
-        height=args.height, width=args.width, frame_ids=frame_ids, scales=[0, 1, 2, 3],
-        min_depth=0.1, max_depth=100.0, automask=not fm, disp_norm=not fm, perception_weight=1e-3,
-        smoothness_weight=1e-3, disparity_smoothness=1e-3)
+        depth_num_layers=50 if fm else 18,
+        pose_num_layers=18,
+        depth_pretrained_path=None,
+        pose_pretrained_path=None,
+        extractor_pretrained_path=None,
+        imgs_per_gpu=args.batch,
+        height=args.height,
+        width=args.width,
+        frame_ids=frame_ids,
+        scales=[0, 1, 2, 3],
+        min_depth=0.1,
+        max_depth=100.0,
+        automask=not fm,
+        disp_norm=not fm,
+        perception_weight=1e-3,
+        smoothness_weight=1e-3,
+        disparity_smoothness=1e-3,
+    )
     model = fm_net.mono_fm(opts) if fm else baseline_net.Baseline(opts)
     if fm:  # frozen weights, as with their extractor_pretrained_path (its BatchNorm trains: theirs)
         for p in model.extractor.parameters():
@@ -93,8 +110,14 @@ def theirs(args) -> dict:
     for f in frame_ids:
         inputs[("color", f, 0)] = torch.rand(args.batch, 3, args.height, args.width, generator=g)
         inputs[("color_aug", f, 0)] = inputs[("color", f, 0)]
-    K = torch.tensor([[0.58 * args.width, 0, 0.5 * args.width, 0], [0, 1.92 * args.height, 0.5 * args.height, 0],
-                      [0, 0, 1, 0], [0, 0, 0, 1]]).repeat(args.batch, 1, 1)
+    K = torch.tensor(
+        [
+            [0.58 * args.width, 0, 0.5 * args.width, 0],
+            [0, 1.92 * args.height, 0.5 * args.height, 0],
+            [0, 0, 1, 0],
+            [0, 0, 0, 1],
+        ]
+    ).repeat(args.batch, 1, 1)
     inputs["K"], inputs["inv_K"] = K, torch.linalg.pinv(K)
     stereo = torch.eye(4).repeat(args.batch, 1, 1)
     stereo[:, 0, 3] = -0.015
@@ -119,14 +142,29 @@ def theirs(args) -> dict:
         t = time.perf_counter()
         loss = iteration()
         times.append(time.perf_counter() - t)
-    return {"step_seconds_all": times, "gflop_per_step": counter.get_total_flops() / 1e9,
-            "matmul_gflops": torch_matmul_flops_per_second() / 1e9, "threads": torch.get_num_threads(),
-            "torch": torch.__version__, "loss": loss}
+    return {
+        "step_seconds_all": times,
+        "gflop_per_step": counter.get_total_flops() / 1e9,
+        "matmul_gflops": torch_matmul_flops_per_second() / 1e9,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "loss": loss,
+    }
 
 
 def ours_command(args) -> list[str]:
-    cmd = [sys.executable, str(ROOT / "bench" / "train_step.py"), "--height", str(args.height),
-           "--width", str(args.width), "--batch", str(args.batch), "--steps", str(args.steps)]
+    cmd = [
+        sys.executable,
+        str(ROOT / "bench" / "train_step.py"),
+        "--height",
+        str(args.height),
+        "--width",
+        str(args.width),
+        "--batch",
+        str(args.batch),
+        "--steps",
+        str(args.steps),
+    ]
     if args.model == "baseline":  # their mono_baseline: ResNet-18, their (CRP) decoder, M, no L_fm
         cmd += ["--depth_layers", "18", "--frames", "m", "--no_feature_metric"]
     return cmd
@@ -146,7 +184,9 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=192)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--batch", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=2, help="their processes; ours runs rounds + 1 times")
+    parser.add_argument(
+        "--rounds", type=int, default=2, help="their processes; ours runs rounds + 1 times"
+    )
     parser.add_argument("--steps", type=int, default=3, help="timed iterations per process")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -156,8 +196,21 @@ def main() -> None:
 
     started = time.perf_counter()
     ours_runs, their_runs = [], []
-    worker = [sys.executable, __file__, "--worker", "--model", args.model, "--height", str(args.height),
-              "--width", str(args.width), "--batch", str(args.batch), "--steps", str(args.steps)]
+    worker = [
+        sys.executable,
+        __file__,
+        "--worker",
+        "--model",
+        args.model,
+        "--height",
+        str(args.height),
+        "--width",
+        str(args.width),
+        "--batch",
+        str(args.batch),
+        "--steps",
+        str(args.steps),
+    ]
     for r in range(args.rounds):
         ours_runs.append(run_json(ours_command(args), f"ours, round {r + 1}"))
         their_runs.append(run_json(worker, f"theirs, round {r + 1}"))
@@ -172,27 +225,38 @@ def main() -> None:
     theirs_gflop = their_runs[0]["gflop_per_step"]
     ours_matmul = float(np.median([r["matmul_gflops"] for r in ours_runs]))
     theirs_matmul = float(np.median([r["matmul_gflops"] for r in their_runs]))
-    print(json.dumps({
-        "bench": "peer_train_step",
-        "model": args.model,
-        "config": {"height": args.height, "width": args.width, "batch": args.batch,
-                   "mode": "MS" if args.model == "fm" else "M", "rounds": args.rounds, "steps": args.steps},
-        "cpu_count": os.cpu_count(),
-        "torch": their_runs[0]["torch"], "torch_threads": their_runs[0]["threads"],
-        "ours_step_seconds": round(ours_s, 3),
-        "theirs_step_seconds": round(theirs_s, 3),
-        "theirs_over_ours": round(theirs_s / ours_s, 2),
-        "ours_step_seconds_all": [round(t, 3) for t in ours_times],
-        "theirs_step_seconds_all": [round(t, 3) for t in their_times],
-        "ours_gflop_per_step": ours_gflop,
-        "theirs_gflop_per_step": round(theirs_gflop, 1),
-        "ours_matmul_gflops": round(ours_matmul, 1),
-        "theirs_matmul_gflops": round(theirs_matmul, 1),
-        "ours_fraction_of_matmul": round(ours_gflop / ours_s / ours_matmul, 3),
-        "theirs_fraction_of_matmul": round(theirs_gflop / theirs_s / theirs_matmul, 3),
-        "ours_compile_seconds": [r["compile_seconds"] for r in ours_runs],
-        "wall_seconds": round(time.perf_counter() - started, 1),
-    }))
+    print(
+        json.dumps(
+            {
+                "bench": "peer_train_step",
+                "model": args.model,
+                "config": {
+                    "height": args.height,
+                    "width": args.width,
+                    "batch": args.batch,
+                    "mode": "MS" if args.model == "fm" else "M",
+                    "rounds": args.rounds,
+                    "steps": args.steps,
+                },
+                "cpu_count": os.cpu_count(),
+                "torch": their_runs[0]["torch"],
+                "torch_threads": their_runs[0]["threads"],
+                "ours_step_seconds": round(ours_s, 3),
+                "theirs_step_seconds": round(theirs_s, 3),
+                "theirs_over_ours": round(theirs_s / ours_s, 2),
+                "ours_step_seconds_all": [round(t, 3) for t in ours_times],
+                "theirs_step_seconds_all": [round(t, 3) for t in their_times],
+                "ours_gflop_per_step": ours_gflop,
+                "theirs_gflop_per_step": round(theirs_gflop, 1),
+                "ours_matmul_gflops": round(ours_matmul, 1),
+                "theirs_matmul_gflops": round(theirs_matmul, 1),
+                "ours_fraction_of_matmul": round(ours_gflop / ours_s / ours_matmul, 3),
+                "theirs_fraction_of_matmul": round(theirs_gflop / theirs_s / theirs_matmul, 3),
+                "ours_compile_seconds": [r["compile_seconds"] for r in ours_runs],
+                "wall_seconds": round(time.perf_counter() - started, 1),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -60,7 +60,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import train_step as train_step_bench  # noqa: E402
 
 # %name = f32[2,3]{1,0} opcode(operands), attributes   (tuples and token types are not needed here)
-_INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=\s*(\(.*?\)|\w+\[[^\]]*\](?:\{[^}]*\})?)\s+([\w\-]+)\((.*?)\)(.*)$")
+_INSTRUCTION = re.compile(
+    r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=\s*(\(.*?\)|\w+\[[^\]]*\](?:\{[^}]*\})?)\s+([\w\-]+)\((.*?)\)(.*)$"
+)
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%([\w.\-]+)\s")
 _SHAPE = re.compile(r"\w+\[([^\]]*)\]")
 # XLA:CPU runs these asynchronously on the Eigen pool (module docstring).
@@ -108,7 +110,11 @@ def _flops(name: str, instructions: dict) -> float:
     if opcode == "dot":
         lhs = _dims(instructions[operands[0]][2])
         contracting = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", attributes)
-        summed = math.prod(lhs[int(d)] for d in contracting.group(1).split(",") if d) if contracting else 1
+        summed = (
+            math.prod(lhs[int(d)] for d in contracting.group(1).split(",") if d)
+            if contracting
+            else 1
+        )
         return 2.0 * out * summed
     return 0.0
 
@@ -124,7 +130,9 @@ def classify(name: str, instructions: dict, computations: dict) -> tuple[str, fl
     for called in _called(attributes):
         body.extend(computations.get(called, []))
     opcodes = {instructions[i][1] for i in body}
-    flops = sum(_flops(i, instructions) for i in body if instructions[i][1] in ("convolution", "dot"))
+    flops = sum(
+        _flops(i, instructions) for i in body if instructions[i][1] in ("convolution", "dot")
+    )
     if "convolution" in opcodes:
         conv = next(i for i in body if instructions[i][1] == "convolution")
         meta = instructions[conv][4]
@@ -132,7 +140,11 @@ def classify(name: str, instructions: dict, computations: dict) -> tuple[str, fl
             return "conv_forward", flops
         out = _dims(instructions[conv][2])
         # A kernel gradient's output is the kernel: small spatial window first (HWIO).
-        return ("conv_kernel_grad" if len(out) == 4 and out[0] <= 7 and out[1] <= 7 else "conv_input_grad"), flops
+        return (
+            "conv_kernel_grad"
+            if len(out) == 4 and out[0] <= 7 and out[1] <= 7
+            else "conv_input_grad"
+        ), flops
     if "dot" in opcodes:
         return "matmul", flops
     if opcodes & {"gather", "scatter"}:
@@ -141,8 +153,21 @@ def classify(name: str, instructions: dict, computations: dict) -> tuple[str, fl
         return "reduce_window", flops
     if "reduce" in opcodes:
         return "reduce", flops
-    if opcodes <= {"copy", "transpose", "bitcast", "parameter", "reshape", "slice", "concatenate", "pad",
-                   "broadcast", "dynamic-slice", "dynamic-update-slice", "tuple", "get-tuple-element"}:
+    if opcodes <= {
+        "copy",
+        "transpose",
+        "bitcast",
+        "parameter",
+        "reshape",
+        "slice",
+        "concatenate",
+        "pad",
+        "broadcast",
+        "dynamic-slice",
+        "dynamic-update-slice",
+        "tuple",
+        "get-tuple-element",
+    }:
         return "copy_transpose", flops
     return "elementwise", flops
 
@@ -184,21 +209,29 @@ def wall_shares(events: list[dict]) -> list[float]:
     widths = np.diff(np.asarray(points, np.float64))
     per_interval = np.where(active > 0, widths / np.maximum(active, 1), 0.0)
     prefix = np.concatenate([[0.0], np.cumsum(per_interval)])
-    return [float(prefix[index[e["ts"] + e.get("dur", 0.0)]] - prefix[index[e["ts"]]]) / 1e6 for e in events]
+    return [
+        float(prefix[index[e["ts"] + e.get("dur", 0.0)]] - prefix[index[e["ts"]]]) / 1e6
+        for e in events
+    ]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=None,
-                        help="config file[:variant] to profile instead of the paper configuration, "
-                             "e.g. configs/synthetic.py (the main job); its sizes unless overridden")
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="config file[:variant] to profile instead of the paper configuration, "
+        "e.g. configs/synthetic.py (the main job); its sizes unless overridden",
+    )
     parser.add_argument("--height", type=int, default=None, help="default 192, or the config's")
     parser.add_argument("--width", type=int, default=None, help="default 640, or the config's")
     parser.add_argument("--batch", type=int, default=None, help="default 2, or the config's")
     parser.add_argument("--top", type=int, default=12, help="the slowest instructions to list")
     args = parser.parse_args()
 
-    config = config_base.load_config(args.config) if args.config else train_step_bench.paper_config()
+    config = (
+        config_base.load_config(args.config) if args.config else train_step_bench.paper_config()
+    )
     if args.height is not None:
         config.data.height = config.data.pose_height = args.height
     if args.width is not None:
@@ -231,7 +264,9 @@ def main() -> None:
     peak = train_step_bench.matmul_flops_per_second()
 
     # Thread-seconds (an event's duration) and wall seconds (its share of the instants it ran in).
-    by_kind = collections.defaultdict(lambda: {"seconds": 0.0, "thread_seconds": 0.0, "flops": 0.0, "count": 0})
+    by_kind = collections.defaultdict(
+        lambda: {"seconds": 0.0, "thread_seconds": 0.0, "flops": 0.0, "count": 0}
+    )
     by_instruction = collections.Counter()
     counted_flops, seen = 0.0, set()
     for e, wall in zip(events, wall_shares(events)):
@@ -255,18 +290,29 @@ def main() -> None:
     async_s = span_s - sync_s
     roles = {k: round(by_kind[k]["flops"] / 1e9, 1) for k in ASYNC_KINDS if k in by_kind}
     async_flops = sum(by_kind.pop(k)["flops"] for k in ASYNC_KINDS if k in by_kind)
-    by_kind[MATMUL_CLASS] = {"seconds": async_s, "thread_seconds": async_s, "flops": async_flops, "count": 0}
+    by_kind[MATMUL_CLASS] = {
+        "seconds": async_s,
+        "thread_seconds": async_s,
+        "flops": async_flops,
+        "count": 0,
+    }
     busy_s = span_s
     flop_s = async_s
     ideal_s = counted_flops / peak
     result = {
         "bench": "profile_train_step",
         "device": jax.devices()[0].device_kind,
-        "config": {"file": args.config or "the paper configuration",
-                   "height": config.data.height, "width": config.data.width,
-                   "batch": config.train.batch_size, "frames": list(config.data.frame_ids),
-                   "feature_mode": config.train.feature_mode, "depth_layers": config.model.depth_layers,
-                   "feature_layers": config.model.feature_layers, "pose_layers": config.model.pose_layers},
+        "config": {
+            "file": args.config or "the paper configuration",
+            "height": config.data.height,
+            "width": config.data.width,
+            "batch": config.train.batch_size,
+            "frames": list(config.data.frame_ids),
+            "feature_mode": config.train.feature_mode,
+            "depth_layers": config.model.depth_layers,
+            "feature_layers": config.model.feature_layers,
+            "pose_layers": config.model.pose_layers,
+        },
         "step_seconds_untraced": [round(t, 3) for t in times[1:]],
         "step_seconds_traced": round(traced_s, 3),
         "matmul_gflops": round(peak / 1e9, 1),
@@ -276,21 +322,46 @@ def main() -> None:
         "gflop_by_role": roles,
         # XLA's count includes every elementwise FLOP; the matmul-class work is the convolutions'
         # and products' alone.
-        "conv_and_dot_gflop_vs_xla_gflop": [round(counted_flops / 1e9, 1), round(xla_flops / 1e9, 1)],
-        "fraction_of_matmul_conv_and_dot_only": round(counted_flops / float(np.median(times[1:])) / peak, 3),
-        "overlap_of_synchronous_thunks": round(sum(v["thread_seconds"] for k, v in by_kind.items()
-                                                   if k != MATMUL_CLASS) / max(sync_s, 1e-9), 3),
-        "kinds": {k: {"seconds": round(v["seconds"], 3), "share": round(v["seconds"] / busy_s, 3),
-                      "thread_seconds": round(v["thread_seconds"], 3),
-                      "count": v["count"], "gflop": round(v["flops"] / 1e9, 1),
-                      "gflops": round(v["flops"] / v["seconds"] / 1e9, 1) if v["flops"] and v["seconds"] else None}
-                  for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1]["seconds"])},
-        "lost_seconds": {"ideal_at_matmul_rate": round(ideal_s, 3),
-                         "operations_without_flops": round(busy_s - flop_s, 3),
-                         "flop_operations_above_matmul_rate": round(flop_s - ideal_s, 3)},
-        "slowest": [{"instruction": n, "kind": k, "seconds": round(s, 4),
-                     "op": source_op(n, instructions, computations)}
-                    for (n, k), s in by_instruction.most_common(args.top) if k not in ASYNC_KINDS],
+        "conv_and_dot_gflop_vs_xla_gflop": [
+            round(counted_flops / 1e9, 1),
+            round(xla_flops / 1e9, 1),
+        ],
+        "fraction_of_matmul_conv_and_dot_only": round(
+            counted_flops / float(np.median(times[1:])) / peak, 3
+        ),
+        "overlap_of_synchronous_thunks": round(
+            sum(v["thread_seconds"] for k, v in by_kind.items() if k != MATMUL_CLASS)
+            / max(sync_s, 1e-9),
+            3,
+        ),
+        "kinds": {
+            k: {
+                "seconds": round(v["seconds"], 3),
+                "share": round(v["seconds"] / busy_s, 3),
+                "thread_seconds": round(v["thread_seconds"], 3),
+                "count": v["count"],
+                "gflop": round(v["flops"] / 1e9, 1),
+                "gflops": round(v["flops"] / v["seconds"] / 1e9, 1)
+                if v["flops"] and v["seconds"]
+                else None,
+            }
+            for k, v in sorted(by_kind.items(), key=lambda kv: -kv[1]["seconds"])
+        },
+        "lost_seconds": {
+            "ideal_at_matmul_rate": round(ideal_s, 3),
+            "operations_without_flops": round(busy_s - flop_s, 3),
+            "flop_operations_above_matmul_rate": round(flop_s - ideal_s, 3),
+        },
+        "slowest": [
+            {
+                "instruction": n,
+                "kind": k,
+                "seconds": round(s, 4),
+                "op": source_op(n, instructions, computations),
+            }
+            for (n, k), s in by_instruction.most_common(args.top)
+            if k not in ASYNC_KINDS
+        ],
     }
     print(json.dumps(result))
 

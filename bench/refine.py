@@ -41,11 +41,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from fmdepth_jax import config_base  # noqa: E402
+from fmdepth_jax.refinement import per_sample  # noqa: E402
 from fmdepth_jax.runtime import compiler  # noqa: E402
-from fmdepth_jax import config_base
-from fmdepth_jax.refinement import per_sample
-from fmdepth_jax.train import training
-
+from fmdepth_jax.train import training  # noqa: E402
 
 STRATEGIES = {
     "default": {},
@@ -60,9 +59,18 @@ def test_samples(config, count: int) -> dict:
 
     d = config.data
     source = make_source(d, "test")
-    dataset = pipeline.make_dataset(source, height=d.height, width=d.width, pose_height=d.pose_height,
-                                    pose_width=d.pose_width, batch_size=count, seed=0, shuffle=False,
-                                    repeat=False, augment=False)
+    dataset = pipeline.make_dataset(
+        source,
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=count,
+        seed=0,
+        shuffle=False,
+        repeat=False,
+        augment=False,
+    )
     return next(iter(dataset))
 
 
@@ -77,13 +85,14 @@ def loop_form(nets, params, stats, samples, *, steps, lr, rng):
     on_device = {k: jnp.asarray(v) for k, v in samples.items()}
 
     def one(i, num_steps):
-        sample = {k: v[i:i + 1] for k, v in on_device.items()}
+        sample = {k: v[i : i + 1] for k, v in on_device.items()}
         key = jax.random.fold_in(rng, i)
         trainable = {k: params[k] for k in per_sample.TRAINABLE}
         opt_state = init(trainable)
         for k in range(num_steps):
-            trainable, opt_state, _ = update(trainable, opt_state, feature, stats, sample,
-                                             jax.random.fold_in(key, k))
+            trainable, opt_state, _ = update(
+                trainable, opt_state, feature, stats, sample, jax.random.fold_in(key, k)
+            )
         return predict(dict(trainable, feature=feature), stats, sample["images_aug"][:, 0])[0]
 
     def run():
@@ -118,42 +127,72 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5, help="refinement steps K (SPEC: 20)")
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--chunk_size", type=int, default=4)
-    parser.add_argument("--forms", default="loop,default,host_vmap,scan_vmap",
-                        help="comma list of the forms of the module docstring")
+    parser.add_argument(
+        "--forms",
+        default="loop,default,host_vmap,scan_vmap",
+        help="comma list of the forms of the module docstring",
+    )
     parser.add_argument("--lr", type=float, default=1e-4)
-    parser.add_argument("--rounds", type=int, default=3,
-                        help="timed runs of every form, interleaved (form A, B, ..., A, B, ...)")
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="timed runs of every form, interleaved (form A, B, ..., A, B, ...)",
+    )
     args = parser.parse_args()
 
     config = config_base.load_config(args.config)
     d, m = config.data, config.model
     nets = training.build_networks(config)
-    params, stats = compiler.jit(lambda r: training.init_variables(
-        nets, r, d.height, d.width, d.pose_height, d.pose_width))(jax.random.PRNGKey(0))
+    params, stats = compiler.jit(
+        lambda r: training.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
+    )(jax.random.PRNGKey(0))
     keys = per_sample.select_inputs(test_samples(config, args.samples), nets)
     samples = {k: np.asarray(v, np.float32) for k, v in keys.items()}
     rng = jax.random.PRNGKey(1)
     n = args.samples
     forms = [f.strip() for f in args.forms.split(",") if f.strip()]
     result = {
-        "bench": "refine", "config": args.config, "height": d.height, "width": d.width,
-        "pose_height": d.pose_height, "pose_width": d.pose_width, "frame_ids": list(d.frame_ids),
-        "depth_layers": m.depth_layers, "pose_layers": m.pose_layers, "feature_layers": m.feature_layers,
-        "trainable_params_M": round(sum(x.size for k in per_sample.TRAINABLE
-                                        for x in jax.tree.leaves(params[k])) / 1e6, 2),
-        "steps": args.steps, "samples": n, "chunk_size": args.chunk_size, "lr": args.lr,
-        "backend": jax.default_backend(), "devices": jax.device_count(), "huge_pages": hugepages.active(),
+        "bench": "refine",
+        "config": args.config,
+        "height": d.height,
+        "width": d.width,
+        "pose_height": d.pose_height,
+        "pose_width": d.pose_width,
+        "frame_ids": list(d.frame_ids),
+        "depth_layers": m.depth_layers,
+        "pose_layers": m.pose_layers,
+        "feature_layers": m.feature_layers,
+        "trainable_params_M": round(
+            sum(x.size for k in per_sample.TRAINABLE for x in jax.tree.leaves(params[k])) / 1e6, 2
+        ),
+        "steps": args.steps,
+        "samples": n,
+        "chunk_size": args.chunk_size,
+        "lr": args.lr,
+        "backend": jax.default_backend(),
+        "devices": jax.device_count(),
+        "huge_pages": hugepages.active(),
         "default_strategy": list(per_sample.default_strategy()),
     }
     runs = {}
     for form in forms:  # compile every form first, then time them in interleaved rounds
         if form == "loop":
-            runs[form], compile_s = loop_form(nets, params, stats, samples, steps=args.steps,
-                                              lr=args.lr, rng=rng)
+            runs[form], compile_s = loop_form(
+                nets, params, stats, samples, steps=args.steps, lr=args.lr, rng=rng
+            )
         elif form in STRATEGIES:
-            runs[form], compile_s = split_form(nets, params, stats, samples, steps=args.steps,
-                                               lr=args.lr, rng=rng, chunk_size=args.chunk_size,
-                                               **STRATEGIES[form])
+            runs[form], compile_s = split_form(
+                nets,
+                params,
+                stats,
+                samples,
+                steps=args.steps,
+                lr=args.lr,
+                rng=rng,
+                chunk_size=args.chunk_size,
+                **STRATEGIES[form],
+            )
         else:
             raise SystemExit(f"unknown form {form!r} in --forms")
         result[f"{form}_compile_s"] = round(compile_s, 1)
@@ -169,10 +208,12 @@ def main() -> None:
     if "loop" in depths:
         for form in depths:
             if form != "loop":
-                result[f"{form}_over_loop"] = round(result[f"{form}_samples_per_s"]
-                                                    / result["loop_samples_per_s"], 3)
+                result[f"{form}_over_loop"] = round(
+                    result[f"{form}_samples_per_s"] / result["loop_samples_per_s"], 3
+                )
                 result[f"{form}_max_rel_depth_diff_vs_loop"] = float(
-                    np.max(np.abs(depths[form] - depths["loop"]) / depths["loop"]))
+                    np.max(np.abs(depths[form] - depths["loop"]) / depths["loop"])
+                )
     result["peak_rss_gb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 2)
     print(json.dumps(result), flush=True)
 

@@ -70,16 +70,25 @@ def function_totals(folder: Path, top: int) -> list[dict]:
             totals[name]["processes"] += 1
     seconds = lambda c: sum(c[k] for k in COMPILE_KEYS)
     ranked = sorted(totals.items(), key=lambda kv: -seconds(kv[1]))[:top]
-    return [{"function": name, "seconds": round(seconds(c), 1),
-             **{k: round(c[k], 1) for k in COMPILE_KEYS},
-             "compiles": int(c["compiles"]), "processes": int(c["processes"])} for name, c in ranked]
+    return [
+        {
+            "function": name,
+            "seconds": round(seconds(c), 1),
+            **{k: round(c[k], 1) for k in COMPILE_KEYS},
+            "compiles": int(c["compiles"]),
+            "processes": int(c["processes"]),
+        }
+        for name, c in ranked
+    ]
 
 
 def summarise(folder: Path, top: int) -> dict:
     """The figures of the module docstring from a report folder."""
     tests, children = read_records(folder)
     if not tests:
-        raise SystemExit(f"no test records in {folder}: was the suite run with FMDEPTH_COMPILE_REPORT set?")
+        raise SystemExit(
+            f"no test records in {folder}: was the suite run with FMDEPTH_COMPILE_REPORT set?"
+        )
     per_test: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
     for record in tests:
         per_test[record["test"]].update({k: v for k, v in record.items() if k != "test"})
@@ -100,12 +109,21 @@ def summarise(folder: Path, top: int) -> dict:
         "tests": len([t for t in per_test if not t.startswith("(")]),
         "test_seconds": round(totals["seconds"], 1),
         **{k: round(v, 1) if k.endswith("seconds") else int(v) for k, v in merged.items()},
-        "compile_share": round(sum(merged[k] for k in COMPILE_KEYS) / max(totals["seconds"], 1e-9), 3),
+        "compile_share": round(
+            sum(merged[k] for k in COMPILE_KEYS) / max(totals["seconds"], 1e-9), 3
+        ),
         "cache_hit_rate": round(merged["cache_hits"] / max(merged["cache_requests"], 1), 3),
         "child_processes": int(totals["child_processes"]),
-        "slowest": [{"test": name, "seconds": round(c["seconds"], 1), "compile_seconds": round(compile_seconds(c), 1),
-                     "compiles": int(c["compiles"] + c["child_compiles"]),
-                     "cache_hits": int(c["cache_hits"] + c["child_cache_hits"])} for name, c in slowest],
+        "slowest": [
+            {
+                "test": name,
+                "seconds": round(c["seconds"], 1),
+                "compile_seconds": round(compile_seconds(c), 1),
+                "compiles": int(c["compiles"] + c["child_compiles"]),
+                "cache_hits": int(c["cache_hits"] + c["child_cache_hits"]),
+            }
+            for name, c in slowest
+        ],
         "functions": function_totals(folder, top),
     }
 
@@ -113,24 +131,35 @@ def summarise(folder: Path, top: int) -> dict:
 def print_table(summary: dict) -> None:
     print(f"\n{'seconds':>8} {'compile s':>9} {'compiles':>8} {'hits':>5}  test")
     for row in summary["slowest"]:
-        print(f"{row['seconds']:8.1f} {row['compile_seconds']:9.1f} {row['compiles']:8d} {row['cache_hits']:5d}  {row['test']}")
+        print(
+            f"{row['seconds']:8.1f} {row['compile_seconds']:9.1f} {row['compiles']:8d} {row['cache_hits']:5d}  {row['test']}"
+        )
     if summary["functions"]:
-        print(f"\n{'seconds':>8} {'backend':>8} {'trace':>7} {'lower':>7} {'compiles':>8} {'procs':>5}  function")
+        print(
+            f"\n{'seconds':>8} {'backend':>8} {'trace':>7} {'lower':>7} {'compiles':>8} {'procs':>5}  function"
+        )
         for row in summary["functions"]:
-            print(f"{row['seconds']:8.1f} {row['backend_seconds']:8.1f} {row['trace_seconds']:7.1f} "
-                  f"{row['lower_seconds']:7.1f} {row['compiles']:8d} {row['processes']:5d}  {row['function']}")
+            print(
+                f"{row['seconds']:8.1f} {row['backend_seconds']:8.1f} {row['trace_seconds']:7.1f} "
+                f"{row['lower_seconds']:7.1f} {row['compiles']:8d} {row['processes']:5d}  {row['function']}"
+            )
     compile_total = sum(summary[k] for k in COMPILE_KEYS)
-    print(f"\n{summary['tests']} tests, {summary['test_seconds']:.0f} s of test time; compiling {compile_total:.0f} s "
-          f"({summary['compile_share']:.0%}: backend {summary['backend_seconds']:.0f} s of which cache loads "
-          f"{summary['cache_load_seconds']:.0f} s, tracing {summary['trace_seconds']:.0f} s, lowering "
-          f"{summary['lower_seconds']:.0f} s); {summary['compiles']} compilations, persistent-cache hits "
-          f"{summary['cache_hits']} of {summary['cache_requests']} ({summary['cache_hit_rate']:.0%})", flush=True)
+    print(
+        f"\n{summary['tests']} tests, {summary['test_seconds']:.0f} s of test time; compiling {compile_total:.0f} s "
+        f"({summary['compile_share']:.0%}: backend {summary['backend_seconds']:.0f} s of which cache loads "
+        f"{summary['cache_load_seconds']:.0f} s, tracing {summary['trace_seconds']:.0f} s, lowering "
+        f"{summary['lower_seconds']:.0f} s); {summary['compiles']} compilations, persistent-cache hits "
+        f"{summary['cache_hits']} of {summary['cache_requests']} ({summary['cache_hit_rate']:.0%})",
+        flush=True,
+    )
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--top", type=int, default=10)
-    parser.add_argument("--keep", type=Path, default=None, help="write the per-process records here and keep them")
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="write the per-process records here and keep them"
+    )
     parser.add_argument("--report", type=Path, default=None, help="only summarise this kept folder")
     parser.add_argument("pytest_args", nargs="*")
     args = parser.parse_args()
@@ -151,9 +180,18 @@ def main() -> int:
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     summary = summarise(folder, args.top)
     print_table(summary)
-    print(json.dumps({"bench": "suite_time", "pytest_args": args.pytest_args, "pytest_rc": rc,
-                      "wall_seconds": round(wall, 1), "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 1),
-                      **summary}))
+    print(
+        json.dumps(
+            {
+                "bench": "suite_time",
+                "pytest_args": args.pytest_args,
+                "pytest_rc": rc,
+                "wall_seconds": round(wall, 1),
+                "cpu_seconds": round(usage.ru_utime + usage.ru_stime, 1),
+                **summary,
+            }
+        )
+    )
     return rc
 
 

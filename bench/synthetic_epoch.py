@@ -18,8 +18,7 @@ import time
 import numpy as np
 
 from fmdepth_jax import config_base
-from fmdepth_jax.data import make_source
-from fmdepth_jax.data import synthetic
+from fmdepth_jax.data import make_source, synthetic
 
 
 def load_all(source, order) -> dict:
@@ -39,20 +38,32 @@ def load_all(source, order) -> dict:
         cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
     finally:
         synthetic.SyntheticWorld.render = render
-    return {"cpu_s": round(cpu, 1), "wall_s": round(wall, 1), "renders": renders[0],
-            "ms_per_sample": round(1000 * cpu / len(order), 2), "cache_mb": round(source._views._bytes / 2**20)}
+    return {
+        "cpu_s": round(cpu, 1),
+        "wall_s": round(wall, 1),
+        "renders": renders[0],
+        "ms_per_sample": round(1000 * cpu / len(order), 2),
+        "cache_mb": round(source._views._bytes / 2**20),
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/synthetic.py")
-    parser.add_argument("--samples", type=int, default=0, help="first N of the shuffled epoch (0: all)")
+    parser.add_argument(
+        "--samples", type=int, default=0, help="first N of the shuffled epoch (0: all)"
+    )
     args = parser.parse_args()
     data = config_base.load_config(args.config).data
     order = np.random.default_rng(0).permutation(data.num_train)
-    order = order[:args.samples] if args.samples else order
-    out = {"bench": "synthetic_epoch", "config": args.config, "resolution": [data.height, data.width],
-           "frame_ids": list(map(str, data.frame_ids)), "samples": len(order)}
+    order = order[: args.samples] if args.samples else order
+    out = {
+        "bench": "synthetic_epoch",
+        "config": args.config,
+        "resolution": [data.height, data.width],
+        "frame_ids": list(map(str, data.frame_ids)),
+        "samples": len(order),
+    }
     without = make_source(data, "train")
     without._views = synthetic._ViewCache(0)  # as view_cache_bytes=0
     out["without_cache"] = load_all(without, order)

@@ -48,10 +48,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax.runtime import compiler, parallel  # noqa: E402
 from fmdepth_jax import config_base, geometry
-from fmdepth_jax.train import training
 from fmdepth_jax.models.ops import conv  # noqa: E402
+from fmdepth_jax.runtime import compiler, parallel  # noqa: E402
+from fmdepth_jax.train import training
+
 
 def matmul_flops_per_second(n: int = 2048, repeats: int = 5) -> float:
     """FLOP/s of an n x n float32 matmul: the better of XLA's default and the library's options."""
@@ -98,19 +99,32 @@ def largest_batch(fits, start: int, limit: int) -> int | None:
 def compiled_bytes(compiled) -> int:
     """Device bytes of a compiled program: arguments + outputs + temporaries - donated aliases."""
     m = compiled.memory_analysis()
-    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes
-               - m.alias_size_in_bytes)
+    return int(
+        m.argument_size_in_bytes
+        + m.output_size_in_bytes
+        + m.temp_size_in_bytes
+        - m.alias_size_in_bytes
+    )
 
 
-def random_batch(batch: int, height: int, width: int, pose_h: int, pose_w: int, frames: int) -> dict:
+def random_batch(
+    batch: int, height: int, width: int, pose_h: int, pose_w: int, frames: int
+) -> dict:
     rng = np.random.default_rng(0)
     images = rng.random((batch, frames, height, width, 3), dtype=np.float32)
-    K = np.asarray(geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, height, width), np.float32)
+    K = np.asarray(
+        geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, height, width), np.float32
+    )
     stereo = np.tile(np.eye(4, dtype=np.float32), (batch, 1, 1))
     stereo[:, 0, 3] = -0.015
     pose = rng.random((batch, frames, pose_h, pose_w, 3), dtype=np.float32)
-    return {"images": images, "images_aug": images, "pose_images_aug": pose,
-            "K": np.tile(K, (batch, 1, 1)), "stereo_T": stereo}
+    return {
+        "images": images,
+        "images_aug": images,
+        "pose_images_aug": pose,
+        "K": np.tile(K, (batch, 1, 1)),
+        "stereo_T": stereo,
+    }
 
 
 def paper_config():
@@ -133,14 +147,17 @@ def setup(config):
     d = config.data
     nets = training.build_networks(config)
     rng = jax.random.PRNGKey(0)
-    params, stats = compiler.jit(lambda r: training.init_variables(
-        nets, r, d.height, d.width, d.pose_height, d.pose_width))(rng)
+    params, stats = compiler.jit(
+        lambda r: training.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
+    )(rng)
     tx, schedule = training.make_optimizer(config, 1000, params)
     mesh = parallel.make_data_mesh()
 
     def fresh_state():
-        state = jax.device_put(training.create_state(params, stats, tx, rng, config.train.feature_mode),
-                               parallel.replicated(mesh))
+        state = jax.device_put(
+            training.create_state(params, stats, tx, rng, config.train.feature_mode),
+            parallel.replicated(mesh),
+        )
         return jax.tree.map(lambda x: x.copy() if isinstance(x, jax.Array) else x, state)
 
     def host_batch(size):
@@ -151,40 +168,66 @@ def setup(config):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=None,
-                        help="a config file[:variant] whose data sizes, networks and feature mode to "
-                             "use (default: the paper configuration below; flags still override)")
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="a config file[:variant] whose data sizes, networks and feature mode to "
+        "use (default: the paper configuration below; flags still override)",
+    )
     parser.add_argument("--height", type=int, default=None, help="default 192")
     parser.add_argument("--width", type=int, default=None, help="default 640")
     parser.add_argument("--pose_height", type=int, default=None, help="default 192")
     parser.add_argument("--pose_width", type=int, default=None, help="default 640")
     parser.add_argument("--batch", type=int, default=None, help="global batch, default 2")
     parser.add_argument("--steps", type=int, default=3)
-    parser.add_argument("--dtype", default=None, choices=["float32", "bfloat16"], help="default float32")
+    parser.add_argument(
+        "--dtype", default=None, choices=["float32", "bfloat16"], help="default float32"
+    )
     parser.add_argument("--depth_layers", type=int, default=None, help="default 50")
     parser.add_argument("--feature_layers", type=int, default=None, help="default 50")
-    parser.add_argument("--feature_mode", default=None, choices=["frozen", "joint"], help="default frozen")
-    parser.add_argument("--frames", default=None, choices=["m", "ms"], help="default ms: [0, -1, 1, 's']")
-    parser.add_argument("--no_feature_metric", action="store_true", help="the objective without L_fm")
-    parser.add_argument("--conv", default="fast", choices=["fast", "xla", "both", "all"],
-                        help="fast: the library's ops and compiler options; xla: plain XLA ops and "
-                             "options; both / all: compiled and stepped alternately in this process "
-                             "(all adds fast_xla_options; module docstring)")
-    parser.add_argument("--largest_batch", action="store_true",
-                        help="also find and time the largest batch that fits (module docstring)")
+    parser.add_argument(
+        "--feature_mode", default=None, choices=["frozen", "joint"], help="default frozen"
+    )
+    parser.add_argument(
+        "--frames", default=None, choices=["m", "ms"], help="default ms: [0, -1, 1, 's']"
+    )
+    parser.add_argument(
+        "--no_feature_metric", action="store_true", help="the objective without L_fm"
+    )
+    parser.add_argument(
+        "--conv",
+        default="fast",
+        choices=["fast", "xla", "both", "all"],
+        help="fast: the library's ops and compiler options; xla: plain XLA ops and "
+        "options; both / all: compiled and stepped alternately in this process "
+        "(all adds fast_xla_options; module docstring)",
+    )
+    parser.add_argument(
+        "--largest_batch",
+        action="store_true",
+        help="also find and time the largest batch that fits (module docstring)",
+    )
     parser.add_argument("--max_batch", type=int, default=256, help="upper end of the batch search")
-    parser.add_argument("--memory_gb", type=float, default=None,
-                        help="memory budget of the batch search (default: the device's limit)")
+    parser.add_argument(
+        "--memory_gb",
+        type=float,
+        default=None,
+        help="memory budget of the batch search (default: the device's limit)",
+    )
     args = parser.parse_args()
 
     config = config_base.load_config(args.config) if args.config else paper_config()
-    for flag, (section, field) in {"height": ("data", "height"), "width": ("data", "width"),
-                                   "pose_height": ("data", "pose_height"),
-                                   "pose_width": ("data", "pose_width"),
-                                   "batch": ("train", "batch_size"), "dtype": ("model", "dtype"),
-                                   "depth_layers": ("model", "depth_layers"),
-                                   "feature_layers": ("model", "feature_layers"),
-                                   "feature_mode": ("train", "feature_mode")}.items():
+    for flag, (section, field) in {
+        "height": ("data", "height"),
+        "width": ("data", "width"),
+        "pose_height": ("data", "pose_height"),
+        "pose_width": ("data", "pose_width"),
+        "batch": ("train", "batch_size"),
+        "dtype": ("model", "dtype"),
+        "depth_layers": ("model", "depth_layers"),
+        "feature_layers": ("model", "feature_layers"),
+        "feature_mode": ("train", "feature_mode"),
+    }.items():
         if getattr(args, flag) is not None:
             setattr(config[section], field, getattr(args, flag))
     if args.frames is not None:
@@ -192,14 +235,21 @@ def main() -> None:
     if args.no_feature_metric:
         config.loss.use_feature_metric = False
     d = config.data
-    args.height, args.width, args.pose_height, args.pose_width = d.height, d.width, d.pose_height, d.pose_width
+    args.height, args.width, args.pose_height, args.pose_width = (
+        d.height,
+        d.width,
+        d.pose_height,
+        d.pose_width,
+    )
     args.batch, args.dtype = config.train.batch_size, config.model.dtype
     args.depth_layers, args.feature_layers = config.model.depth_layers, config.model.feature_layers
     args.feature_mode = config.train.feature_mode
     nets, tx, schedule, mesh, fresh_state, host_batch = setup(config)
     batch = parallel.to_global(host_batch(args.batch), mesh)
 
-    variants = {"both": ["xla", "fast"], "all": ["xla", "fast_xla_options", "fast"]}.get(args.conv, [args.conv])
+    variants = {"both": ["xla", "fast"], "all": ["xla", "fast_xla_options", "fast"]}.get(
+        args.conv, [args.conv]
+    )
     states = {v: fresh_state() for v in variants}
     compiled, compile_s, flops = {}, {}, {}
     for variant in variants:
@@ -227,43 +277,61 @@ def main() -> None:
             jax.block_until_ready(metrics)
             times[variant].append(time.perf_counter() - t)
             after = resource.getrusage(resource.RUSAGE_SELF)
-            os_costs[variant].append((after.ru_minflt - before.ru_minflt,
-                                      after.ru_stime - before.ru_stime))
+            os_costs[variant].append(
+                (after.ru_minflt - before.ru_minflt, after.ru_stime - before.ru_stime)
+            )
     peak = matmul_flops_per_second()
     result = {
         "bench": "train_step",
         "device": jax.devices()[0].device_kind,
         "num_devices": jax.device_count(),
-        "config": {"height": args.height, "width": args.width, "batch": args.batch,
-                   "depth_layers": args.depth_layers, "feature_layers": args.feature_layers,
-                   "pose_layers": config.model.pose_layers, "mode": "MS" if nets.stereo else "M",
-                   "config_file": args.config, "dtype": args.dtype, "feature_mode": args.feature_mode,
-                   "conv": args.conv, "feature_metric": bool(config.loss.use_feature_metric)},
+        "config": {
+            "height": args.height,
+            "width": args.width,
+            "batch": args.batch,
+            "depth_layers": args.depth_layers,
+            "feature_layers": args.feature_layers,
+            "pose_layers": config.model.pose_layers,
+            "mode": "MS" if nets.stereo else "M",
+            "config_file": args.config,
+            "dtype": args.dtype,
+            "feature_mode": args.feature_mode,
+            "conv": args.conv,
+            "feature_metric": bool(config.loss.use_feature_metric),
+        },
         "matmul_gflops": round(peak / 1e9, 1),
         "huge_pages": hugepages.active(),
     }
     for variant in variants:
         step_s = float(np.median(times[variant][1:]))
         prefix = "" if len(variants) == 1 else f"{variant}_"
-        result.update({
-            f"{prefix}compile_seconds": round(compile_s[variant], 2),
-            f"{prefix}step_seconds": round(step_s, 3),
-            f"{prefix}step_seconds_all": [round(t, 3) for t in times[variant][1:]],
-            f"{prefix}images_per_second": round(args.batch / step_s, 3),
-            f"{prefix}gflop_per_step": round(flops[variant] / 1e9, 1),
-            f"{prefix}achieved_gflops": round(flops[variant] / step_s / 1e9, 1),
-            f"{prefix}achieved_fraction_of_matmul": round(flops[variant] / step_s / peak, 3),
-            # XLA:CPU mallocs its temporaries at every call; glibc maps large blocks afresh, so
-            # each step faults its temporaries in again (docs/performance.md)
-            f"{prefix}minor_page_faults_per_step": int(np.median([f for f, _ in os_costs[variant][1:]])),
-            f"{prefix}system_cpu_seconds_per_step": round(float(np.median(
-                [s for _, s in os_costs[variant][1:]])), 3),
-            f"{prefix}temp_gb": round(compiled[variant].memory_analysis().temp_size_in_bytes / 2**30, 2),
-        })
+        result.update(
+            {
+                f"{prefix}compile_seconds": round(compile_s[variant], 2),
+                f"{prefix}step_seconds": round(step_s, 3),
+                f"{prefix}step_seconds_all": [round(t, 3) for t in times[variant][1:]],
+                f"{prefix}images_per_second": round(args.batch / step_s, 3),
+                f"{prefix}gflop_per_step": round(flops[variant] / 1e9, 1),
+                f"{prefix}achieved_gflops": round(flops[variant] / step_s / 1e9, 1),
+                f"{prefix}achieved_fraction_of_matmul": round(flops[variant] / step_s / peak, 3),
+                # XLA:CPU mallocs its temporaries at every call; glibc maps large blocks afresh, so
+                # each step faults its temporaries in again (docs/performance.md)
+                f"{prefix}minor_page_faults_per_step": int(
+                    np.median([f for f, _ in os_costs[variant][1:]])
+                ),
+                f"{prefix}system_cpu_seconds_per_step": round(
+                    float(np.median([s for _, s in os_costs[variant][1:]])), 3
+                ),
+                f"{prefix}temp_gb": round(
+                    compiled[variant].memory_analysis().temp_size_in_bytes / 2**30, 2
+                ),
+            }
+        )
     for variant in variants:
         if variant != "xla" and "xla" in variants:
-            result[f"{variant}_over_xla_speedup"] = round(result["xla_step_seconds"]
-                                                          / result[f"{variant}_step_seconds"], 3)
+            result[f"{variant}_over_xla_speedup"] = round(
+                result["xla_step_seconds"] / result[f"{variant}_step_seconds"], 3
+            )
     if args.largest_batch:
         step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
         result.update(largest_batch_figures(args, step, fresh_state, host_batch, mesh))
@@ -280,24 +348,35 @@ def largest_batch_figures(args, step, fresh_state, host_batch, mesh) -> dict:
     if args.memory_gb is not None:
         limit = args.memory_gb * 2**30
     if not limit:
-        raise SystemExit(f"--largest_batch: the {jax.default_backend()} device reports no memory "
-                         f"limit; give the budget with --memory_gb")
+        raise SystemExit(
+            f"--largest_batch: the {jax.default_backend()} device reports no memory "
+            f"limit; give the budget with --memory_gb"
+        )
     # Candidates are only compiled, from shapes: no state or batch is built for them.
     state_shape = jax.eval_shape(fresh_state)
     sample = host_batch(1)
     footprints = {}
 
     def fits(batch):
-        shapes = {k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in sample.items()}
+        shapes = {
+            k: jax.ShapeDtypeStruct((batch,) + v.shape[1:], v.dtype) for k, v in sample.items()
+        }
         footprints[batch] = compiled_bytes(step.lower(state_shape, shapes).compile())
-        print(f"batch {batch}: {footprints[batch] / 2**30:.2f} GiB of {limit / 2**30:.2f}",
-              file=sys.stderr, flush=True)
+        print(
+            f"batch {batch}: {footprints[batch] / 2**30:.2f} GiB of {limit / 2**30:.2f}",
+            file=sys.stderr,
+            flush=True,
+        )
         return footprints[batch] <= limit
 
     start = max(args.batch, jax.device_count())
     best = largest_batch(fits, start, args.max_batch)
-    figures = {"largest_batch_limit_gb": round(limit / 2**30, 2),
-               "largest_batch_footprints_gb": {str(b): round(v / 2**30, 2) for b, v in sorted(footprints.items())}}
+    figures = {
+        "largest_batch_limit_gb": round(limit / 2**30, 2),
+        "largest_batch_footprints_gb": {
+            str(b): round(v / 2**30, 2) for b, v in sorted(footprints.items())
+        },
+    }
     while best is not None:
         try:
             state, data = fresh_state(), parallel.to_global(host_batch(best), mesh)
@@ -310,12 +389,21 @@ def largest_batch_figures(args, step, fresh_state, host_batch, mesh) -> dict:
         except jax.errors.JaxRuntimeError as error:  # the estimate fitted but the run did not
             if "RESOURCE_EXHAUSTED" not in str(error) or best - start < start:
                 raise
-            print(f"batch {best} ran out of memory; trying {best - start}", file=sys.stderr, flush=True)
+            print(
+                f"batch {best} ran out of memory; trying {best - start}",
+                file=sys.stderr,
+                flush=True,
+            )
             best -= start
             continue
         step_s = float(np.median(times[1:]))
-        figures.update({"largest_batch": best, "largest_batch_step_seconds": round(step_s, 3),
-                        "largest_batch_images_per_second": round(best / step_s, 3)})
+        figures.update(
+            {
+                "largest_batch": best,
+                "largest_batch_step_seconds": round(step_s, 3),
+                "largest_batch_images_per_second": round(best / step_s, 3),
+            }
+        )
         return figures
     figures["largest_batch"] = None  # not even the starting batch fits the budget
     return figures

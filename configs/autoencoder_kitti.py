@@ -32,8 +32,15 @@ def get_config(variant: str | None = None):
     c.train.checkpoint_every = 2000
     c.train.val_every = 2000
     c.eval.at_end = False  # no depth to evaluate: the result is the FeatureNet in the run folder
-    weights = {"all": (1e-3, 1e-3), "rec": (0.0, 0.0), "rec_dis": (1e-3, 0.0), "rec_cvt": (0.0, 1e-3)}
+    weights = {
+        "all": (1e-3, 1e-3),
+        "rec": (0.0, 0.0),
+        "rec_dis": (1e-3, 0.0),
+        "rec_cvt": (0.0, 1e-3),
+    }
     if variant not in weights:
-        raise ValueError(f"unknown variant {variant!r} of configs/autoencoder_kitti.py; use {sorted(weights)}")
+        raise ValueError(
+            f"unknown variant {variant!r} of configs/autoencoder_kitti.py; use {sorted(weights)}"
+        )
     c.loss.dis_weight, c.loss.cvt_weight = weights[variant]
     return c

@@ -86,6 +86,8 @@ def get_config(variant: str | None = None):
         c.loss.use_feature_metric = False
         c.loss.smoothness = "none"
     else:
-        raise ValueError(f"unknown variant {variant!r} of configs/featdepth_kitti.py; use ms, m, odom, "
-                         f"ms_ph_smooth, ms_ph_fm, ms_ph (optionally with a _joint suffix)")
+        raise ValueError(
+            f"unknown variant {variant!r} of configs/featdepth_kitti.py; use ms, m, odom, "
+            f"ms_ph_smooth, ms_ph_fm, ms_ph (optionally with a _joint suffix)"
+        )
     return c

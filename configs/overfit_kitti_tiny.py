@@ -20,10 +20,14 @@ DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
 def get_config(variant: str | None = None):
     variant = variant or "ms"
     if variant not in ("m", "ms", "tiny"):
-        raise ValueError(f"unknown variant {variant!r} of configs/overfit_kitti_tiny.py; use m, ms or tiny")
+        raise ValueError(
+            f"unknown variant {variant!r} of configs/overfit_kitti_tiny.py; use m, ms or tiny"
+        )
     c = base_config()
     c.data.name = "kitti_raw"
-    c.data.root = os.path.join(os.environ.get("FMDEPTH_SHARED_DATA", "../shared/data"), "kitti_raw_tiny")
+    c.data.root = os.path.join(
+        os.environ.get("FMDEPTH_SHARED_DATA", "../shared/data"), "kitti_raw_tiny"
+    )
     # Frames 1..5 have both neighbours; the stereo side of each is used too.
     c.data.train_lines = tuple(f"{DRIVE} {i} {s}" for i in range(1, 6) for s in ("l", "r"))
     c.data.val_lines = tuple(f"{DRIVE} {i} l" for i in range(1, 6))
@@ -51,7 +55,9 @@ def get_config(variant: str | None = None):
     if variant == "tiny":  # every field that shapes a compiled program taken from synthetic.py:tiny
         from fmdepth_jax.config_base import load_config
 
-        tiny = load_config(os.path.join(os.path.dirname(os.path.abspath(__file__)), "synthetic.py:tiny"))
+        tiny = load_config(
+            os.path.join(os.path.dirname(os.path.abspath(__file__)), "synthetic.py:tiny")
+        )
         c.model = tiny.model
         for field in ("height", "width", "pose_height", "pose_width"):
             c.data[field] = tiny.data[field]

@@ -59,8 +59,11 @@ def get_config(variant: str | None = None):
         # A test-sized network: 8-wide ResNet with one block per stage, narrow decoders.
         c.model.depth_kwargs = {"width": 8, "stage_sizes": (1, 1, 1, 1), "decoder_channels": 16}
         c.model.pose_kwargs = {"width": 8, "stage_sizes": (1, 1, 1, 1), "decoder_channels": 16}
-        c.model.feature_kwargs = {"width": 8, "stage_sizes": (1, 1, 1, 1),
-                                  "decoder_channels": (4, 8, 8, 16, 16)}
+        c.model.feature_kwargs = {
+            "width": 8,
+            "stage_sizes": (1, 1, 1, 1),
+            "decoder_channels": (4, 8, 8, 16, 16),
+        }
         c.train.batch_size = 2
         c.train.num_steps = 30
         c.train.lr = 2e-4
@@ -90,5 +93,7 @@ def get_config(variant: str | None = None):
         c.train.checkpoint_every = 1000
         c.train.image_every = 1000
     elif variant:
-        raise ValueError(f"unknown variant {variant!r} of configs/synthetic.py; use '', 'tiny' or 'full'")
+        raise ValueError(
+            f"unknown variant {variant!r} of configs/synthetic.py; use '', 'tiny' or 'full'"
+        )
     return c

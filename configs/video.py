@@ -62,7 +62,11 @@ def get_config(variant: str | None = None):
         c.data.num_workers = 0
         c.model.depth_kwargs = {"width": 8, "stage_sizes": (1, 1, 1, 1), "decoder_channels": 16}
         c.model.pose_kwargs = {"width": 8, "stage_sizes": (1, 1, 1, 1), "decoder_channels": 16}
-        c.model.feature_kwargs = {"width": 8, "stage_sizes": (1, 1, 1, 1), "decoder_channels": (4, 8, 8, 16, 16)}
+        c.model.feature_kwargs = {
+            "width": 8,
+            "stage_sizes": (1, 1, 1, 1),
+            "decoder_channels": (4, 8, 8, 16, 16),
+        }
         c.init.depth_encoder = c.init.pose_encoder = c.init.feature_encoder = ""
         c.train.batch_size = 2
         c.train.num_steps = 4

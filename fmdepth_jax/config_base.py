@@ -12,7 +12,6 @@ import pathlib
 
 import ml_collections
 
-
 #: torchvision's ImageNet ResNet files (IMAGENET1K_V1, as the authors' torchvision `pretrained=True`), by
 #: depth, where the KITTI configs look for them (relative to the working directory; docs/data.md).
 IMAGENET_RESNETS = {18: "pretrained/resnet18-f37072fd.pth", 50: "pretrained/resnet50-0676ba61.pth"}
@@ -21,7 +20,9 @@ IMAGENET_RESNETS = {18: "pretrained/resnet18-f37072fd.pth", 50: "pretrained/resn
 def base_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0
-    c.distributed = False  # True: jax.distributed.initialize() (also auto-detected from cluster env vars)
+    c.distributed = (
+        False  # True: jax.distributed.initialize() (also auto-detected from cluster env vars)
+    )
     c.num_devices = 0  # 0: every device of every process; N: the first N (single-process runs)
     # Weights to start from (any form of fmdepth_jax.weights: a run folder, an orbax checkpoint, a
     # converted .msgpack or an original PyTorch file): every network that init_from holds.
@@ -69,9 +70,13 @@ def base_config() -> ml_collections.ConfigDict:
     d.fov_deg = 0.0  # horizontal field of view when no intrinsics are known (a guess)
     d.crop = (0, 0, 0, 0)  # pixels cut off the original frames: top, bottom, left, right
     d.fit = "crop"  # crop (resize to cover, centre-crop) | pad (fit inside, black bars) | stretch
-    d.static_threshold = 0.01  # targets whose frames differ less than this (mean |grey|) are dropped
+    d.static_threshold = (
+        0.01  # targets whose frames differ less than this (mean |grey|) are dropped
+    )
     d.stereo_root = ""  # the right camera's frames (same layout and names), for 's' in frame_ids
-    d.stereo_baseline = 0.0  # metres between the cameras: metric depth = baseline / 0.015 x predicted
+    d.stereo_baseline = (
+        0.0  # metres between the cameras: metric depth = baseline / 0.015 x predicted
+    )
     d.cache_dir = ""  # where decoded frames are kept ("": $FMDEPTH_CACHE or ~/.cache/fmdepth_jax)
 
     c.model = m = ml_collections.ConfigDict()
@@ -89,7 +94,9 @@ def base_config() -> ml_collections.ConfigDict:
     m.feature_kwargs = ml_collections.ConfigDict()
 
     c.loss = l = ml_collections.ConfigDict()
-    l.automask = ml_collections.config_dict.placeholder(bool)  # None: on for M, off for MS (SPEC §3)
+    l.automask = ml_collections.config_dict.placeholder(
+        bool
+    )  # None: on for M, off for MS (SPEC §3)
     l.smoothness = "featdepth"  # featdepth | monodepth2 | none
     l.smooth_orders = (1, 2)
     l.smooth_weight = 1e-3
@@ -113,8 +120,12 @@ def base_config() -> ml_collections.ConfigDict:
     t.lr_decay_epochs = (20, 30)
     t.lr_decay_factor = 0.5
     t.grad_clip = 35.0
-    t.feature_mode = "frozen"  # frozen (pre-trained, BN frozen too) | joint | autoencoder (pre-training)
-    t.feature_init = ""  # pre-trained FeatureNet (stage 1's run folder, or any fmdepth_jax.weights form)
+    t.feature_mode = (
+        "frozen"  # frozen (pre-trained, BN frozen too) | joint | autoencoder (pre-training)
+    )
+    t.feature_init = (
+        ""  # pre-trained FeatureNet (stage 1's run folder, or any fmdepth_jax.weights form)
+    )
     t.log_every = 10
     t.image_every = 200
     t.checkpoint_every = 500
@@ -140,7 +151,9 @@ def base_config() -> ml_collections.ConfigDict:
     e.ground_truth = "velodyne"
     # Also the flip-averaged prediction (Monodepth2's --post_process) as rows of their own.
     e.post_process = False
-    e.depth = True  # depth metrics on the test split (False for splits without depth, e.g. odometry)
+    e.depth = (
+        True  # depth metrics on the test split (False for splits without depth, e.g. odometry)
+    )
     # Online refinement (SPEC §5): Adam steps of the objective per test sample; 0 = off, paper 20.
     e.refine_steps = 0
     e.refine_lr = 1e-4
@@ -169,11 +182,29 @@ def base_config() -> ml_collections.ConfigDict:
 # ----------------------------------------------------------------------------------------------
 # Rules of the numbers (checked where a run starts: training.train, evaluation.run)
 # ----------------------------------------------------------------------------------------------
-_AT_LEAST_ONE = ("train.num_steps", "train.batch_size", "train.log_every", "train.image_every",
-                 "train.checkpoint_every", "train.val_every", "train.keep_checkpoints",
-                 "train.max_consecutive_nonfinite", "eval.batch_size", "eval.refine_chunk")
-_AT_LEAST_ZERO = ("seed", "num_devices", "train.warmup_steps", "train.val_batches", "train.keep_best",
-                  "data.num_workers", "eval.refine_steps", "eval.refine_epochs", "eval.odometry_frames")
+_AT_LEAST_ONE = (
+    "train.num_steps",
+    "train.batch_size",
+    "train.log_every",
+    "train.image_every",
+    "train.checkpoint_every",
+    "train.val_every",
+    "train.keep_checkpoints",
+    "train.max_consecutive_nonfinite",
+    "eval.batch_size",
+    "eval.refine_chunk",
+)
+_AT_LEAST_ZERO = (
+    "seed",
+    "num_devices",
+    "train.warmup_steps",
+    "train.val_batches",
+    "train.keep_best",
+    "data.num_workers",
+    "eval.refine_steps",
+    "eval.refine_epochs",
+    "eval.odometry_frames",
+)
 _POSITIVE = ("train.lr", "train.grad_clip", "eval.stereo_scale", "eval.refine_lr")
 _NON_NEGATIVE = ("loss.smooth_weight", "loss.fm_weight", "loss.dis_weight", "loss.cvt_weight")
 _NETWORK_SIZES = ("data.height", "data.width", "data.pose_height", "data.pose_width")
@@ -224,34 +255,46 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
             problems.append(f"{field}={value!r}: must be 0 (term off) or more")
     value = number("loss.ssim_weight")
     if value is not None and not 0 <= value <= 1:
-        problems.append(f"loss.ssim_weight={value!r}: must lie in [0, 1] (the SSIM share of the photometric error)")
+        problems.append(
+            f"loss.ssim_weight={value!r}: must lie in [0, 1] (the SSIM share of the photometric error)"
+        )
     value = number("train.lr_decay_factor")
     if value is not None and not 0 < value <= 1:
         problems.append(f"train.lr_decay_factor={value!r}: must lie in (0, 1]")
     epochs = tuple(config.train.lr_decay_epochs)
-    if any(isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e < 0
-           for e in epochs):
+    if any(
+        isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e < 0
+        for e in epochs
+    ):
         problems.append(f"train.lr_decay_epochs={epochs!r}: must be epochs >= 0")
     for field in _NETWORK_SIZES:
         value = number(field)
-        if value is not None and (not math.isfinite(value) or value != int(value) or value < 64
-                                  or int(value) % 32):
+        if value is not None and (
+            not math.isfinite(value) or value != int(value) or value < 64 or int(value) % 32
+        ):
             problems.append(f"{field}={value!r}: the networks take multiples of 32, at least 64")
     video = config.data.name == "video"
     if video:
         problems.extend(_video_problems(config, number, integer))
-    for field, allowed in ((("data.fit", ("crop", "pad", "stretch")) if video else
-                            ("data.intrinsics", ("fixed", "calibrated"))),
-                           ("data.cameras", ("auto", "color", "gray")),
-                           ("eval.ground_truth", ("velodyne", "improved")),
-                           ("eval.odometry_alignment", ("least_squares", "umeyama")),
-                           ("eval.refine_mode", ("sample", "split")),
-                           ("model.pose_pairs", ("stacked", "separate"))):
+    for field, allowed in (
+        (
+            ("data.fit", ("crop", "pad", "stretch"))
+            if video
+            else ("data.intrinsics", ("fixed", "calibrated"))
+        ),
+        ("data.cameras", ("auto", "color", "gray")),
+        ("eval.ground_truth", ("velodyne", "improved")),
+        ("eval.odometry_alignment", ("least_squares", "umeyama")),
+        ("eval.refine_mode", ("sample", "split")),
+        ("model.pose_pairs", ("stacked", "separate")),
+    ):
         if _get(config, field) not in allowed:
             problems.append(f"{field}={_get(config, field)!r}: must be one of {', '.join(allowed)}")
     if config.loss.get("fm_trains_featurenet") and config.train.feature_mode != "joint":
-        problems.append(f"loss.fm_trains_featurenet=True: only train.feature_mode='joint' trains FeatureNet "
-                        f"alongside the feature-metric term (this config has {config.train.feature_mode!r})")
+        problems.append(
+            f"loss.fm_trains_featurenet=True: only train.feature_mode='joint' trains FeatureNet "
+            f"alongside the feature-metric term (this config has {config.train.feature_mode!r})"
+        )
     if config.data.name == "synthetic":
         for field in ("data.num_train", "data.num_test"):
             integer(field, 1)
@@ -271,19 +314,31 @@ def _video_problems(config: ml_collections.ConfigDict, number, integer) -> list[
 
     integer("data.frame_stride", 1)
     within("data.val_fraction", lambda v: 0 <= v < 1, "must lie in [0, 1)")
-    within("data.fov_deg", lambda v: v == 0 or 0 < v < 180,
-           "must be 0 (unused) or a horizontal field of view in (0, 180)")
-    within("data.static_threshold", lambda v: 0 <= v < 1, "must lie in [0, 1) (0 keeps static frames)")
+    within(
+        "data.fov_deg",
+        lambda v: v == 0 or 0 < v < 180,
+        "must be 0 (unused) or a horizontal field of view in (0, 180)",
+    )
+    within(
+        "data.static_threshold", lambda v: 0 <= v < 1, "must lie in [0, 1) (0 keeps static frames)"
+    )
     crop = tuple(d.crop)
     if len(crop) != 4 or any(isinstance(c, bool) or not isinstance(c, int) or c < 0 for c in crop):
-        problems.append(f"data.crop={crop!r}: must be 4 whole numbers >= 0 (top, bottom, left, right)")
+        problems.append(
+            f"data.crop={crop!r}: must be 4 whole numbers >= 0 (top, bottom, left, right)"
+        )
     if "s" in tuple(d.frame_ids):
         if not d.stereo_root:
-            problems.append("data.frame_ids has 's': set data.stereo_root to the right camera's frames")
-        within("data.stereo_baseline", lambda v: v > 0 and v != float("inf"),
-               "stereo needs the cameras' distance in metres (> 0)")
-    from fmdepth_jax.runtime import errors
+            problems.append(
+                "data.frame_ids has 's': set data.stereo_root to the right camera's frames"
+            )
+        within(
+            "data.stereo_baseline",
+            lambda v: v > 0 and v != float("inf"),
+            "stereo needs the cameras' distance in metres (> 0)",
+        )
     from fmdepth_jax.data import video
+    from fmdepth_jax.runtime import errors
 
     try:
         video.parse_intrinsics_setting(d.intrinsics)
@@ -323,7 +378,9 @@ def load_config(spec: str | os.PathLike) -> ml_collections.ConfigDict:
     if not file.is_absolute() and not file.exists():
         file = pathlib.Path(__file__).resolve().parents[1] / file
     if not file.is_file():
-        raise FileNotFoundError(f"config file {path!r} not found (from {os.getcwd()} or the repository root)")
+        raise FileNotFoundError(
+            f"config file {path!r} not found (from {os.getcwd()} or the repository root)"
+        )
     module_spec = importlib.util.spec_from_file_location(f"fmdepth_config_{file.stem}", file)
     module = importlib.util.module_from_spec(module_spec)
     module_spec.loader.exec_module(module)

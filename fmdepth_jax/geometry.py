@@ -61,7 +61,7 @@ _AXIS_EPS = 1e-7
 def _check_trailing(name: str, x, trailing: tuple[int, ...], what: str) -> None:
     """Raises a ValueError naming the argument when ``x.shape`` does not end with ``trailing``."""
     shape = tuple(np.shape(x))
-    if shape[len(shape) - len(trailing):] != trailing or len(shape) < len(trailing):
+    if shape[len(shape) - len(trailing) :] != trailing or len(shape) < len(trailing):
         raise ValueError(
             f"geometry: `{name}` must have shape {what}, got shape {shape}; "
             f"pass an array whose last axes are {trailing}."

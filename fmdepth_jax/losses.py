@@ -47,7 +47,9 @@ def bilinear_resize(x: jax.Array, height: int, width: int) -> jax.Array:
         raise ValueError(f"bilinear_resize expects an NHWC array [B,h,w,C], got shape {x.shape}")
     if x.shape[1:3] == (height, width):
         return x
-    return jax.image.resize(x, (x.shape[0], height, width, x.shape[3]), method="linear", antialias=False)
+    return jax.image.resize(
+        x, (x.shape[0], height, width, x.shape[3]), method="linear", antialias=False
+    )
 
 
 def _area_matrix(in_size: int, out_size: int) -> np.ndarray:
@@ -123,10 +125,14 @@ def _box3(x: jax.Array) -> jax.Array:
     """
     b, h, w, c = x.shape
     y = x.reshape(b, h, w * c)
-    y = jnp.concatenate([y[:, 1:2], y, y[:, h - 2:h - 1]], axis=1)  # reflect rows 1 and h-2
+    y = jnp.concatenate([y[:, 1:2], y, y[:, h - 2 : h - 1]], axis=1)  # reflect rows 1 and h-2
     y = jax.lax.reduce_window(y, 0.0, jax.lax.add, (1, 3, 1), (1, 1, 1), "VALID")
-    y = jnp.concatenate([y[:, :, c:2 * c], y, y[:, :, (w - 2) * c:(w - 1) * c]], axis=2)  # columns
-    y = jax.lax.reduce_window(y, 0.0, jax.lax.add, (1, 1, 3), (1, 1, 1), "VALID", window_dilation=(1, 1, c))
+    y = jnp.concatenate(
+        [y[:, :, c : 2 * c], y, y[:, :, (w - 2) * c : (w - 1) * c]], axis=2
+    )  # columns
+    y = jax.lax.reduce_window(
+        y, 0.0, jax.lax.add, (1, 1, 3), (1, 1, 1), "VALID", window_dilation=(1, 1, c)
+    )
     return y.reshape(b, h, w, c) / 9.0
 
 
@@ -152,8 +158,12 @@ def ssim_loss(x: jax.Array, y: jax.Array) -> jax.Array:
       [B,H,W].
     """
     if x.shape != y.shape or x.ndim != 4:
-        raise ValueError(f"ssim_loss expects two NHWC arrays of one shape, got {x.shape} and {y.shape}")
-    return _ssim_from_moments(_box3(x), _box3(y), _box3(x * x), _box3(y * y), _box3(x * y)).mean(axis=-1)
+        raise ValueError(
+            f"ssim_loss expects two NHWC arrays of one shape, got {x.shape} and {y.shape}"
+        )
+    return _ssim_from_moments(_box3(x), _box3(y), _box3(x * x), _box3(y * y), _box3(x * y)).mean(
+        axis=-1
+    )
 
 
 def photometric_error(
@@ -188,8 +198,10 @@ def photometric_error_many(
     Returns:
       [B,N,H,W].
     """
-    if candidates.ndim != 5 or target.ndim != 4 or (
-        candidates.shape[:1] + candidates.shape[2:] != target.shape
+    if (
+        candidates.ndim != 5
+        or target.ndim != 4
+        or (candidates.shape[:1] + candidates.shape[2:] != target.shape)
     ):
         raise ValueError(
             f"photometric_error_many expects candidates [B,N,H,W,C] and target [B,H,W,C], got "
@@ -246,13 +258,17 @@ def min_reprojection(
       all True without identity errors). The gradient flows to the chosen entry only.
     """
     if reprojection_errors.ndim != 4:
-        raise ValueError(f"reprojection_errors must be [B,S,H,W], got shape {reprojection_errors.shape}")
+        raise ValueError(
+            f"reprojection_errors must be [B,S,H,W], got shape {reprojection_errors.shape}"
+        )
     if identity_errors is None:
         return reprojection_errors.min(axis=1), jnp.ones(
             reprojection_errors.shape[:1] + reprojection_errors.shape[2:], bool
         )
-    if identity_errors.ndim != 4 or identity_errors.shape[0] != reprojection_errors.shape[0] or (
-        identity_errors.shape[2:] != reprojection_errors.shape[2:]
+    if (
+        identity_errors.ndim != 4
+        or identity_errors.shape[0] != reprojection_errors.shape[0]
+        or (identity_errors.shape[2:] != reprojection_errors.shape[2:])
     ):
         raise ValueError(
             f"identity_errors {identity_errors.shape} must be [B,S',H,W] matching reprojection_errors "
@@ -297,7 +313,9 @@ def second_order_differences(x: jax.Array) -> tuple[jax.Array, jax.Array, jax.Ar
     return dxx, dxy, dyx, dyy
 
 
-def _weighted_terms(d_map: Sequence[jax.Array], d_img: Sequence[jax.Array], edge_coef: float) -> jax.Array:
+def _weighted_terms(
+    d_map: Sequence[jax.Array], d_img: Sequence[jax.Array], edge_coef: float
+) -> jax.Array:
     """sum_k mean(|d_k map| * exp(-coef * mean_c |d_k img|)), each mean over its own extent.
 
     A term with an empty extent (a map one or two pixels high or wide, e.g. the H/32 encoder
@@ -360,15 +378,21 @@ def edge_aware_smoothness(
       [] scalar >= 0.
     """
     if x.ndim != 4 or image.ndim != 4 or x.shape[0] != image.shape[0]:
-        raise ValueError(f"edge_aware_smoothness expects NHWC x and image of one batch, got {x.shape} and {image.shape}")
+        raise ValueError(
+            f"edge_aware_smoothness expects NHWC x and image of one batch, got {x.shape} and {image.shape}"
+        )
     if not orders or any(o not in (1, 2) for o in orders):
         raise ValueError(f"orders must be a non-empty subset of (1, 2), got {orders!r}")
     img = area_resize(image, x.shape[1], x.shape[2])
     total = jnp.zeros((), x.dtype)
     if 1 in orders:
-        total = total + _weighted_terms(first_order_differences(x), first_order_differences(img), edge_coef)
+        total = total + _weighted_terms(
+            first_order_differences(x), first_order_differences(img), edge_coef
+        )
     if 2 in orders:
-        total = total + _weighted_terms(second_order_differences(x), second_order_differences(img), edge_coef)
+        total = total + _weighted_terms(
+            second_order_differences(x), second_order_differences(img), edge_coef
+        )
     return total
 
 
@@ -488,7 +512,9 @@ def reconstruction_loss(
     target = image
     for rec in reconstructions:
         if rec.ndim != 4 or rec.shape[0] != image.shape[0] or rec.shape[-1] != image.shape[-1]:
-            raise ValueError(f"reconstruction of shape {rec.shape} does not match image {image.shape} in batch/channels")
+            raise ValueError(
+                f"reconstruction of shape {rec.shape} does not match image {image.shape} in batch/channels"
+            )
         target = bilinear_resize(target if cascade else image, rec.shape[1], rec.shape[2])
         total = total + photometric_error(rec, target, ssim_weight, use_robust_l1).mean() / n
     return total

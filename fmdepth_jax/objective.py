@@ -25,8 +25,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 
-from fmdepth_jax import geometry
-from fmdepth_jax import losses
+from fmdepth_jax import geometry, losses
 
 _SMOOTHNESS_VARIANTS = ("featdepth", "monodepth2", "none")
 
@@ -84,11 +83,15 @@ class ObjectiveConfig:
                 f"ObjectiveConfig.smoothness must be one of {_SMOOTHNESS_VARIANTS}, got {self.smoothness!r}"
             )
         if self.rec_targets not in ("cascade", "direct"):
-            raise ValueError(f"ObjectiveConfig.rec_targets must be 'cascade' or 'direct', got {self.rec_targets!r}")
+            raise ValueError(
+                f"ObjectiveConfig.rec_targets must be 'cascade' or 'direct', got {self.rec_targets!r}"
+            )
         if self.num_scales < 1:
             raise ValueError(f"ObjectiveConfig.num_scales must be >= 1, got {self.num_scales}")
         if not 0.0 <= self.ssim_weight <= 1.0:
-            raise ValueError(f"ObjectiveConfig.ssim_weight must lie in [0, 1], got {self.ssim_weight}")
+            raise ValueError(
+                f"ObjectiveConfig.ssim_weight must lie in [0, 1], got {self.ssim_weight}"
+            )
         if not 0.0 < self.min_depth < self.max_depth:
             raise ValueError(
                 f"ObjectiveConfig needs 0 < min_depth < max_depth, got {self.min_depth} and {self.max_depth}"
@@ -138,13 +141,19 @@ class ObjectiveConfig:
 # ----------------------------------------------------------------------------------------------
 def _check_inputs(disparities, target, sources, source_T, K, phi_target, phi_sources, config):
     if not isinstance(disparities, (tuple, list)) or len(disparities) != config.num_scales:
-        n = len(disparities) if isinstance(disparities, (tuple, list)) else type(disparities).__name__
+        n = (
+            len(disparities)
+            if isinstance(disparities, (tuple, list))
+            else type(disparities).__name__
+        )
         raise ValueError(
             f"featdepth_objective: `disparities` must be a tuple of config.num_scales={config.num_scales} "
             f"maps [B,h,w,1] (finest first), got {n}"
         )
     if target.ndim != 4 or target.shape[-1] != 3:
-        raise ValueError(f"featdepth_objective: `target` must be [B,H,W,3], got shape {target.shape}")
+        raise ValueError(
+            f"featdepth_objective: `target` must be [B,H,W,3], got shape {target.shape}"
+        )
     b, h, w, _ = target.shape
     for s, d in enumerate(disparities):
         if d.ndim != 4 or d.shape[0] != b or d.shape[-1] != 1:
@@ -163,7 +172,9 @@ def _check_inputs(disparities, target, sources, source_T, K, phi_target, phi_sou
             f"transform per source), got shape {source_T.shape}"
         )
     if K.shape != (b, 3, 3):
-        raise ValueError(f"featdepth_objective: `K` must be [B,3,3] = {(b, 3, 3)}, got shape {K.shape}")
+        raise ValueError(
+            f"featdepth_objective: `K` must be [B,3,3] = {(b, 3, 3)}, got shape {K.shape}"
+        )
     if config.use_feature_metric:
         if phi_target is None or phi_sources is None:
             raise ValueError(
@@ -208,7 +219,9 @@ def _smoothness(disp: jax.Array, target: jax.Array, config: ObjectiveConfig) -> 
     """L_sm of one scale: disp [B,h,w,1] native resolution, target [B,H,W,3] -> []."""
     if config.smoothness == "monodepth2":
         return losses.monodepth2_smoothness(disp, target)
-    return losses.featdepth_smoothness(disp, target, normalize=config.normalize, orders=config.orders, edge_coef=0.5)
+    return losses.featdepth_smoothness(
+        disp, target, normalize=config.normalize, orders=config.orders, edge_coef=0.5
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -279,11 +292,16 @@ def featdepth_objective(
             axis=1,
         )  # [B,n,H,W]
         warped, valid = _warp_sources(sources, depth, K, source_T)  # [B,n,S,H,W,3]
+
         def pe(candidates):  # [B,N,H,W,3] against the target -> [B,N,H,W]
-            return losses.photometric_error_many(candidates, target, config.ssim_weight, config.use_robust_l1)
+            return losses.photometric_error_many(
+                candidates, target, config.ssim_weight, config.use_robust_l1
+            )
 
         def by_scale(x):  # [B,n*S,H,W] -> [n*B,S,H,W]: the minimum runs over each scale's sources
-            return jnp.swapaxes(x.reshape(b, n, num_sources, h, w), 0, 1).reshape(n * b, num_sources, h, w)
+            return jnp.swapaxes(x.reshape(b, n, num_sources, h, w), 0, 1).reshape(
+                n * b, num_sources, h, w
+            )
 
         reprojection = pe(warped.reshape((b, n * num_sources) + warped.shape[3:]))
         identity = None
@@ -317,7 +335,9 @@ def featdepth_objective(
         disp_half = losses.bilinear_resize(disparities[0], h2, w2)[..., 0]
         _, depth_half = geometry.disp_to_depth(disp_half, config.min_depth, config.max_depth)
         K_half = geometry.half_resolution_intrinsics(K)
-        warped_phi, _ = _warp_sources(phi_sources, depth_half[:, None], K_half, source_T)  # [B,1,S,h2,w2,C]
+        warped_phi, _ = _warp_sources(
+            phi_sources, depth_half[:, None], K_half, source_T
+        )  # [B,1,S,h2,w2,C]
         fm_maps = losses.feature_metric_error(phi_target[:, None], warped_phi[:, 0])  # [B,S,h2,w2]
         fm_min, _ = losses.min_reprojection(fm_maps, None)
         feature_metric_raw = fm_min.mean()
@@ -359,7 +379,9 @@ def autoencoder_objective(
       that sum to ``total``.
     """
     if image.ndim != 4 or image.shape[-1] != 3:
-        raise ValueError(f"autoencoder_objective: `image` must be [B,H,W,3], got shape {image.shape}")
+        raise ValueError(
+            f"autoencoder_objective: `image` must be [B,H,W,3], got shape {image.shape}"
+        )
     if not reconstructions or not features:
         raise ValueError(
             f"autoencoder_objective: needs reconstructions and features, got {len(reconstructions)} and {len(features)}"
@@ -370,7 +392,10 @@ def autoencoder_objective(
                 f"autoencoder_objective: features[{i}] must be [B={image.shape[0]},h,w,C], got shape {f.shape}"
             )
     rec = config.rec_weight * losses.reconstruction_loss(
-        reconstructions, image, ssim_weight=config.ssim_weight, use_robust_l1=config.use_robust_l1,
+        reconstructions,
+        image,
+        ssim_weight=config.ssim_weight,
+        use_robust_l1=config.use_robust_l1,
         cascade=config.rec_targets == "cascade",
     )
     dis, cvt = losses.feature_regularization(features, image, alpha=config.alpha, beta=config.beta)

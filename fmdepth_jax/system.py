@@ -33,8 +33,12 @@ class Networks:
     frame_ids: tuple
     objective_config: objective.ObjectiveConfig
     feature_mode: str  # "frozen" | "joint" | "autoencoder" (FeatureNet pre-training alone)
-    pose_pairs_separate: bool = False  # one PoseNet call per pair (the authors' BatchNorm statistics)
-    fm_trains_featurenet: bool = False  # the feature-metric gradient reaches FeatureNet (joint mode)
+    pose_pairs_separate: bool = (
+        False  # one PoseNet call per pair (the authors' BatchNorm statistics)
+    )
+    fm_trains_featurenet: bool = (
+        False  # the feature-metric gradient reaches FeatureNet (joint mode)
+    )
 
     @property
     def temporal_ids(self) -> tuple[int, ...]:
@@ -54,8 +58,12 @@ def build_networks(config: ml_collections.ConfigDict) -> Networks:
     model, loss = config.model, config.loss
     frame_ids = tuple(config.data.frame_ids)
     stereo = "s" in frame_ids
-    depth = DepthNet(num_layers=model.depth_layers, decoder=model.depth_decoder,
-                     dtype=_dtype(model.dtype), **dict(model.get("depth_kwargs", {})))
+    depth = DepthNet(
+        num_layers=model.depth_layers,
+        decoder=model.depth_decoder,
+        dtype=_dtype(model.dtype),
+        **dict(model.get("depth_kwargs", {})),
+    )
     pose = PoseNet(num_layers=model.pose_layers, **dict(model.get("pose_kwargs", {})))
     feature = FeatureNet(num_layers=model.feature_layers, **dict(model.get("feature_kwargs", {})))
     automask = loss.automask if loss.automask is not None else not stereo
@@ -76,13 +84,21 @@ def build_networks(config: ml_collections.ConfigDict) -> Networks:
         # previous scale's, their joint model each from the full image.
         rec_targets="direct" if config.train.feature_mode == "joint" else "cascade",
     )
-    return Networks(depth, pose, feature, frame_ids, obj, config.train.feature_mode,
-                    pose_pairs_separate=model.get("pose_pairs", "stacked") == "separate",
-                    fm_trains_featurenet=bool(loss.get("fm_trains_featurenet", False)))
+    return Networks(
+        depth,
+        pose,
+        feature,
+        frame_ids,
+        obj,
+        config.train.feature_mode,
+        pose_pairs_separate=model.get("pose_pairs", "stacked") == "separate",
+        fm_trains_featurenet=bool(loss.get("fm_trains_featurenet", False)),
+    )
 
 
-def init_variables(nets: Networks, rng: jax.Array, height: int, width: int,
-                   pose_height: int, pose_width: int) -> tuple[dict, dict]:
+def init_variables(
+    nets: Networks, rng: jax.Array, height: int, width: int, pose_height: int, pose_width: int
+) -> tuple[dict, dict]:
     """Random parameters and batch statistics of the three networks: ``(params, batch_stats)``.
 
     The initialisers draw from an 'rbg' key derived from ``rng``: XLA compiles the init of a
@@ -108,12 +124,16 @@ def variable_shapes(nets: Networks, data: ml_collections.ConfigDict) -> tuple[di
     """``(params, batch_stats)`` of ``init_variables`` at the data config's sizes as
     ``jax.ShapeDtypeStruct`` leaves: traced, nothing compiled or computed."""
     return jax.eval_shape(
-        lambda r: init_variables(nets, r, data.height, data.width, data.pose_height, data.pose_width),
-        jax.ShapeDtypeStruct((2,), jnp.uint32))
+        lambda r: init_variables(
+            nets, r, data.height, data.width, data.pose_height, data.pose_width
+        ),
+        jax.ShapeDtypeStruct((2,), jnp.uint32),
+    )
 
 
-def predict_poses(nets: Networks, params: dict, batch_stats: dict, pose_images: jax.Array, *,
-                  train: bool) -> tuple[jax.Array, dict]:
+def predict_poses(
+    nets: Networks, params: dict, batch_stats: dict, pose_images: jax.Array, *, train: bool
+) -> tuple[jax.Array, dict]:
     """Target->source transforms for every temporal source.
 
     Args:
@@ -157,13 +177,17 @@ def predict_poses(nets: Networks, params: dict, batch_stats: dict, pose_images: 
 def feature_maps(nets: Networks, params: dict, batch_stats: dict, images: jax.Array) -> jax.Array:
     """phi of every frame, [B,F,H/2,W/2,C], from FeatureNet's conv1 stage in inference mode."""
     b, f, h, w, c = images.shape
-    phi = nets.feature.apply({"params": params["feature"], "batch_stats": batch_stats["feature"]},
-                             images.reshape(b * f, h, w, c), method=FeatureNet.features)
+    phi = nets.feature.apply(
+        {"params": params["feature"], "batch_stats": batch_stats["feature"]},
+        images.reshape(b * f, h, w, c),
+        method=FeatureNet.features,
+    )
     return phi.reshape((b, f) + phi.shape[1:])
 
 
-def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batch, rng: jax.Array,
-                    *, train: bool) -> tuple[jax.Array, tuple[dict, dict]]:
+def batch_objective(
+    nets: Networks, params: dict, batch_stats: dict, batch: Batch, rng: jax.Array, *, train: bool
+) -> tuple[jax.Array, tuple[dict, dict]]:
     """The full training objective of a batch: ``(total, (terms, new_batch_stats))``.
 
     Shared by the train step, validation and online refinement, so the three optimise the same
@@ -175,14 +199,17 @@ def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batc
     depth_vars = {"params": params["depth"], "batch_stats": batch_stats["depth"]}
     target_input = batch["images_aug"][:, 0]
     if train:
-        disparities, updates = nets.depth.apply(depth_vars, target_input, train=True,
-                                                mutable=["batch_stats"], rngs={"dropout": r_drop})
+        disparities, updates = nets.depth.apply(
+            depth_vars, target_input, train=True, mutable=["batch_stats"], rngs={"dropout": r_drop}
+        )
         depth_stats = updates["batch_stats"]
     else:
         disparities = nets.depth.apply(depth_vars, target_input, train=False)
         depth_stats = batch_stats["depth"]
 
-    transforms, pose_stats = predict_poses(nets, params, batch_stats, batch["pose_images_aug"], train=train)
+    transforms, pose_stats = predict_poses(
+        nets, params, batch_stats, batch["pose_images_aug"], train=train
+    )
     if nets.stereo:
         transforms = jnp.concatenate([transforms, batch["stereo_T"][:, None]], axis=1)
 
@@ -196,21 +223,31 @@ def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batc
         phi = feature_maps(nets, phi_params, batch_stats, images)
         phi_target, phi_sources = phi[:, 0], phi[:, 1:]
     total, terms = objective.featdepth_objective(
-        disparities, images[:, 0], images[:, 1:], transforms, batch["K"], phi_target, phi_sources,
-        config=nets.objective_config, rng=r_noise)
+        disparities,
+        images[:, 0],
+        images[:, 1:],
+        transforms,
+        batch["K"],
+        phi_target,
+        phi_sources,
+        config=nets.objective_config,
+        rng=r_noise,
+    )
     terms = dict(terms)
 
     feature_stats = batch_stats["feature"]
     if nets.feature_mode == "joint":
         feat_vars = {"params": params["feature"], "batch_stats": batch_stats["feature"]}
         if train:
-            (features, recs), updates = nets.feature.apply(feat_vars, images[:, 0], train=True,
-                                                           mutable=["batch_stats"])
+            (features, recs), updates = nets.feature.apply(
+                feat_vars, images[:, 0], train=True, mutable=["batch_stats"]
+            )
             feature_stats = updates["batch_stats"]
         else:
             features, recs = nets.feature.apply(feat_vars, images[:, 0], train=False)
-        ae_total, ae_terms = objective.autoencoder_objective(recs, images[:, 0], features,
-                                                             config=nets.objective_config)
+        ae_total, ae_terms = objective.autoencoder_objective(
+            recs, images[:, 0], features, config=nets.objective_config
+        )
         total = total + ae_total
         terms.update({f"feature_{k}": v for k, v in ae_terms.items()})
     terms["total"] = total
@@ -218,8 +255,9 @@ def batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batc
     return total, (terms, new_stats)
 
 
-def _autoencoder_batch_objective(nets: Networks, params: dict, batch_stats: dict, batch: Batch, *,
-                                 train: bool) -> tuple[jax.Array, tuple[dict, dict]]:
+def _autoencoder_batch_objective(
+    nets: Networks, params: dict, batch_stats: dict, batch: Batch, *, train: bool
+) -> tuple[jax.Array, tuple[dict, dict]]:
     """FeatureNet pre-training (SPEC §3, single view): L_rec + L_dis + L_cvt on every frame.
 
     The auto-encoder sees and reconstructs the un-jittered frames (flipped with the sample), as the
@@ -232,13 +270,16 @@ def _autoencoder_batch_objective(nets: Networks, params: dict, batch_stats: dict
     flat = images.reshape(b * f, h, w, c)
     feat_vars = {"params": params["feature"], "batch_stats": batch_stats["feature"]}
     if train:
-        (features, recs), updates = nets.feature.apply(feat_vars, flat, train=True,
-                                                       mutable=["batch_stats"])
+        (features, recs), updates = nets.feature.apply(
+            feat_vars, flat, train=True, mutable=["batch_stats"]
+        )
         feature_stats = updates["batch_stats"]
     else:
         features, recs = nets.feature.apply(feat_vars, flat, train=False)
         feature_stats = batch_stats["feature"]
-    total, terms = objective.autoencoder_objective(recs, flat, features, config=nets.objective_config)
+    total, terms = objective.autoencoder_objective(
+        recs, flat, features, config=nets.objective_config
+    )
     terms = {f"feature_{k}": v for k, v in terms.items()}
     terms["total"] = total
     return total, (terms, dict(batch_stats, feature=feature_stats))
@@ -248,19 +289,26 @@ def _resize_linear(x: jax.Array, height: int, width: int) -> jax.Array:
     return jax.image.resize(x, (x.shape[0], height, width), "linear", antialias=False)
 
 
-def predict_disparity(nets: Networks, params: dict, batch_stats: dict, images: jax.Array, *,
-                      upsample: Callable[[jax.Array, int, int], jax.Array] = _resize_linear
-                      ) -> tuple[jax.Array, jax.Array]:
+def predict_disparity(
+    nets: Networks,
+    params: dict,
+    batch_stats: dict,
+    images: jax.Array,
+    *,
+    upsample: Callable[[jax.Array, int, int], jax.Array] = _resize_linear,
+) -> tuple[jax.Array, jax.Array]:
     """(disparity, depth), both [B,H,W] at the input resolution: DepthNet's finest sigmoid
     disparity upsampled by ``upsample(x [B,h,w], H, W)`` (bilinear, half-pixel), and its depth.
     ``export`` passes an equal upsampling that ONNX converters take."""
-    disparities = nets.depth.apply({"params": params["depth"], "batch_stats": batch_stats["depth"]},
-                                   images, train=False)
+    disparities = nets.depth.apply(
+        {"params": params["depth"], "batch_stats": batch_stats["depth"]}, images, train=False
+    )
     finest = disparities[0][..., 0].astype(jnp.float32)
     _, h, w, _ = images.shape
     disparity = upsample(finest, h, w)
-    _, depth = geometry.disp_to_depth(disparity, nets.objective_config.min_depth,
-                                      nets.objective_config.max_depth)
+    _, depth = geometry.disp_to_depth(
+        disparity, nets.objective_config.min_depth, nets.objective_config.max_depth
+    )
     return disparity, depth
 
 
@@ -277,6 +325,8 @@ def model_inputs(batch: dict, nets: Networks) -> dict:
     keys = [k for k in MODEL_INPUT_KEYS if k != "stereo_T" or nets.stereo]
     missing = [k for k in keys if k not in batch]
     if missing:
-        raise KeyError(f"batch lacks {missing}; it has {sorted(batch)}. Is data.frame_ids "
-                       f"{nets.frame_ids} consistent with the data source?")
+        raise KeyError(
+            f"batch lacks {missing}; it has {sorted(batch)}. Is data.frame_ids "
+            f"{nets.frame_ids} consistent with the data source?"
+        )
     return {k: np.asarray(batch[k], np.float32) for k in keys}

@@ -7,17 +7,19 @@ compiles at LLVM optimisation level 1 (``suite_env.FAST_COMPILE_FLAG``: why, and
 
 import os
 import pathlib
-
 import tempfile
 
-from suite_env import FAST_COMPILE_FLAG, pythonpath_with  # tests/ is on sys.path, as for every test module
+# tests/ is on sys.path, as for every test module.
+from suite_env import FAST_COMPILE_FLAG, pythonpath_with
 
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FAST_COMPILE_FLAG}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Several tests compile the same programs (e.g. train() run twice for the resume test, and the
 # subprocesses of the multi-process tests): a persistent compilation cache shared by the whole
 # session (and its subprocesses, which inherit the environment) compiles each of them once.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "fmdepth_jax_test_jit_cache"))
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "fmdepth_jax_test_jit_cache")
+)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
@@ -38,7 +40,10 @@ else:
     compile_probe = None
 
 SHARED_DATA = pathlib.Path(
-    os.environ.get("FMDEPTH_SHARED_DATA", pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
+    os.environ.get(
+        "FMDEPTH_SHARED_DATA",
+        pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data",
+    )
 ).resolve()
 
 
@@ -46,7 +51,9 @@ SHARED_DATA = pathlib.Path(
 def shared_data() -> pathlib.Path:
     """The folder of real KITTI samples (see ../shared/data/PROVENANCE.md); skips when absent."""
     if not SHARED_DATA.is_dir():
-        pytest.skip(f"real-data folder {SHARED_DATA} is absent (set FMDEPTH_SHARED_DATA to point at it)")
+        pytest.skip(
+            f"real-data folder {SHARED_DATA} is absent (set FMDEPTH_SHARED_DATA to point at it)"
+        )
     return SHARED_DATA
 
 
@@ -57,19 +64,32 @@ def shared_data() -> pathlib.Path:
 # (with the previous order the workers ended 171 s apart, test_reference_parity.py last).
 # test_failure_paths.py comes after test_training.py on the same worker, so that the tiny programs
 # its train.py runs load from the cache instead of being compiled beside test_training's set-up.
-LONG_FILES_FIRST = ("test_training.py",  # 455 s
-                    "test_refine.py",  # 438
-                    "test_failure_paths.py",  # 326
-                    "test_parallel.py",  # 149
-                    "test_video.py", "test_reference_parity.py", "test_convert.py",  # 128, 121, 85
-                    "test_export.py", "test_protocols.py", "test_weights.py",  # 77, 75, 68
-                    "test_fidelity_switches.py", "test_notebooks.py", "test_predict.py",  # 66, 55, 54
-                    "test_overfit_real.py", "test_recipe.py", "test_objective.py", "test_models.py")
+LONG_FILES_FIRST = (
+    "test_training.py",  # 455 s
+    "test_refine.py",  # 438
+    "test_failure_paths.py",  # 326
+    "test_parallel.py",  # 149
+    "test_video.py",
+    "test_reference_parity.py",
+    "test_convert.py",  # 128, 121, 85
+    "test_export.py",
+    "test_protocols.py",
+    "test_weights.py",  # 77, 75, 68
+    "test_fidelity_switches.py",
+    "test_notebooks.py",
+    "test_predict.py",  # 66, 55, 54
+    "test_overfit_real.py",
+    "test_recipe.py",
+    "test_objective.py",
+    "test_models.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONG_FILES_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+    items.sort(
+        key=lambda item: rank.get(item.path.name, len(rank))
+    )  # stable: the rest keep their order
 
 
 if compile_probe is not None:
@@ -85,8 +105,10 @@ if compile_probe is not None:
         yield
         after = compile_probe.snapshot()
         delta = {k: after[k] - before.get(k, 0.0) for k in after}
-        compile_probe.write_line(f"worker-{os.getpid()}.jsonl",
-                                 {"test": item.nodeid, "seconds": _phase_seconds.pop(item.nodeid, 0.0), **delta})
+        compile_probe.write_line(
+            f"worker-{os.getpid()}.jsonl",
+            {"test": item.nodeid, "seconds": _phase_seconds.pop(item.nodeid, 0.0), **delta},
+        )
 
     def pytest_sessionfinish(session, exitstatus):
         compile_probe.write_functions()

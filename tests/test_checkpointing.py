@@ -20,9 +20,17 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 def test_sigkill_during_save_leaves_previous_checkpoint(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO))
-    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "helpers" / "save_then_hang.py"),
-                             str(tmp_path / "ckpt")], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(REPO / "tests" / "helpers" / "save_then_hang.py"),
+            str(tmp_path / "ckpt"),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     # Kill the moment step 2's temporary folder appears: the writer then still has 512 MB to write
     # before the commit (a rename), so the kill lands mid-save even on an idle machine.
     partial, deadline = None, time.time() + 300

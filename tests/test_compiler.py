@@ -14,7 +14,10 @@ def _dot_and_reduce(a, b):
     return jnp.sum(jnp.tanh(a @ b), axis=-1)
 
 
-ARGS = (jnp.linspace(-1, 1, 256 * 128).reshape(256, 128), jnp.linspace(1, -1, 128 * 64).reshape(128, 64))
+ARGS = (
+    jnp.linspace(-1, 1, 256 * 128).reshape(256, 128),
+    jnp.linspace(1, -1, 128 * 64).reshape(128, 64),
+)
 
 
 def _uses_ynn(jitted) -> bool:
@@ -32,8 +35,9 @@ def test_library_jit_compiles_without_ynnpack():
 
 
 def test_same_values_as_jax_jit():
-    np.testing.assert_allclose(compiler.jit(_dot_and_reduce)(*ARGS), jax.jit(_dot_and_reduce)(*ARGS),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        compiler.jit(_dot_and_reduce)(*ARGS), jax.jit(_dot_and_reduce)(*ARGS), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_options_switches(monkeypatch):

@@ -17,14 +17,16 @@ CASES = [(6, 5, 1, 1), (6, 5, 1, 2), (3, 4, 3, 1), (128, 3, 3, 2), (3, 4, 7, 2)]
 
 
 def reference(x, w, stride, padding):
-    return lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=LAYOUT,
-                                    precision=lax.Precision.HIGHEST)
+    return lax.conv_general_dilated(
+        x, w, (stride, stride), padding, dimension_numbers=LAYOUT, precision=lax.Precision.HIGHEST
+    )
 
 
 def ours(x, w, stride, padding):
     dn = lax.conv_dimension_numbers(x.shape, w.shape, LAYOUT)
-    return conv.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=dn,
-                                     precision=lax.Precision.HIGHEST)
+    return conv.conv_general_dilated(
+        x, w, (stride, stride), padding, dimension_numbers=dn, precision=lax.Precision.HIGHEST
+    )
 
 
 def arrays(ci, co, k, batch=(), seed=0, hw=(9, 11)):
@@ -50,8 +52,9 @@ def scalar_loss(fn, stride, padding):
 @pytest.mark.parametrize("ci,co,k,stride", CASES)
 def test_forward_and_gradients_match_lax(ci, co, k, stride):
     x, w = arrays(ci, co, k)
-    np.testing.assert_allclose(ours(x, w, stride, pads(k)), reference(x, w, stride, pads(k)),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        ours(x, w, stride, pads(k)), reference(x, w, stride, pads(k)), rtol=1e-5, atol=1e-5
+    )
     got = jax.jit(jax.grad(scalar_loss(ours, stride, pads(k)), (0, 1)))(x, w)
     want = jax.grad(scalar_loss(reference, stride, pads(k)), (0, 1))(x, w)
     for g, r, name in zip(got, want, ("input", "kernel")):
@@ -63,7 +66,9 @@ def test_forward_and_gradients_match_lax(ci, co, k, stride):
 @pytest.mark.parametrize("k", [1, 3])
 def test_padding_forms(padding, k):
     x, w = arrays(4, 3, k)
-    np.testing.assert_allclose(ours(x, w, 2, padding), reference(x, w, 2, padding), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        ours(x, w, 2, padding), reference(x, w, 2, padding), rtol=1e-5, atol=1e-5
+    )
 
 
 @pytest.mark.parametrize("ci,co,k,stride", [CASES[1], CASES[2], CASES[3]])
@@ -86,7 +91,9 @@ def test_gradient_of_vmapped_shared_kernel_sums_over_samples():
     xs, w = arrays(3, 4, 3, batch=(3,), seed=2)
     w = w[0]
     f = lambda fn: lambda w: jnp.sum(jnp.sin(jax.vmap(lambda x: fn(x, w, 1, pads(3)))(xs)))
-    want = sum(jax.grad(lambda w: jnp.sum(jnp.sin(reference(xs[i], w, 1, pads(3)))))(w) for i in range(3))
+    want = sum(
+        jax.grad(lambda w: jnp.sum(jnp.sin(reference(xs[i], w, 1, pads(3)))))(w) for i in range(3)
+    )
     assert rel(jax.jit(jax.grad(f(ours)))(w), want) < 1e-5
 
 
@@ -97,6 +104,7 @@ def test_vmap_over_kernels_inside_scan():
     def steps(fn, x, w):
         def body(w, _):
             return w - 0.1 * jax.grad(lambda w: scalar_loss(fn, 1, pads(3))(x, w))(w), None
+
         return lax.scan(body, w, None, length=3)[0]
 
     got = jax.jit(jax.vmap(lambda x, w: steps(ours, x, w)))(xs, ws)
@@ -140,17 +148,31 @@ def test_per_sample_1x1_kernels_lower_to_separate_matmuls_on_cpu():
 def test_unsupported_arguments_fall_back_to_lax():
     x, w = arrays(4, 6, 3)
     dn = lax.conv_dimension_numbers(x.shape, w.shape, LAYOUT)
-    dilated = conv.conv_general_dilated(x, w, (1, 1), "SAME", rhs_dilation=(2, 2), dimension_numbers=dn)
-    np.testing.assert_allclose(dilated, lax.conv_general_dilated(x, w, (1, 1), "SAME", rhs_dilation=(2, 2),
-                                                                 dimension_numbers=dn), rtol=1e-6)
+    dilated = conv.conv_general_dilated(
+        x, w, (1, 1), "SAME", rhs_dilation=(2, 2), dimension_numbers=dn
+    )
+    np.testing.assert_allclose(
+        dilated,
+        lax.conv_general_dilated(x, w, (1, 1), "SAME", rhs_dilation=(2, 2), dimension_numbers=dn),
+        rtol=1e-6,
+    )
     grouped_w = w[:, :, :2]
-    grouped = conv.conv_general_dilated(x, grouped_w, (1, 1), "SAME", dimension_numbers=dn,
-                                        feature_group_count=2)
-    np.testing.assert_allclose(grouped, lax.conv_general_dilated(x, grouped_w, (1, 1), "SAME",
-                                                                 dimension_numbers=dn,
-                                                                 feature_group_count=2), rtol=1e-6)
-    nchw = conv.conv_general_dilated(jnp.moveaxis(x, -1, 1), jnp.transpose(w, (3, 2, 0, 1)), (1, 1), "SAME")
-    np.testing.assert_allclose(jnp.moveaxis(nchw, 1, -1), reference(x, w, 1, "SAME"), rtol=1e-5, atol=1e-5)
+    grouped = conv.conv_general_dilated(
+        x, grouped_w, (1, 1), "SAME", dimension_numbers=dn, feature_group_count=2
+    )
+    np.testing.assert_allclose(
+        grouped,
+        lax.conv_general_dilated(
+            x, grouped_w, (1, 1), "SAME", dimension_numbers=dn, feature_group_count=2
+        ),
+        rtol=1e-6,
+    )
+    nchw = conv.conv_general_dilated(
+        jnp.moveaxis(x, -1, 1), jnp.transpose(w, (3, 2, 0, 1)), (1, 1), "SAME"
+    )
+    np.testing.assert_allclose(
+        jnp.moveaxis(nchw, 1, -1), reference(x, w, 1, "SAME"), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_forward_mode_needs_the_xla_switch():
@@ -160,9 +182,13 @@ def test_forward_mode_needs_the_xla_switch():
         jax.jvp(f, (x,), (jnp.ones_like(x),))
     with conv.xla_convolutions():
         _, tangent = jax.jvp(f, (x,), (jnp.ones_like(x),))
-    np.testing.assert_allclose(tangent, reference(jnp.ones_like(x), w, 1, pads(3)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        tangent, reference(jnp.ones_like(x), w, 1, pads(3)), rtol=1e-5, atol=1e-5
+    )
     # fresh functions: a trace is cached per function, so it keeps the implementation it was traced with
-    assert "custom_vjp" in str(jax.make_jaxpr(lambda x: ours(x, w, 1, pads(3)))(x))  # switch restored
+    assert "custom_vjp" in str(
+        jax.make_jaxpr(lambda x: ours(x, w, 1, pads(3)))(x)
+    )  # switch restored
     with conv.xla_convolutions():
         assert "custom_vjp" not in str(jax.make_jaxpr(lambda x: ours(x, w, 1, pads(3)))(x))
 
@@ -170,7 +196,14 @@ def test_forward_mode_needs_the_xla_switch():
 def test_flax_conv_with_our_function_equals_flax_default():
     x, _ = arrays(5, 1, 1)
     plain = nn.Conv(7, (3, 3), strides=(2, 2), padding=[(1, 1), (1, 1)])
-    fast = nn.Conv(7, (3, 3), strides=(2, 2), padding=[(1, 1), (1, 1)],
-                   conv_general_dilated=conv.conv_general_dilated)
+    fast = nn.Conv(
+        7,
+        (3, 3),
+        strides=(2, 2),
+        padding=[(1, 1), (1, 1)],
+        conv_general_dilated=conv.conv_general_dilated,
+    )
     variables = plain.init(jax.random.PRNGKey(0), x)
-    np.testing.assert_allclose(fast.apply(variables, x), plain.apply(variables, x), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        fast.apply(variables, x), plain.apply(variables, x), rtol=1e-5, atol=1e-5
+    )

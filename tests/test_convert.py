@@ -25,11 +25,10 @@ import pathlib
 import subprocess
 import sys
 
+import flax.linen as nn
+import jax
 import numpy as np
 import pytest
-
-import jax
-import flax.linen as nn
 
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet, ResNetEncoder
 from fmdepth_jax.weights import convert as C
@@ -57,8 +56,12 @@ def assert_close(actual, expected, what, rtol=RTOL):
     """rtol 1e-4 with an absolute floor of 1e-5 of the largest |expected| (for values near 0)."""
     actual = np.asarray(actual, np.float64)
     expected = np.asarray(expected, np.float64)
-    assert actual.shape == expected.shape, f"{what}: shape {actual.shape} vs reference {expected.shape}"
-    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=1e-5 * np.abs(expected).max(), err_msg=what)
+    assert actual.shape == expected.shape, (
+        f"{what}: shape {actual.shape} vs reference {expected.shape}"
+    )
+    np.testing.assert_allclose(
+        actual, expected, rtol=rtol, atol=1e-5 * np.abs(expected).max(), err_msg=what
+    )
 
 
 def assert_trees_close(actual, expected, what, rtol=RTOL):
@@ -86,6 +89,7 @@ def flax_apply(model, variables, x, *, train, method=None):
     (outputs, updated batch_stats) with dropout disabled."""
     key = (repr(model), train, getattr(method, "__name__", None))
     if key not in _JITTED:
+
         def f(v, x):
             if not train:
                 return model.apply(v, x, train=False, method=method)
@@ -156,7 +160,10 @@ def _calibration(mod):
     import torch
 
     g = torch.Generator().manual_seed(7)
-    outs = [mod.depth(torch.rand(B, 3, H, W, generator=g)), mod.pose(torch.rand(B, 6, H, W, generator=g))]
+    outs = [
+        mod.depth(torch.rand(B, 3, H, W, generator=g)),
+        mod.pose(torch.rand(B, 6, H, W, generator=g)),
+    ]
     if hasattr(mod, "extractor"):
         outs.append(mod.extractor(torch.rand(B, 3, H, W, generator=g)))
     return outs
@@ -173,8 +180,11 @@ def featdepth18(R):
 @pytest.fixture(scope="module")
 def featdepth18_vars(featdepth18):
     """Converted through a DataParallel-style mmcv checkpoint dict (state_dict container, module. prefix)."""
-    ckpt = {"meta": {"epoch": 3, "config": "cfg_kitti_fm"}, "optimizer": {"state": {}},
-            "state_dict": {"module." + k: v for k, v in featdepth18.state_dict().items()}}
+    ckpt = {
+        "meta": {"epoch": 3, "config": "cfg_kitti_fm"},
+        "optimizer": {"state": {}},
+        "state_dict": {"module." + k: v for k, v in featdepth18.state_dict().items()},
+    }
     return C.featdepth_checkpoint_to_flax(C.unwrap_state_dict(ckpt))
 
 
@@ -189,35 +199,50 @@ def autoencoder18(R):
 # parity: FeatDepth depth net
 
 
-def test_featdepth_depthnet_matches_reference_in_eval_mode(R, featdepth18, featdepth18_vars, images):
+def test_featdepth_depthnet_matches_reference_in_eval_mode(
+    R, featdepth18, featdepth18_vars, images
+):
     import torch
 
     with torch.no_grad():
         ref = [R.to_nhwc(d) for d in featdepth18.depth(R.to_nchw(images))]
     model = DepthNet(num_layers=18, decoder="featdepth")
     out = flax_apply(model, featdepth18_vars["depth"], images, train=False)
-    assert [o.shape for o in out] == [(B, H // 2, W // 2, 1), (B, H // 4, W // 4, 1),
-                                      (B, H // 8, W // 8, 1), (B, H // 16, W // 16, 1)]
+    assert [o.shape for o in out] == [
+        (B, H // 2, W // 2, 1),
+        (B, H // 4, W // 4, 1),
+        (B, H // 8, W // 8, 1),
+        (B, H // 16, W // 16, 1),
+    ]
     for s, (o, r) in enumerate(zip(out, ref)):
-        assert r.std() > 1e-4, f"scale {s}: reference output is constant, the comparison would prove nothing"
+        assert r.std() > 1e-4, (
+            f"scale {s}: reference output is constant, the comparison would prove nothing"
+        )
         assert_close(o, r, f"disparity scale {s}")
 
     # The comparison is sensitive: the same weights with each 3x3 kernel's spatial axes swapped
     # (a plausible layout bug) miss the reference by far more than the tolerance.
     wrong = jax.tree_util.tree_map(
-        lambda a: np.swapaxes(a, 0, 1) if a.ndim == 4 and a.shape[0] == 3 else a, featdepth18_vars["depth"])
+        lambda a: np.swapaxes(a, 0, 1) if a.ndim == 4 and a.shape[0] == 3 else a,
+        featdepth18_vars["depth"],
+    )
     bad = flax_apply(model, wrong, images, train=False)
     assert max(np.abs(b - r).max() / np.abs(r).max() for b, r in zip(bad, ref)) > 100 * RTOL
 
 
-def test_featdepth_depthnet_matches_reference_in_train_mode(R, featdepth18, featdepth18_vars, images):
+def test_featdepth_depthnet_matches_reference_in_train_mode(
+    R, featdepth18, featdepth18_vars, images
+):
     ref, new_sd, counts = torch_train_run(R, featdepth18, lambda m: m.depth(R.to_nchw(images)))
-    out, new_stats = flax_apply(DepthNet(num_layers=18), featdepth18_vars["depth"], images, train=True)
+    out, new_stats = flax_apply(
+        DepthNet(num_layers=18), featdepth18_vars["depth"], images, train=True
+    )
     for s, (o, r) in enumerate(zip(out, ref)):
         assert_close(o, R.to_nhwc(r), f"train-mode disparity scale {s}")
-    assert len([k for k in counts if k.startswith("DepthEncoder.")]) == 20  # every BN of the ResNet-18 ran
-    expected = C.featdepth_checkpoint_to_flax(
-        torch_running_stats(new_sd))["depth"]["batch_stats"]
+    assert (
+        len([k for k in counts if k.startswith("DepthEncoder.")]) == 20
+    )  # every BN of the ResNet-18 ran
+    expected = C.featdepth_checkpoint_to_flax(torch_running_stats(new_sd))["depth"]["batch_stats"]
     assert_trees_close(new_stats, expected, "updated batch_stats")
     # ... and the statistics did move (the check above is not comparing the old values).
     old = flat(featdepth18_vars["depth"]["batch_stats"])
@@ -240,18 +265,24 @@ def test_pose_net_matches_reference_in_eval_and_train_mode(R, featdepth18, featd
     out, new_stats = flax_apply(model, featdepth18_vars["pose"], pairs, train=True)
     for name, o, r in zip(("axis_angle", "translation"), out, ref):
         assert_close(o, r.numpy(), f"train {name}")
-    expected = C.featdepth_checkpoint_to_flax(
-        torch_running_stats(new_sd))["pose"]["batch_stats"]
+    expected = C.featdepth_checkpoint_to_flax(torch_running_stats(new_sd))["pose"]["batch_stats"]
     assert_trees_close(new_stats, expected, "pose updated batch_stats")
 
 
-def test_extractor_gives_the_reference_feature_metric_features(R, featdepth18, featdepth18_vars, images):
+def test_extractor_gives_the_reference_feature_metric_features(
+    R, featdepth18, featdepth18_vars, images
+):
     import torch
 
     with torch.no_grad():
         ref = R.to_nhwc(featdepth18.extractor(R.to_nchw(images))[0])
-    phi = flax_apply(FeatureNet(num_layers=18), featdepth18_vars["extractor"], images, train=False,
-                     method=FeatureNet.features)
+    phi = flax_apply(
+        FeatureNet(num_layers=18),
+        featdepth18_vars["extractor"],
+        images,
+        train=False,
+        method=FeatureNet.features,
+    )
     assert phi.shape == (B, H // 2, W // 2, 64)
     assert_close(phi, ref, "phi = relu(bn1(conv1(x)))")
 
@@ -284,8 +315,7 @@ def test_monodepth2_decoder_matches_reference_in_train_mode(R, monodepth2_18, im
     out, new_stats = flax_apply(model, variables["depth"], images, train=True)
     for s, (o, r) in enumerate(zip(out, ref)):
         assert_close(o, R.to_nhwc(r), f"train-mode monodepth2 disparity scale {s}")
-    expected = C.featdepth_checkpoint_to_flax(
-        torch_running_stats(new_sd))["depth"]["batch_stats"]
+    expected = C.featdepth_checkpoint_to_flax(torch_running_stats(new_sd))["depth"]["batch_stats"]
     assert_trees_close(new_stats, expected, "monodepth2 updated batch_stats")
 
 
@@ -310,7 +340,9 @@ def test_feature_net_matches_reference_autoencoder_in_eval_mode(R, autoencoder18
     variables = C.autoencoder_checkpoint_to_flax(C.unwrap_state_dict(ckpt))
     with torch.no_grad():
         ref = autoencoder18(R.to_nchw(images))
-    _check_autoencoder(R, flax_apply(FeatureNet(num_layers=18), variables, images, train=False), ref)
+    _check_autoencoder(
+        R, flax_apply(FeatureNet(num_layers=18), variables, images, train=False), ref
+    )
 
 
 def test_feature_net_matches_reference_autoencoder_in_train_mode(R, autoencoder18, images):
@@ -318,8 +350,7 @@ def test_feature_net_matches_reference_autoencoder_in_train_mode(R, autoencoder1
     ref, new_sd, counts = torch_train_run(R, autoencoder18, lambda m: m(R.to_nchw(images)))
     out, new_stats = flax_apply(FeatureNet(num_layers=18), variables, images, train=True)
     _check_autoencoder(R, out, ref)
-    expected = C.autoencoder_checkpoint_to_flax(
-        torch_running_stats(new_sd))["batch_stats"]
+    expected = C.autoencoder_checkpoint_to_flax(torch_running_stats(new_sd))["batch_stats"]
     assert_trees_close(new_stats, expected, "auto-encoder updated batch_stats")
 
 
@@ -331,7 +362,9 @@ def test_joint_checkpoint_also_yields_the_feature_net(R, featdepth18, autoencode
         del sd[k]
     out = C.featdepth_checkpoint_to_flax(sd)
     assert set(out) == {"depth", "pose", "feature"}
-    assert_trees_close(out["feature"], C.autoencoder_checkpoint_to_flax(autoencoder18.state_dict()), "feature")
+    assert_trees_close(
+        out["feature"], C.autoencoder_checkpoint_to_flax(autoencoder18.state_dict()), "feature"
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -356,8 +389,7 @@ def test_resnet50_featdepth_depthnet_matches_reference_eval_and_train(R, images)
     out, new_stats = flax_apply(model, variables, images, train=True)
     for s, (o, r) in enumerate(zip(out, ref)):
         assert_close(o, R.to_nhwc(r), f"train-mode ResNet-50 disparity scale {s}")
-    expected = C.featdepth_checkpoint_to_flax(
-        torch_running_stats(new_sd))["depth"]["batch_stats"]
+    expected = C.featdepth_checkpoint_to_flax(torch_running_stats(new_sd))["depth"]["batch_stats"]
     # 3e-4: the batch variance is E[x^2] - mean^2 in float32 (flax's formula), whose relative error
     # grows as mean^2 / variance, large for a few of layer4's 2048 channels; the biased update that
     # this guards against is 1/7 off there in the batch's share (8 values per channel)
@@ -380,7 +412,9 @@ def _torch_resnet_features(resnet, x):
 def imagenet18(R):
     """A torchvision-layout ResNet-18 (with fc) standing in for the ImageNet weights."""
     resnet = R.ResNet(18).eval()
-    R.randomize_batchnorm_(resnet, lambda m: _torch_resnet_features(m, R.torch.rand(B, 3, H, W)), seed=8)
+    R.randomize_batchnorm_(
+        resnet, lambda m: _torch_resnet_features(m, R.torch.rand(B, 3, H, W)), seed=8
+    )
     return resnet
 
 
@@ -409,8 +443,12 @@ def test_pose_conv1_is_the_imagenet_kernel_tiled_and_halved(R, imagenet18, image
     # Behaviour: the same image twice gives the ImageNet network's features.
     with torch.no_grad():
         ref = _torch_resnet_features(imagenet18, R.to_nchw(images))
-    out = flax_apply(ResNetEncoder(18, num_input_images=2), variables,
-                     np.concatenate([images, images], axis=-1), train=False)
+    out = flax_apply(
+        ResNetEncoder(18, num_input_images=2),
+        variables,
+        np.concatenate([images, images], axis=-1),
+        train=False,
+    )
     for i, (o, r) in enumerate(zip(out, ref)):
         assert_close(o, R.to_nhwc(r), f"pair-of-identical-images feature f{i}")
 
@@ -454,7 +492,9 @@ def test_unexpected_key_raises_unless_ignored(featdepth18, caplog):
     with pytest.raises(C.ConversionError) as e:
         C.featdepth_checkpoint_to_flax(sd)
     msg = str(e.value)
-    assert "unexpected keys (2;" in msg and "DepthDecoder.extra_head.conv.weight (1, 256, 3, 3)" in msg
+    assert (
+        "unexpected keys (2;" in msg and "DepthDecoder.extra_head.conv.weight (1, 256, 3, 3)" in msg
+    )
     assert "layer9.0.bn1.num_batches_tracked" in msg  # a counter of no loaded BatchNorm is an extra
     assert "ignore_extras" in msg
     with caplog.at_level(logging.WARNING, logger=C.__name__):
@@ -466,7 +506,9 @@ def test_unexpected_key_raises_unless_ignored(featdepth18, caplog):
 def test_unknown_top_level_module_raises(featdepth18):
     sd = _sd18(featdepth18)
     sd["Discriminator.conv.weight"] = np.zeros((2, 2, 1, 1), np.float32)
-    with pytest.raises(C.ConversionError, match=r"outside the known FeatDepth modules: Discriminator\.conv\.weight"):
+    with pytest.raises(
+        C.ConversionError, match=r"outside the known FeatDepth modules: Discriminator\.conv\.weight"
+    ):
         C.featdepth_checkpoint_to_flax(sd)
 
 
@@ -480,9 +522,14 @@ def test_misshaped_key_reports_expected_and_actual_shape(featdepth18):
     assert "DepthDecoder.iconv3.conv.weight: expected torch shape (256, 513, 3, 3)" in msg
     assert "got (256, 257, 3, 3)" in msg
     # The pose net is converted after the depth net: fix the depth error and the pose one shows.
-    sd["DepthDecoder.iconv3.conv.weight"] = featdepth18.state_dict()["DepthDecoder.iconv3.conv.weight"].numpy()
-    with pytest.raises(C.ConversionError, match=r"PoseEncoder\.encoder\.bn1\.running_var: expected torch shape "
-                                                r"\(64,\).*got \(32,\)"):
+    sd["DepthDecoder.iconv3.conv.weight"] = featdepth18.state_dict()[
+        "DepthDecoder.iconv3.conv.weight"
+    ].numpy()
+    with pytest.raises(
+        C.ConversionError,
+        match=r"PoseEncoder\.encoder\.bn1\.running_var: expected torch shape "
+        r"\(64,\).*got \(32,\)",
+    ):
         C.featdepth_checkpoint_to_flax(sd)
 
 
@@ -492,7 +539,9 @@ def test_other_architecture_is_recognised_and_named(R, imagenet18, featdepth18):
     msg = str(e.value)
     assert "ResNet-18" in msg and "basic blocks 2-2-2-2" in msg and "ResNet-50 was expected" in msg
     assert "num_layers=18" in msg
-    with pytest.raises(C.ConversionError, match=r"DepthEncoder looks like ResNet-18 .* ResNet-50 was expected"):
+    with pytest.raises(
+        C.ConversionError, match=r"DepthEncoder looks like ResNet-18 .* ResNet-50 was expected"
+    ):
         C.featdepth_checkpoint_to_flax(featdepth18.state_dict(), depth_num_layers=50)
     r34 = R.ResNet(34)
     with pytest.raises(C.ConversionError, match=r"ResNet-34 \(basic blocks 3-4-6-3"):
@@ -500,11 +549,18 @@ def test_other_architecture_is_recognised_and_named(R, imagenet18, featdepth18):
     # The generic loader, given a template of another depth, says so too (besides listing the keys).
     template = C.encoder_template(50)
     mapping = C.mapping_for(template, {"": ("", C.resnet_module_name)})
-    with pytest.raises(C.ConversionError, match=r"looks like ResNet-18 \(basic .*the model has ResNet-50 "
-                                                r"\(bottleneck blocks 3-4-6-3"):
+    with pytest.raises(
+        C.ConversionError,
+        match=r"looks like ResNet-18 \(basic .*the model has ResNet-50 "
+        r"\(bottleneck blocks 3-4-6-3",
+    ):
         C.load_into(template, numpy_sd(imagenet18), mapping, drop=lambda k: k.startswith("fc."))
     bottleneck50 = C.resnet_layout(R.ResNet(50).state_dict())
-    assert (bottleneck50.num_layers, bottleneck50.block, bottleneck50.stage_sizes) == (50, "bottleneck", (3, 4, 6, 3))
+    assert (bottleneck50.num_layers, bottleneck50.block, bottleneck50.stage_sizes) == (
+        50,
+        "bottleneck",
+        (3, 4, 6, 3),
+    )
 
 
 def test_checkpoint_kinds_are_told_apart(featdepth18, autoencoder18, imagenet18):
@@ -521,9 +577,13 @@ def test_checkpoint_kinds_are_told_apart(featdepth18, autoencoder18, imagenet18)
 
 def test_torch_model_with_six_channel_conv1_is_used_as_is(R):
     enc = R.ResnetEncoder(18, num_input_images=2)
-    variables = C.torchvision_resnet_to_flax(enc.state_dict(), num_input_images=2, prefix="encoder.")
-    np.testing.assert_array_equal(variables["params"]["conv1"]["kernel"],
-                                  enc.encoder.conv1.weight.detach().numpy().transpose(2, 3, 1, 0))
+    variables = C.torchvision_resnet_to_flax(
+        enc.state_dict(), num_input_images=2, prefix="encoder."
+    )
+    np.testing.assert_array_equal(
+        variables["params"]["conv1"]["kernel"],
+        enc.encoder.conv1.weight.detach().numpy().transpose(2, 3, 1, 0),
+    )
     with pytest.raises(C.ConversionError, match="conv1 takes 6 input channels, expected 3 or 9"):
         C.torchvision_resnet_to_flax(enc.state_dict(), num_input_images=3)
 
@@ -567,7 +627,9 @@ def test_torch_free_formats_round_trip(tmp_path, suffix):
     assert p["layer3_1"]["conv2"]["kernel"][2, 0, 11, 3] == w[3, 11, 2, 0]
     np.testing.assert_array_equal(p["layer1_1"]["bn2"]["scale"], sd["layer1.1.bn2.weight"])
     np.testing.assert_array_equal(p["layer1_1"]["bn2"]["bias"], sd["layer1.1.bn2.bias"])
-    np.testing.assert_array_equal(s["layer4_0"]["downsample_1"]["mean"], sd["layer4.0.downsample.1.running_mean"])
+    np.testing.assert_array_equal(
+        s["layer4_0"]["downsample_1"]["mean"], sd["layer4.0.downsample.1.running_mean"]
+    )
     np.testing.assert_array_equal(s["bn1"]["var"], sd["bn1.running_var"])
     assert "fc" not in p
 
@@ -584,7 +646,9 @@ def test_pth_without_torch_says_what_to_do(tmp_path, monkeypatch):
     path = tmp_path / "model.pth"
     path.write_bytes(b"not read")
     monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` now raises ImportError
-    with pytest.raises(C.ConversionError, match=r"needs torch.*pip install torch.*\.safetensors or \.npz"):
+    with pytest.raises(
+        C.ConversionError, match=r"needs torch.*pip install torch.*\.safetensors or \.npz"
+    ):
         C.read_state_dict(path)
 
 
@@ -602,7 +666,9 @@ def test_pth_with_arbitrary_objects_is_refused(R, tmp_path):
 
 
 def test_unwrap_handles_containers_prefixes_and_non_tensors():
-    sd = C.unwrap_state_dict({"model": {"module.a.weight": np.ones(2), "height": 192, "use_stereo": False}})
+    sd = C.unwrap_state_dict(
+        {"model": {"module.a.weight": np.ones(2), "height": 192, "use_stereo": False}}
+    )
     assert list(sd) == ["a.weight"]
     with pytest.raises(C.ConversionError, match="no tensors found"):
         C.unwrap_state_dict({"state_dict": {"epoch": 1}})
@@ -618,9 +684,16 @@ def test_cli_round_trip_featdepth_pth(R, featdepth18, featdepth18_vars, tmp_path
     src = tmp_path / "epoch_40.pth"
     torch.save({"meta": {"epoch": 40, "iter": 1000}, "state_dict": featdepth18.state_dict()}, src)
     dst = tmp_path / "featdepth.msgpack"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.run([sys.executable, "-m", "fmdepth_jax.weights.convert", str(src), str(dst)],
-                          capture_output=True, text=True, env=env, timeout=300)
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "fmdepth_jax.weights.convert", str(src), str(dst)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     loaded, meta = C.load_variables(dst, with_meta=True)
     assert meta["kind"] == "featdepth" and meta["source"] == "epoch_40.pth"
@@ -629,8 +702,11 @@ def test_cli_round_trip_featdepth_pth(R, featdepth18, featdepth18_vars, tmp_path
     for path in fe:
         np.testing.assert_array_equal(fl[path], fe[path], err_msg="/".join(path))
     # Summary: parameter counts as torch counts them (without the unused fc).
-    n_depth = sum(p.numel() for n, p in featdepth18.named_parameters()
-                  if n.startswith(("DepthEncoder.", "DepthDecoder.")) and ".fc." not in n)
+    n_depth = sum(
+        p.numel()
+        for n, p in featdepth18.named_parameters()
+        if n.startswith(("DepthEncoder.", "DepthDecoder.")) and ".fc." not in n
+    )
     assert f"depth: 144 tensors, {n_depth:,} params" in proc.stdout
 
 
@@ -641,8 +717,11 @@ def test_cli_torchvision_safetensors_for_a_pose_encoder(tmp_path, capsys):
     dst = tmp_path / "pose_encoder.msgpack"
     assert C.main([str(src), str(dst), "--kind=torchvision", "--num_input_images=2"]) == 0
     variables = C.load_variables(dst)
-    np.testing.assert_allclose(variables["params"]["conv1"]["kernel"][:, :, 4, :],
-                               sd["conv1.weight"][:, 1].transpose(1, 2, 0) / 2, rtol=1e-7)
+    np.testing.assert_allclose(
+        variables["params"]["conv1"]["kernel"][:, :, 4, :],
+        sd["conv1.weight"][:, 1].transpose(1, 2, 0) / 2,
+        rtol=1e-7,
+    )
     assert "variables: 100 tensors, 11,185,920 params" in capsys.readouterr().out
     assert C.main([str(src), str(dst), "--kind=torchvision", "--num_layers=50"]) == 2
     assert "ResNet-50 was expected" in capsys.readouterr().err
@@ -663,7 +742,10 @@ def test_cli_monodepth2_release_pair(R, monodepth2_18, tmp_path, capsys):
 
     ref_model, variables = monodepth2_18
     enc, dec = tmp_path / "encoder.pth", tmp_path / "depth.pth"
-    torch.save({**ref_model.DepthEncoder.state_dict(), "height": 192, "width": 640, "use_stereo": False}, enc)
+    torch.save(
+        {**ref_model.DepthEncoder.state_dict(), "height": 192, "width": 640, "use_stereo": False},
+        enc,
+    )
     torch.save(ref_model.DepthDecoder.state_dict(), dec)
     dst = tmp_path / "md2.msgpack"
     assert C.main([str(enc), str(dst), f"--depth_decoder={dec}"]) == 0

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fmdepth_jax.evaluation import (
+    depth,
     depth_metrics,
     disparity_to_depth,
     evaluate_depth,
@@ -13,7 +14,6 @@ from fmdepth_jax.evaluation import (
     garg_crop_mask,
     resize_disparity_to_gt,
 )
-from fmdepth_jax.evaluation import depth
 
 # A 2x3 pair, crop=None, no scaling. The pixel with gt = 0 is invalid; the 5 valid pixels are
 #   gt  pred  |g-p|/g   (g-p)^2/g  (g-p)^2  max(g/p, p/g)
@@ -28,9 +28,13 @@ from fmdepth_jax.evaluation import depth
 HAND_GT = np.array([[1.0, 2.0, 4.0], [8.0, 10.0, 0.0]], np.float32)
 HAND_PRED = np.array([[1.0, 3.0, 2.0], [8.0, 18.0, 5.0]], np.float32)
 HAND_EXPECTED = {
-    "abs_rel": 0.36, "sq_rel": 1.58, "rmse": math.sqrt(69 / 5),
+    "abs_rel": 0.36,
+    "sq_rel": 1.58,
+    "rmse": math.sqrt(69 / 5),
     "rmse_log": math.sqrt((math.log(2 / 3) ** 2 + math.log(2) ** 2 + math.log(10 / 18) ** 2) / 5),
-    "a1": 0.4, "a2": 0.6, "a3": 0.8,
+    "a1": 0.4,
+    "a2": 0.6,
+    "a3": 0.8,
 }
 
 
@@ -98,7 +102,7 @@ def test_predictions_are_clamped_after_scaling():
     # Clamped to 80 and 1e-3: |40-80|/40 = 1, |1-0.001|/1 = 0.999 -> mean 0.9995.
     assert m["abs_rel"] == pytest.approx((1.0 + 0.999) / 2, rel=1e-6)
     # rmse: sqrt((40^2 + 0.999^2) / 2)
-    assert m["rmse"] == pytest.approx(math.sqrt((40.0 ** 2 + 0.999 ** 2) / 2), rel=1e-6)
+    assert m["rmse"] == pytest.approx(math.sqrt((40.0**2 + 0.999**2) / 2), rel=1e-6)
     custom = depth_metrics(gt, pred, median_scaling=False, crop=None, max_depth=50.0)
     assert custom["abs_rel"] == pytest.approx((10.0 / 40.0 + 0.999) / 2, rel=1e-6)
 
@@ -111,7 +115,9 @@ def test_min_max_depth_filtering_is_strict():
     assert m["num_valid"] == 2
     assert m["abs_rel"] == pytest.approx(0.0, abs=1e-12)
     assert m["a1"] == 1.0
-    narrow = depth_metrics(gt, pred, median_scaling=False, crop=None, min_depth=10.0, max_depth=50.0)
+    narrow = depth_metrics(
+        gt, pred, median_scaling=False, crop=None, min_depth=10.0, max_depth=50.0
+    )
     assert narrow["num_valid"] == 1
 
 
@@ -194,11 +200,20 @@ def test_evaluate_depth_from_disparities():
 
 
 def test_format_depth_table_layout():
-    table = format_depth_table({
-        "FeatDepth M": {"abs_rel": 0.104, "sq_rel": 0.729, "rmse": 4.481, "rmse_log": 0.179,
-                        "a1": 0.893, "a2": 0.965, "a3": 0.984},
-        "ours": HAND_EXPECTED,
-    })
+    table = format_depth_table(
+        {
+            "FeatDepth M": {
+                "abs_rel": 0.104,
+                "sq_rel": 0.729,
+                "rmse": 4.481,
+                "rmse_log": 0.179,
+                "a1": 0.893,
+                "a2": 0.965,
+                "a3": 0.984,
+            },
+            "ours": HAND_EXPECTED,
+        }
+    )
     lines = table.splitlines()
     assert lines[0] == "| setting | abs_rel | sq_rel | rmse | rmse_log | δ1 | δ2 | δ3 |"
     assert lines[1] == "|---|---|---|---|---|---|---|---|"
@@ -211,19 +226,31 @@ def test_format_depth_table_layout():
 
 def test_comparison_sentence_states_the_ratios_and_the_verdict():
     row = lambda a, d: {"abs_rel": a, "a1": d}
-    settings = {"model (median scaling)": row(0.13, 0.82), "constant depth (median scaling)": row(0.52, 0.33),
-                "layout prior (median scaling)": row(0.20, 0.74)}
+    settings = {
+        "model (median scaling)": row(0.13, 0.82),
+        "constant depth (median scaling)": row(0.52, 0.33),
+        "layout prior (median scaling)": row(0.20, 0.74),
+    }
     s = depth.comparison_sentence(settings)
     # 0.13 / 0.52 = 0.25, 0.13 / 0.20 = 0.65
-    assert s == ("abs_rel 0.130: 0.25x the constant map's, 0.65x the layout prior's; δ1 0.820 against "
-                 "0.740 for the layout prior: better than both in abs_rel and δ1.")
+    assert s == (
+        "abs_rel 0.130: 0.25x the constant map's, 0.65x the layout prior's; δ1 0.820 against "
+        "0.740 for the layout prior: better than both in abs_rel and δ1."
+    )
     settings["model (median scaling)"] = row(0.18, 0.70)  # better abs_rel than the prior, worse δ1
-    assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")
+    assert depth.comparison_sentence(settings).endswith(
+        "better than the constant map in abs_rel and δ1."
+    )
     assert depth.comparison_sentence({"other": row(1, 1)}) is None
     settings["model, textureless pixels"] = row(0.171, 0.72)
-    assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")
+    assert depth.comparison_sentence(settings).endswith(
+        "better than the constant map in abs_rel and δ1."
+    )
     settings["layout prior, textureless pixels"] = row(0.2049, 0.70)
     assert depth.comparison_sentence(settings).endswith(
-        "in abs_rel and δ1; textureless pixels: abs_rel 0.171 against 0.205 for the layout prior.")
+        "in abs_rel and δ1; textureless pixels: abs_rel 0.171 against 0.205 for the layout prior."
+    )
     del settings["model, textureless pixels"]  # the prior's row alone adds nothing
-    assert depth.comparison_sentence(settings).endswith("better than the constant map in abs_rel and δ1.")
+    assert depth.comparison_sentence(settings).endswith(
+        "better than the constant map in abs_rel and δ1."
+    )

@@ -21,13 +21,12 @@ import jax
 import numpy as np
 import pytest
 
-from fmdepth_jax.train import checkpointing
-from fmdepth_jax.runtime import errors
+import tiny
 from fmdepth_jax import system
 from fmdepth_jax.deploy import export as E
+from fmdepth_jax.runtime import errors
+from fmdepth_jax.train import checkpointing
 from fmdepth_jax.weights import convert
-
-import tiny
 from suite_env import subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -46,7 +45,9 @@ def _random_variables(config, seed: int = 0):
     def draw(path, leaf):
         name = jax.tree_util.keystr(path)
         if "kernel" in name:
-            return (rs.standard_normal(leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))).astype(leaf.dtype)
+            return (rs.standard_normal(leaf.shape) / np.sqrt(np.prod(leaf.shape[:-1]))).astype(
+                leaf.dtype
+            )
         if "var" in name:
             return rs.uniform(0.5, 1.5, leaf.shape).astype(leaf.dtype)
         if "scale" in name:
@@ -81,8 +82,11 @@ def models(tmp_path_factory):
     ckpt.close()
     (run / "config.json").write_text(config.to_json_best_effort())
     depth_only = base / "depth_only.msgpack"
-    convert.save_variables(depth_only, {"depth": {"params": params["depth"], "batch_stats": stats["depth"]}},
-                           meta={"kind": "featdepth"})
+    convert.save_variables(
+        depth_only,
+        {"depth": {"params": params["depth"], "batch_stats": stats["depth"]}},
+        meta={"kind": "featdepth"},
+    )
     return {"run": run, "depth_only": depth_only, "config": config, "base": base}
 
 
@@ -91,6 +95,7 @@ def predicted(models):
     """{(H, W): (images float32 [3,H,W,3] in [0,1], predict.py's depth [3,H,W])}: PNGs at the
     model size, so that predict.py resizes nothing and both sides see the same pixels."""
     from fmdepth_jax.deploy import predict
+
     results = {}
     for height, width in SIZES:
         folder = models["base"] / f"images_{height}x{width}"
@@ -99,7 +104,9 @@ def predicted(models):
         for i, rgb in enumerate(frames):
             assert cv2.imwrite(str(folder / f"f{i}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         out = models["base"] / f"predicted_{height}x{width}"
-        predict.predict_files(models["run"], [str(folder)], out, height=height, width=width, progress=False)
+        predict.predict_files(
+            models["run"], [str(folder)], out, height=height, width=width, progress=False
+        )
         depth = np.stack([np.load(out / f"f{i}.npy") for i in range(len(frames))])
         assert depth.std() > 0.05 * depth.mean()  # varied depth, not a saturated constant map
         results[(height, width)] = (frames.astype(np.float32) / np.float32(255.0), depth)
@@ -118,7 +125,9 @@ def poses(models, predicted):
 
     model = E.load_model(models["run"], what="both")
     images, _ = predicted[SIZES[1]]
-    want = np.array(odometry_run.pair_poses(model.nets, model.params, model.batch_stats, images[:2], images[1:]))
+    want = np.array(
+        odometry_run.pair_poses(model.nets, model.params, model.batch_stats, images[:2], images[1:])
+    )
     want[:, :3, 3] *= SCALE
     assert np.abs(want[:, :3, 3]).max() > 1e-3  # a transform that is not the identity
     return want
@@ -145,8 +154,13 @@ def jax_files(models, tmp_path_factory):
     paths = {}
     for (height, width), what in zip(SIZES, ("depth", "both")):
         path = base / f"{what}_{height}x{width}.jaxexport"
-        summary = E.export(models["run"], path, height=height, width=width, what=what, announce=False)
-        assert summary["batch"] == "dynamic" and max(summary["parity_max_relative_difference"].values()) <= TOLERANCE
+        summary = E.export(
+            models["run"], path, height=height, width=width, what=what, announce=False
+        )
+        assert (
+            summary["batch"] == "dynamic"
+            and max(summary["parity_max_relative_difference"].values()) <= TOLERANCE
+        )
         paths[(height, width)] = path
     return paths
 
@@ -163,7 +177,10 @@ def test_jaxexport_gives_predict_depth(jax_files, predicted):
     size = SIZES[0]
     exported = _deserialize(jax_files[size])
     assert exported.platforms == ("cpu", "cuda")
-    assert str(exported.in_avals[0].shape[0]) == "b" and exported.in_avals[0].shape[1:] == (*size, 3)
+    assert str(exported.in_avals[0].shape[0]) == "b" and exported.in_avals[0].shape[1:] == (
+        *size,
+        3,
+    )
     images, want = predicted[size]
     got = jax.jit(exported.call)(images)
     assert sorted(got) == ["depth", "disparity"]
@@ -171,7 +188,11 @@ def test_jaxexport_gives_predict_depth(jax_files, predicted):
     print(f"jaxexport {size[0]}x{size[1]}: max relative difference to predict.py {diff:.3g}")
     assert diff <= TOLERANCE
     sidecar = json.loads(E.sidecar_path(jax_files[size]).read_text())
-    assert sidecar["stereo_scale"] == "36" and sidecar["depth_units"] == "metres" and sidecar["step"] == "5"
+    assert (
+        sidecar["stereo_scale"] == "36"
+        and sidecar["depth_units"] == "metres"
+        and sidecar["step"] == "5"
+    )
     assert sidecar["inputs"] == "image" and sidecar["outputs"] == "disparity,depth"
     assert sidecar["batch"] == "dynamic" and sidecar["platforms"] == "cpu,cuda"
 
@@ -198,8 +219,9 @@ def onnx_files(models, tmp_path_factory):
     paths = {}
     for (height, width), what, batch in zip(SIZES, ("depth", "both"), ("dynamic", 2)):
         path = base / f"{what}_{height}x{width}.onnx"
-        summary = E.export(models["run"], path, height=height, width=width, what=what, batch=batch,
-                           announce=False)
+        summary = E.export(
+            models["run"], path, height=height, width=width, what=what, batch=batch, announce=False
+        )
         assert max(summary["parity_max_relative_difference"].values()) <= TOLERANCE
         paths[(height, width)] = path
     return paths
@@ -216,7 +238,9 @@ def test_onnx_gives_predict_depth(onnx_files, predicted):
     size = SIZES[0]
     session = _session(onnx_files[size])
     [image] = session.get_inputs()
-    assert image.name == "image" and image.type == "tensor(float)" and image.shape == ["B", *size, 3]
+    assert (
+        image.name == "image" and image.type == "tensor(float)" and image.shape == ["B", *size, 3]
+    )
     assert [o.name for o in session.get_outputs()] == ["disparity", "depth"]
     images, want = predicted[size]
     disparity, depth = session.run(["disparity", "depth"], {"image": images})
@@ -237,12 +261,18 @@ def test_onnx_gives_predict_depth(onnx_files, predicted):
 @pytest.mark.slow
 def test_onnx_both_gives_predict_depth_and_pose(onnx_files, predicted, poses):
     session = _session(onnx_files[SIZES[1]])
-    assert [(i.name, i.shape) for i in session.get_inputs()] == [("frame_a", [2, *SIZES[1], 3]),
-                                                                 ("frame_b", [2, *SIZES[1], 3])]
+    assert [(i.name, i.shape) for i in session.get_inputs()] == [
+        ("frame_a", [2, *SIZES[1], 3]),
+        ("frame_b", [2, *SIZES[1], 3]),
+    ]
     assert [o.name for o in session.get_outputs()] == ["disparity", "depth", "transform"]
     images, _ = predicted[SIZES[1]]
-    got = dict(zip(["depth", "transform"], session.run(["depth", "transform"],
-                                                       {"frame_a": images[:2], "frame_b": images[1:]})))
+    got = dict(
+        zip(
+            ["depth", "transform"],
+            session.run(["depth", "transform"], {"frame_a": images[:2], "frame_b": images[1:]}),
+        )
+    )
     _check_both(got, predicted, poses, "onnx")
     assert "frame_a" in session.get_modelmeta().custom_metadata_map["fmdepth.transform"]
 
@@ -254,7 +284,9 @@ def test_onnx_file_that_disagrees_is_deleted(onnx_files, models, tmp_path, monke
     shutil.copy(onnx_files[SIZES[0]], path)
     reference = E.predictor(E.load_model(models["run"]), height=SIZES[0][0], width=SIZES[0][1])
     real = E.run_onnx
-    monkeypatch.setattr(E, "run_onnx", lambda p, inputs: {k: v * 1.01 for k, v in real(p, inputs).items()})
+    monkeypatch.setattr(
+        E, "run_onnx", lambda p, inputs: {k: v * 1.01 for k, v in real(p, inputs).items()}
+    )
     with pytest.raises(E.ExportError, match=r"disagrees with the JAX model .*depth 0\.01.*deleted"):
         E.verify("onnx", path, reference, None)
     assert not path.exists()
@@ -265,32 +297,54 @@ def test_onnx_file_that_disagrees_is_deleted(onnx_files, models, tmp_path, monke
 # ------------------------------------------------------------------------------------------------
 def test_bad_jaxexport_is_deleted(models, jax_files, tmp_path, monkeypatch):
     out = tmp_path / "bad.jaxexport"
-    monkeypatch.setattr(E, "run_jax", lambda p, inputs: {"disparity": np.zeros((2, 64, 96)),
-                                                         "depth": np.full((2, 64, 96), np.nan)})
-    with pytest.raises(E.ExportError, match=r"bad\.jaxexport: the exported jaxexport model disagrees .*"
-                                             r"disparity .*depth inf.*deleted"):
+    monkeypatch.setattr(
+        E,
+        "run_jax",
+        lambda p, inputs: {
+            "disparity": np.zeros((2, 64, 96)),
+            "depth": np.full((2, 64, 96), np.nan),
+        },
+    )
+    with pytest.raises(
+        E.ExportError,
+        match=r"bad\.jaxexport: the exported jaxexport model disagrees .*"
+        r"disparity .*depth inf.*deleted",
+    ):
         E.export(models["run"], out, announce=False)
     assert not out.exists() and not E.sidecar_path(out).exists()
     # A file that does not run at all is refused the same way.
     path = tmp_path / "copy.jaxexport"
     shutil.copy(jax_files[SIZES[0]], path)
     reference = E.predictor(E.load_model(models["run"]), height=SIZES[0][0], width=SIZES[0][1])
-    monkeypatch.setattr(E, "run_jax", lambda p, inputs: (_ for _ in ()).throw(RuntimeError("no CPU kernel")))
-    with pytest.raises(E.ExportError, match=r"fails to run \(RuntimeError: no CPU kernel\).*deleted"):
+    monkeypatch.setattr(
+        E, "run_jax", lambda p, inputs: (_ for _ in ()).throw(RuntimeError("no CPU kernel"))
+    )
+    with pytest.raises(
+        E.ExportError, match=r"fails to run \(RuntimeError: no CPU kernel\).*deleted"
+    ):
         E.verify("jaxexport", path, reference, None)
     assert not path.exists()
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"out": "model.pt"}, r"--out=\S*model\.pt: unknown artefact type '\.pt'; name the file \*\.onnx or \*\.jaxexport"),
-    ({"out": "model"}, r"unknown artefact type '\(no suffix\)'"),
-    ({"what": "normals"}, r"--what=normals: export one of depth, pose, both"),
-    ({"batch": "0"}, r"--batch=0: pass a positive number .* or --batch=dynamic"),
-    ({"batch": "four"}, r"--batch=four: pass a positive number"),
-    ({"height": 70, "width": 96}, r"--height=70 --width=96: the networks take sizes that are multiples of 32 "
-                                  r"and at least 64"),
-    ({"height": 32, "width": 96}, r"multiples of 32 and at least 64"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (
+            {"out": "model.pt"},
+            r"--out=\S*model\.pt: unknown artefact type '\.pt'; name the file \*\.onnx or \*\.jaxexport",
+        ),
+        ({"out": "model"}, r"unknown artefact type '\(no suffix\)'"),
+        ({"what": "normals"}, r"--what=normals: export one of depth, pose, both"),
+        ({"batch": "0"}, r"--batch=0: pass a positive number .* or --batch=dynamic"),
+        ({"batch": "four"}, r"--batch=four: pass a positive number"),
+        (
+            {"height": 70, "width": 96},
+            r"--height=70 --width=96: the networks take sizes that are multiples of 32 "
+            r"and at least 64",
+        ),
+        ({"height": 32, "width": 96}, r"multiples of 32 and at least 64"),
+    ],
+)
 def test_unsupported_options_say_what_is_supported(models, tmp_path, kwargs, message):
     kwargs = dict(kwargs)
     out = tmp_path / kwargs.pop("out", "model.jaxexport")
@@ -300,13 +354,26 @@ def test_unsupported_options_say_what_is_supported(models, tmp_path, kwargs, mes
 
 
 def test_pose_from_a_checkpoint_without_posenet(models, tmp_path):
-    with pytest.raises(errors.UsageError, match=r"--what=pose: .*depth_only\.msgpack holds no PoseNet \(it holds "
-                                                r"depth .*\); export --what=depth"):
-        E.export(models["depth_only"], tmp_path / "pose.jaxexport", what="pose", config=models["config"],
-                 announce=False)
+    with pytest.raises(
+        errors.UsageError,
+        match=r"--what=pose: .*depth_only\.msgpack holds no PoseNet \(it holds "
+        r"depth .*\); export --what=depth",
+    ):
+        E.export(
+            models["depth_only"],
+            tmp_path / "pose.jaxexport",
+            what="pose",
+            config=models["config"],
+            announce=False,
+        )
     with pytest.raises(errors.UsageError, match=r"--what=both: .* holds no PoseNet"):
-        E.export(models["depth_only"], tmp_path / "both.jaxexport", what="both", config=models["config"],
-                 announce=False)
+        E.export(
+            models["depth_only"],
+            tmp_path / "both.jaxexport",
+            what="both",
+            config=models["config"],
+            announce=False,
+        )
 
 
 def test_out_is_a_folder(models, tmp_path):
@@ -317,8 +384,11 @@ def test_out_is_a_folder(models, tmp_path):
 
 def test_onnx_without_its_packages_says_how_to_install(models, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "jax2onnx", None)  # import jax2onnx now raises ImportError
-    with pytest.raises(errors.UsageError, match=r"ONNX export needs [^:]*jax2onnx[^:]*: pip install -e "
-                                                r"'\.\[export\]' \(or export to a \.jaxexport file"):
+    with pytest.raises(
+        errors.UsageError,
+        match=r"ONNX export needs [^:]*jax2onnx[^:]*: pip install -e "
+        r"'\.\[export\]' \(or export to a \.jaxexport file",
+    ):
         E.export(models["run"], tmp_path / "m.onnx", announce=False)
     assert not (tmp_path / "m.onnx").exists()
 
@@ -327,13 +397,22 @@ def test_select_of_a_comparison_becomes_max():
     onnx = pytest.importorskip("onnx")
     from onnx import helper
 
-    nodes = [helper.make_node("Greater", ["a", "b"], ["g"]), helper.make_node("Where", ["g", "a", "b"], ["m"]),
-             helper.make_node("Greater", ["b", "a"], ["h"]), helper.make_node("Where", ["h", "a", "b"], ["n"])]
-    values = [helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, [2]) for n in ("a", "b", "m", "n")]
+    nodes = [
+        helper.make_node("Greater", ["a", "b"], ["g"]),
+        helper.make_node("Where", ["g", "a", "b"], ["m"]),
+        helper.make_node("Greater", ["b", "a"], ["h"]),
+        helper.make_node("Where", ["h", "a", "b"], ["n"]),
+    ]
+    values = [
+        helper.make_tensor_value_info(n, onnx.TensorProto.FLOAT, [2]) for n in ("a", "b", "m", "n")
+    ]
     graph = helper.make_graph(nodes, "g", values[:2], values[2:])
     assert E.fuse_select_max(graph) == 1  # Where(Greater(b, a), a, b) is a min: left alone
     assert [(n.op_type, list(n.input)) for n in graph.node] == [
-        ("Max", ["a", "b"]), ("Greater", ["b", "a"]), ("Where", ["h", "a", "b"])]
+        ("Max", ["a", "b"]),
+        ("Greater", ["b", "a"]),
+        ("Where", ["h", "a", "b"]),
+    ]
 
 
 def test_upsampling_in_slices_equals_jax_image_resize():
@@ -349,9 +428,22 @@ def test_command_line_writes_and_refuses(models, predicted, poses, tmp_path):
     """--what=pose with a fixed batch through the command line; a bad --out as one error line."""
     out = tmp_path / "pose.jaxexport"
     height, width = SIZES[1]
-    proc = subprocess.run([sys.executable, str(ROOT / "export.py"), f"--checkpoint={models['run']}",
-                           f"--out={out}", "--what=pose", "--batch=2", f"--height={height}", f"--width={width}"],
-                          capture_output=True, text=True, env=subprocess_env(), timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "export.py"),
+            f"--checkpoint={models['run']}",
+            f"--out={out}",
+            "--what=pose",
+            "--batch=2",
+            f"--height={height}",
+            f"--width={width}",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"export: wrote {out} (jaxexport, pose, {height}x{width}, batch 2" in proc.stderr
     exported = _deserialize(out)
@@ -361,9 +453,22 @@ def test_command_line_writes_and_refuses(models, predicted, poses, tmp_path):
     assert sorted(got) == ["transform"]
     np.testing.assert_allclose(got["transform"], poses, rtol=TOLERANCE, atol=TOLERANCE)
     # A user error is one line naming what to do, exit status 1, no traceback.
-    proc = subprocess.run([sys.executable, str(ROOT / "export.py"), f"--checkpoint={models['run']}",
-                           f"--out={tmp_path / 'model.tflite'}"], capture_output=True, text=True, env=subprocess_env(),
-                          timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "export.py"),
+            f"--checkpoint={models['run']}",
+            f"--out={tmp_path / 'model.tflite'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=300,
+    )
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: --out=") and "*.onnx or *.jaxexport" in lines[0]
+    assert (
+        len(lines) == 1
+        and lines[0].startswith("error: --out=")
+        and "*.onnx or *.jaxexport" in lines[0]
+    )

@@ -28,19 +28,36 @@ TINY = f"--config={ROOT / 'configs' / 'synthetic.py'}:tiny"
 KITTI_TINY = f"--config={ROOT / 'configs' / 'overfit_kitti_tiny.py'}:tiny"
 DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
 # A short run: checkpoints at steps 2 and 4, a progress line and a validation at each.
-SHORT = ["--config.num_devices=1", "--config.train.num_steps=4", "--config.train.checkpoint_every=2",
-         "--config.train.log_every=2", "--config.train.val_every=2", "--config.eval.at_end=False"]
+SHORT = [
+    "--config.num_devices=1",
+    "--config.train.num_steps=4",
+    "--config.train.checkpoint_every=2",
+    "--config.train.log_every=2",
+    "--config.train.val_every=2",
+    "--config.eval.at_end=False",
+]
 
 
-def run(script: str, *args, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout, env=env or dict(os.environ))
+def run(
+    script: str, *args, timeout: float = 600, env: dict | None = None
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / script), *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env or dict(os.environ),
+    )
 
 
 def snapshot(folder: pathlib.Path) -> dict[str, str]:
     """relative path -> sha256 of every file under ``folder``."""
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 # A warning a KITTI run from random weights rightly prints (configs/overfit_kitti_tiny.py:tiny).
@@ -48,7 +65,9 @@ EXPECTED_WARNING = "start from random weights"
 
 
 def error_lines(proc: subprocess.CompletedProcess) -> list[str]:
-    return [line for line in proc.stderr.splitlines() if line.strip() and EXPECTED_WARNING not in line]
+    return [
+        line for line in proc.stderr.splitlines() if line.strip() and EXPECTED_WARNING not in line
+    ]
 
 
 def assert_one_line_error(proc, *fragments: str, status: int = 1) -> str:
@@ -80,7 +99,9 @@ def copy_of(run_dir: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path:
 def truncate_newest_checkpoint(workdir: pathlib.Path) -> pathlib.Path:
     """Cuts the largest data file of the newest step to 1000 bytes (a copy that stopped short)."""
     step_dir = workdir / "checkpoints" / "4"
-    biggest = max((p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    biggest = max(
+        (p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size
+    )
     biggest.write_bytes(biggest.read_bytes()[:1000])
     return step_dir
 
@@ -92,10 +113,23 @@ def truncate_newest_checkpoint(workdir: pathlib.Path) -> pathlib.Path:
 def test_1_resume_with_another_config_changes_nothing(finished_run, tmp_path):
     workdir = copy_of(finished_run, tmp_path)
     before = snapshot(workdir)
-    proc = run("train.py", TINY, f"--workdir={workdir}", *SHORT, "--config.train.num_steps=6",
-               "--config.model.depth_kwargs.width=16", "--config.train.lr=1e-3")
-    assert_one_line_error(proc, "model.depth_kwargs.width: 8 there, 16 here", "train.lr",
-                          "Nothing was changed", "another --workdir", "train.allow_config_change=True")
+    proc = run(
+        "train.py",
+        TINY,
+        f"--workdir={workdir}",
+        *SHORT,
+        "--config.train.num_steps=6",
+        "--config.model.depth_kwargs.width=16",
+        "--config.train.lr=1e-3",
+    )
+    assert_one_line_error(
+        proc,
+        "model.depth_kwargs.width: 8 there, 16 here",
+        "train.lr",
+        "Nothing was changed",
+        "another --workdir",
+        "train.allow_config_change=True",
+    )
     assert snapshot(workdir) == before
     # predict.py still reads the run: its config.json still describes its checkpoints.
     image = tmp_path / "frame.png"
@@ -108,7 +142,9 @@ def test_1_resume_with_another_config_changes_nothing(finished_run, tmp_path):
 # 2. Re-running a finished run
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_2_rerun_of_a_finished_run_says_so_and_evaluates_only_what_is_missing(finished_run, tmp_path):
+def test_2_rerun_of_a_finished_run_says_so_and_evaluates_only_what_is_missing(
+    finished_run, tmp_path
+):
     workdir = copy_of(finished_run, tmp_path)
     before = snapshot(workdir)
     proc = run("train.py", TINY, f"--workdir={workdir}", *SHORT)
@@ -130,12 +166,24 @@ def test_2_rerun_of_a_finished_run_says_so_and_evaluates_only_what_is_missing(fi
 @pytest.mark.slow
 def test_3_sigterm_during_the_periodic_save_exits_143_and_the_run_finishes(tmp_path):
     workdir = tmp_path / "run"
-    args = [TINY, f"--workdir={workdir}", "--config.num_devices=1", "--config.train.log_every=2",
-            "--config.train.checkpoint_every=2", "--config.train.val_every=2",
-            "--config.train.async_checkpoints=True", "--config.eval.at_end=False"]
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *args, "--config.train.num_steps=1000"],
-                            cwd=ROOT, env=dict(os.environ),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = [
+        TINY,
+        f"--workdir={workdir}",
+        "--config.num_devices=1",
+        "--config.train.log_every=2",
+        "--config.train.checkpoint_every=2",
+        "--config.train.val_every=2",
+        "--config.train.async_checkpoints=True",
+        "--config.eval.at_end=False",
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *args, "--config.train.num_steps=1000"],
+        cwd=ROOT,
+        env=dict(os.environ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.time() + 600
     while time.time() < deadline:  # the progress line of step 2 comes just before its save
         line = proc.stdout.readline()
@@ -146,14 +194,17 @@ def test_3_sigterm_during_the_periodic_save_exits_143_and_the_run_finishes(tmp_p
     assert proc.returncode == 143, (proc.returncode, err[-3000:])
     assert "SIGTERM received: saving a checkpoint at step 2" in out, out
     assert [line for line in err.splitlines() if line.strip()] == [
-        "stopped by SIGTERM at step 2; run the same command to go on"], err[-3000:]
+        "stopped by SIGTERM at step 2; run the same command to go on"
+    ], err[-3000:]
     assert checkpointing.Checkpointer(workdir / "checkpoints", read_only=True).all_steps() == [2]
     # The same command with the real length finishes, and the log has one record per step and kind.
     proc = run("train.py", *args, "--config.train.num_steps=4")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"Resumed from {workdir / 'checkpoints'} at step 2." in proc.stdout
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    kinds = [(r["step"], "val" if any(k.startswith("val/") for k in r) else "train") for r in records]
+    kinds = [
+        (r["step"], "val" if any(k.startswith("val/") for k in r) else "train") for r in records
+    ]
     assert sorted(kinds) == [(2, "train"), (2, "val"), (4, "train"), (4, "val")], kinds
 
 
@@ -175,12 +226,21 @@ def corrupt(path: pathlib.Path) -> None:
 def test_4_skip_unreadable_is_honoured_by_evaluate(finished_run, kitti_copy, tmp_path):
     corrupt(kitti_copy / DRIVE / "image_02" / "data" / "0000000003.png")  # in test samples 2, 3, 4
     # The tiny KITTI config builds the tiny synthetic networks, so the synthetic run's weights fit.
-    common = [KITTI_TINY, f"--config.data.root={kitti_copy}", f"--checkpoint={finished_run}",
-              "--baselines=False"]
+    common = [
+        KITTI_TINY,
+        f"--config.data.root={kitti_copy}",
+        f"--checkpoint={finished_run}",
+        "--baselines=False",
+    ]
     proc = run("evaluate.py", *common, f"--workdir={tmp_path / 'plain'}")
     assert_one_line_error(proc, "0000000003.png cannot be decoded")
     assert not (tmp_path / "plain").exists()
-    proc = run("evaluate.py", *common, f"--workdir={tmp_path / 'skipping'}", "--config.data.skip_unreadable=True")
+    proc = run(
+        "evaluate.py",
+        *common,
+        f"--workdir={tmp_path / 'skipping'}",
+        "--config.data.skip_unreadable=True",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "3 of 5 samples unreadable and left out of the metrics" in proc.stdout, proc.stdout
     results = json.loads((tmp_path / "skipping" / "results.json").read_text())
@@ -191,16 +251,28 @@ def test_4_skip_unreadable_is_honoured_by_evaluate(finished_run, kitti_copy, tmp
 def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(kitti_copy, tmp_path):
     images = kitti_copy / DRIVE
     workdir = tmp_path / "run"
-    command = [KITTI_TINY, f"--config.data.root={kitti_copy}", f"--workdir={workdir}",
-               "--config.num_devices=1", "--config.train.num_steps=6", "--config.train.checkpoint_every=100",
-               "--config.train.log_every=4", "--config.eval.at_end=False"]
+    command = [
+        KITTI_TINY,
+        f"--config.data.root={kitti_copy}",
+        f"--workdir={workdir}",
+        "--config.num_devices=1",
+        "--config.train.num_steps=6",
+        "--config.train.checkpoint_every=100",
+        "--config.train.log_every=4",
+        "--config.eval.at_end=False",
+    ]
     missing = images / "image_02" / "data" / "0000000002.png"
     kept = missing.read_bytes()
     missing.unlink()
     start = time.time()
     proc = run("train.py", *command)
-    line = assert_one_line_error(proc, "data.train_lines, line 3", f"'{DRIVE} 2 l'", "0000000002.png does not exist",
-                                 "data.skip_unreadable=True")
+    line = assert_one_line_error(
+        proc,
+        "data.train_lines, line 3",
+        f"'{DRIVE} 2 l'",
+        "0000000002.png does not exist",
+        "data.skip_unreadable=True",
+    )
     assert time.time() - start < 60, line  # before anything is compiled
     assert not workdir.exists()
     missing.write_bytes(kept)
@@ -214,7 +286,9 @@ def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(ki
     assert saved is not None and f"A checkpoint of step {saved} is saved" in line, line
     # The steps since the last progress line (every 4) travel in the checkpoint, for the next mean.
     meta = json.loads((workdir / "checkpoints" / str(saved) / "meta" / "metadata").read_text())
-    assert len(meta["partial_history"]) == saved % 4 and all("total" in h for h in meta["partial_history"])
+    assert len(meta["partial_history"]) == saved % 4 and all(
+        "total" in h for h in meta["partial_history"]
+    )
     broken.write_bytes(good)
     proc = run("train.py", *command)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -227,26 +301,37 @@ def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(ki
 # ----------------------------------------------------------------------------------------------
 # 5. Numbers; 9. user errors (flags, files, devices, Ctrl-C)
 # ----------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("override, message", [
-    ("--config.train.num_steps=-5", "train.num_steps=-5: must be at least 1"),
-    ("--config.train.batch_size=0", "train.batch_size=0: must be at least 1"),
-    ("--config.train.checkpoint_every=0", "train.checkpoint_every=0: must be at least 1"),
-    ("--config.loss.fm_weight=nan", "loss.fm_weight=nan: must be a finite number"),
-    ("--config.train.lr=-1e-4", "train.lr=-0.0001: must be greater than 0"),
-])
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("--config.train.num_steps=-5", "train.num_steps=-5: must be at least 1"),
+        ("--config.train.batch_size=0", "train.batch_size=0: must be at least 1"),
+        ("--config.train.checkpoint_every=0", "train.checkpoint_every=0: must be at least 1"),
+        ("--config.loss.fm_weight=nan", "loss.fm_weight=nan: must be a finite number"),
+        ("--config.train.lr=-1e-4", "train.lr=-0.0001: must be greater than 0"),
+    ],
+)
 def test_5_config_numbers_are_checked_before_anything_runs(tmp_path, override, message):
     proc = run("train.py", TINY, f"--workdir={tmp_path / 'run'}", override, timeout=120)
     assert_one_line_error(proc, message)
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("args, message", [
-    ([TINY, "--config.train.nope=1"], "--config.train.nope: train has no field 'nope'; its fields are "
-                                      "allow_config_change, async_checkpoints, batch_size"),
-    (["--config=configs/nope.py"], "no config file configs/nope.py"),
-    ([TINY, "--config.num_devices=8", "--config.train.batch_size=3"],
-     "train.batch_size=3 is not divisible by the 8 devices"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (
+            [TINY, "--config.train.nope=1"],
+            "--config.train.nope: train has no field 'nope'; its fields are "
+            "allow_config_change, async_checkpoints, batch_size",
+        ),
+        (["--config=configs/nope.py"], "no config file configs/nope.py"),
+        (
+            [TINY, "--config.num_devices=8", "--config.train.batch_size=3"],
+            "train.batch_size=3 is not divisible by the 8 devices",
+        ),
+    ],
+)
 def test_9_user_errors_are_one_line(tmp_path, args, message):
     proc = run("train.py", *args, f"--workdir={tmp_path / 'run'}", timeout=300)
     assert_one_line_error(proc, message)
@@ -271,10 +356,22 @@ def test_9_ctrl_c_during_start_up_is_one_line(tmp_path):
     workdir = tmp_path / "run"
     # SIGINT at its default, as in a terminal: pytest-xdist's workers ignore it, and a child inherits
     # that (a Ctrl-C it ignores would simply be lost).
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), TINY, f"--workdir={workdir}",
-                             "--config.num_devices=1", "--config.eval.at_end=False"],
-                            cwd=ROOT, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            TINY,
+            f"--workdir={workdir}",
+            "--config.num_devices=1",
+            "--config.eval.at_end=False",
+        ],
+        cwd=ROOT,
+        env=dict(os.environ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     # The first line on stdout comes from inside the run (past the imports, which a fresh install
     # makes slow); the signal then lands in the set-up: tracing, compiling, or the first steps.
     first = proc.stdout.readline()
@@ -283,7 +380,9 @@ def test_9_ctrl_c_during_start_up_is_one_line(tmp_path):
     out = first + out
     lines = [line for line in err.splitlines() if line.strip()]
     assert proc.returncode == 130, (proc.returncode, err[-3000:])
-    if "SIGINT received" in out:  # the start-up was quicker than the wait: the loop saved and stopped
+    if (
+        "SIGINT received" in out
+    ):  # the start-up was quicker than the wait: the loop saved and stopped
         assert len(lines) == 1 and lines[0].startswith("stopped by SIGINT at step "), err
         return
     assert len(lines) == 1 and lines[0].startswith("error: interrupted (Ctrl-C)"), err[-3000:]
@@ -312,7 +411,11 @@ def test_6_truncated_checkpoint_falls_back_to_the_newest_complete_one(finished_r
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr and len(error_lines(proc)) <= 2, proc.stderr[-3000:]
     assert (workdir / "unreadable_checkpoints" / "4" / "state").is_dir()
-    assert checkpointing.Checkpointer(workdir / "checkpoints", read_only=True).all_steps() == [2, 4, 6]
+    assert checkpointing.Checkpointer(workdir / "checkpoints", read_only=True).all_steps() == [
+        2,
+        4,
+        6,
+    ]
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     train_steps = [r["step"] for r in records if "train/total" in r]
     assert train_steps == [2, 4, 6], train_steps
@@ -332,11 +435,14 @@ def test_6_evaluate_on_a_folder_without_checkpoints_creates_nothing(tmp_path):
 # ----------------------------------------------------------------------------------------------
 # 8. predict.py checks every input before writing anything
 # ----------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("bad_name, content, message", [
-    ("b_truncated.png", "truncated", "cannot read image"),
-    ("b_notes.png", b"these are notes, not a picture", "cannot read image"),
-    ("b_clip.mp4", b"not a video at all", "cannot read video"),
-])
+@pytest.mark.parametrize(
+    "bad_name, content, message",
+    [
+        ("b_truncated.png", "truncated", "cannot read image"),
+        ("b_notes.png", b"these are notes, not a picture", "cannot read image"),
+        ("b_clip.mp4", b"not a video at all", "cannot read video"),
+    ],
+)
 def test_8_predict_checks_every_input_first(tmp_path, bad_name, content, message):
     frames = tmp_path / "frames"
     frames.mkdir()
@@ -346,6 +452,13 @@ def test_8_predict_checks_every_input_first(tmp_path, bad_name, content, message
     bad.write_bytes(good.read_bytes()[:300] if content == "truncated" else content)
     out = tmp_path / "out"
     # The checkpoint is never read: the inputs are checked first.
-    proc = run("predict.py", f"--checkpoint={tmp_path / 'no_such_run'}", good, bad, f"--out={out}", timeout=120)
+    proc = run(
+        "predict.py",
+        f"--checkpoint={tmp_path / 'no_such_run'}",
+        good,
+        bad,
+        f"--out={out}",
+        timeout=120,
+    )
     assert_one_line_error(proc, message, bad.name, "nothing was written")
     assert not out.exists()

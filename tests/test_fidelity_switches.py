@@ -20,12 +20,19 @@ def _batch(config, seed=0):
     d = config.data
     f, b = len(d.frame_ids), 2
     images = rng.uniform(0.1, 0.9, (b, f, d.height, d.width, 3)).astype(np.float32)
-    K = np.array([[0.58 * d.width, 0, 0.5 * d.width], [0, 1.92 * d.height, 0.5 * d.height], [0, 0, 1]], np.float32)
+    K = np.array(
+        [[0.58 * d.width, 0, 0.5 * d.width], [0, 1.92 * d.height, 0.5 * d.height], [0, 0, 1]],
+        np.float32,
+    )
     stereo_T = np.repeat(np.eye(4, dtype=np.float32)[None], b, 0)
     stereo_T[:, 0, 3] = -0.015
-    return {"images": jnp.asarray(images), "images_aug": jnp.asarray(np.clip(images * 1.2, 0, 1)),
-            "pose_images_aug": jnp.asarray(images), "K": jnp.asarray(np.repeat(K[None], b, 0)),
-            "stereo_T": jnp.asarray(stereo_T)}
+    return {
+        "images": jnp.asarray(images),
+        "images_aug": jnp.asarray(np.clip(images * 1.2, 0, 1)),
+        "pose_images_aug": jnp.asarray(images),
+        "K": jnp.asarray(np.repeat(K[None], b, 0)),
+        "stereo_T": jnp.asarray(stereo_T),
+    }
 
 
 def _variables(config):
@@ -48,7 +55,9 @@ def test_fm_gradient_reaches_featurenet_only_when_asked():
 
         def fm_term(feature_params):
             full = dict(params, feature=feature_params)
-            _, (terms, _) = system.batch_objective(nets, full, stats, batch, jax.random.key(1), train=True)
+            _, (terms, _) = system.batch_objective(
+                nets, full, stats, batch, jax.random.key(1), train=True
+            )
             return terms["feature_metric"]
 
         grads[on] = jax.jit(jax.grad(fm_term))(params["feature"])
@@ -71,7 +80,9 @@ def test_featurenet_pretraining_reconstructs_the_unjittered_frames():
     nets, params, stats = _variables(config)
     assert nets.objective_config.rec_targets == "cascade"
     batch = _batch(config)
-    loss = jax.jit(lambda b: system.batch_objective(nets, params, stats, b, jax.random.key(0), train=False)[0])
+    loss = jax.jit(
+        lambda b: system.batch_objective(nets, params, stats, b, jax.random.key(0), train=False)[0]
+    )
     other_jitter = dict(batch, images_aug=jnp.clip(batch["images_aug"] * 0.5, 0, 1))
     assert float(loss(other_jitter)) == float(loss(batch))
     other_images = dict(batch, images=jnp.clip(batch["images"] * 0.5, 0, 1))
@@ -86,8 +97,12 @@ def test_pose_pairs_separate_changes_only_the_training_statistics():
         config = tiny_config(**{"model.pose_pairs": mode})
         nets, params, stats = _variables(config)
         batch = _batch(config)
-        fn = jax.jit(lambda train: system.predict_poses(nets, params, stats, batch["pose_images_aug"], train=train),
-                     static_argnums=0)
+        fn = jax.jit(
+            lambda train: system.predict_poses(
+                nets, params, stats, batch["pose_images_aug"], train=train
+            ),
+            static_argnums=0,
+        )
         results[mode] = (fn(False), fn(True))
     (eval_a, _), (train_a, stats_a) = results["stacked"]
     (eval_b, _), (train_b, stats_b) = results["separate"]

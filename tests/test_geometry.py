@@ -62,9 +62,13 @@ def test_scale_and_half_intrinsics_by_hand():
     assert isinstance(K, np.ndarray) and K.dtype == np.float32  # numpy in, numpy out
     np.testing.assert_allclose(K, [[0.58 * 640, 0, 320], [0, 1.92 * 192, 96], [0, 0, 1]], rtol=1e-6)
     half = g.half_resolution_intrinsics(K)
-    np.testing.assert_allclose(half, [[0.29 * 640, 0, 160], [0, 0.96 * 192, 48], [0, 0, 1]], rtol=1e-6)
+    np.testing.assert_allclose(
+        half, [[0.29 * 640, 0, 160], [0, 0.96 * 192, 48], [0, 0, 1]], rtol=1e-6
+    )
     # Traced inputs stay traceable.
-    K_jit = jax.jit(g.scale_intrinsics, static_argnums=(1, 2))(jnp.asarray(g.KITTI_NORMALIZED_K), 192, 640)
+    K_jit = jax.jit(g.scale_intrinsics, static_argnums=(1, 2))(
+        jnp.asarray(g.KITTI_NORMALIZED_K), 192, 640
+    )
     np.testing.assert_allclose(K_jit, K, rtol=1e-6)
 
 
@@ -77,7 +81,9 @@ def test_invert_intrinsics_matches_numpy_inverse():
     K[:, 1, 1] = rng.uniform(100, 900, 4)
     K[:, 1, 2] = rng.uniform(50, 200, 4)
     K[:, 2, 2] = 1.0
-    np.testing.assert_allclose(g.invert_intrinsics(K), np.linalg.inv(K.astype(np.float64)), rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(
+        g.invert_intrinsics(K), np.linalg.inv(K.astype(np.float64)), rtol=1e-5, atol=1e-8
+    )
 
 
 def test_bad_shapes_raise_with_the_shape_in_the_message():
@@ -101,7 +107,9 @@ def test_backproject_then_project_is_identity_and_z_is_depth(fns):
     # Hand-worked point: pixel (u=3, v=5) of image 0.
     fx, fy, cx, cy = K[0, 0, 0], K[0, 1, 1], K[0, 0, 2], K[0, 1, 2]
     d = depth[0, 5, 3]
-    np.testing.assert_allclose(points[0, 5, 3], [d * (3 - cx) / fx, d * (5 - cy) / fy, d], rtol=1e-5)
+    np.testing.assert_allclose(
+        points[0, 5, 3], [d * (3 - cx) / fx, d * (5 - cy) / fy, d], rtol=1e-5
+    )
     pix, z = fns["project"](points, K, _eye4(2))
     v, u = np.meshgrid(np.arange(8), np.arange(12), indexing="ij")
     np.testing.assert_allclose(pix[..., 0], np.broadcast_to(u, (2, 8, 12)), atol=1e-4)
@@ -120,7 +128,9 @@ def test_project_keeps_sign_of_z_and_never_divides_by_zero(fns):
     np.testing.assert_array_equal(np.sign(z[0, 0]), [1.0, -1.0, 0.0])
     fx, cx = K[0, 0, 0], K[0, 0, 2]
     np.testing.assert_allclose(pix[0, 0, 0, 0], fx * 0.5 + cx, rtol=1e-6)
-    np.testing.assert_allclose(pix[0, 0, 1, 0], -fx * 0.5 + cx, rtol=1e-6)  # mirrored, detectable via z
+    np.testing.assert_allclose(
+        pix[0, 0, 1, 0], -fx * 0.5 + cx, rtol=1e-6
+    )  # mirrored, detectable via z
 
 
 # ------------------------------------------------------------------------------------------
@@ -139,7 +149,9 @@ def test_rotation_matches_matrix_exponential_and_is_orthonormal(fns):
         np.testing.assert_allclose(R[i], _expm_np(v[i].astype(np.float64)), atol=2e-6)
         np.testing.assert_allclose(R[i] @ R[i].T, np.eye(3), atol=2e-6)
         np.testing.assert_allclose(np.linalg.det(R[i]), 1.0, atol=2e-6)
-    np.testing.assert_array_equal(g.axis_angle_to_matrix(np.zeros((1, 3), np.float32)), np.eye(3)[None])
+    np.testing.assert_array_equal(
+        g.axis_angle_to_matrix(np.zeros((1, 3), np.float32)), np.eye(3)[None]
+    )
 
 
 def test_axis_angle_round_trip(fns):
@@ -188,7 +200,9 @@ def test_pose_gradient_at_zero_rotation_is_finite(fns):
         warped, valid = g.warp(image, d, K, g.pose_to_matrix(aa, t))
         return jnp.sum(jnp.abs(warped - image) * valid[..., None])
 
-    z = g.project(g.backproject(depth, g.invert_intrinsics(K)), K, g.pose_to_matrix(zero, t_behind))[1]
+    z = g.project(
+        g.backproject(depth, g.invert_intrinsics(K)), K, g.pose_to_matrix(zero, t_behind)
+    )[1]
     assert np.any(np.asarray(z) < 0) and np.any(np.asarray(z) > 0)  # the case really crosses z = 0
     grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(zero, t_behind, depth)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in grads)
@@ -197,7 +211,15 @@ def test_pose_gradient_at_zero_rotation_is_finite(fns):
 
 def test_rotation_gradient_near_zero_matches_finite_differences():
     v = jnp.asarray([[1e-3, -2e-3, 5e-4]], jnp.float32)
-    check_grads(jax.jit(g.axis_angle_to_matrix), (v,), order=1, modes=("rev",), eps=1e-4, atol=1e-3, rtol=1e-3)
+    check_grads(
+        jax.jit(g.axis_angle_to_matrix),
+        (v,),
+        order=1,
+        modes=("rev",),
+        eps=1e-4,
+        atol=1e-3,
+        rtol=1e-3,
+    )
 
 
 def test_stereo_transform_and_disp_to_depth():
@@ -244,7 +266,10 @@ def _bilinear_numpy(image, pix):
 def _sample_points(rng, batch, height, width, out_h, out_w):
     """Coordinates mostly inside, some outside, and a few exactly on integers and on the border."""
     pix = np.stack(
-        [rng.uniform(-2.0, width + 1.0, (batch, out_h, out_w)), rng.uniform(-2.0, height + 1.0, (batch, out_h, out_w))],
+        [
+            rng.uniform(-2.0, width + 1.0, (batch, out_h, out_w)),
+            rng.uniform(-2.0, height + 1.0, (batch, out_h, out_w)),
+        ],
         axis=-1,
     ).astype(np.float32)
     pix[0, 0, 0] = [width - 1, height - 1]
@@ -283,7 +308,9 @@ def test_bilinear_sample_under_vmap_and_forward_mode_matches_reverse_mode():
     pix = jnp.asarray(rng.uniform(0.2, 5.8, (3, 2, 4, 5, 2)), jnp.float32)
     batched = jax.vmap(lambda im, p: g.bilinear_sample(im, p)[0])(image, pix)
     for i in range(3):
-        np.testing.assert_allclose(batched[i], _bilinear_numpy(np.asarray(image[i]), np.asarray(pix[i]))[0], atol=1e-5)
+        np.testing.assert_allclose(
+            batched[i], _bilinear_numpy(np.asarray(image[i]), np.asarray(pix[i]))[0], atol=1e-5
+        )
     direction = jnp.asarray(rng.normal(size=pix.shape[1:]), jnp.float32)
     cot = jnp.asarray(rng.normal(size=(2, 4, 5, 4)), jnp.float32)
     f = lambda p: jnp.sum(g.bilinear_sample(image[0], p)[0] * cot)  # noqa: E731
@@ -301,8 +328,11 @@ def test_bilinear_sample_matches_torch_grid_sample(fns):
     pix = _sample_points(rng, B, H, W, 6, 9)
     # Keep the gradient comparison away from the kinks at integer coordinates and the border.
     pix[:, 1:] = np.stack(
-        [rng.integers(0, W - 1, (B, 5, 9)) + rng.uniform(0.1, 0.9, (B, 5, 9)),
-         rng.integers(0, H - 1, (B, 5, 9)) + rng.uniform(0.1, 0.9, (B, 5, 9))], axis=-1
+        [
+            rng.integers(0, W - 1, (B, 5, 9)) + rng.uniform(0.1, 0.9, (B, 5, 9)),
+            rng.integers(0, H - 1, (B, 5, 9)) + rng.uniform(0.1, 0.9, (B, 5, 9)),
+        ],
+        axis=-1,
     )
     # align_corners=True: -1 and +1 are the centres of the first and last pixels.
     scale = np.array([2.0 / (W - 1), 2.0 / (H - 1)], np.float32)
@@ -318,10 +348,14 @@ def test_bilinear_sample_matches_torch_grid_sample(fns):
     def projected(img, p):
         return jnp.sum(g.bilinear_sample(img, p)[0] * cot)
 
-    g_img, g_pix = jax.jit(jax.grad(projected, argnums=(0, 1)))(jnp.asarray(image), jnp.asarray(pix))
+    g_img, g_pix = jax.jit(jax.grad(projected, argnums=(0, 1)))(
+        jnp.asarray(image), jnp.asarray(pix)
+    )
     np.testing.assert_allclose(g_img, img_t.grad.numpy().transpose(0, 2, 3, 1), atol=1e-5)
     # d/du = d/dgrid * 2/(W-1); compare on the kink-free points only.
-    np.testing.assert_allclose(np.asarray(g_pix)[:, 1:], (grid.grad.numpy() * scale)[:, 1:], atol=1e-4)
+    np.testing.assert_allclose(
+        np.asarray(g_pix)[:, 1:], (grid.grad.numpy() * scale)[:, 1:], atol=1e-4
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -406,13 +440,16 @@ def grad_case(fns):
     """
     B, H, W = 2, 16, 24
     v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    image = np.stack(
-        [np.sin(0.4 * u + 0.3 * v + b) * 0.5 + 0.5 for b in range(B)], axis=0
-    )[..., None] * np.array([1.0, 0.6, 0.3])
+    image = np.stack([np.sin(0.4 * u + 0.3 * v + b) * 0.5 + 0.5 for b in range(B)], axis=0)[
+        ..., None
+    ] * np.array([1.0, 0.6, 0.3])
     image = image.astype(np.float32)
-    depth = (3.0 + 0.5 * np.sin(0.2 * u)[None] + 0.3 * np.cos(0.3 * v)[None] + np.arange(B)[:, None, None]).astype(
-        np.float32
-    )
+    depth = (
+        3.0
+        + 0.5 * np.sin(0.2 * u)[None]
+        + 0.3 * np.cos(0.3 * v)[None]
+        + np.arange(B)[:, None, None]
+    ).astype(np.float32)
     K = _intrinsics(B, H, W)
     aa = np.array([[0.01, -0.02, 0.005], [-0.015, 0.01, 0.02]], np.float32)
     t = np.array([[0.05, 0.02, -0.03], [-0.04, 0.03, 0.05]], np.float32)
@@ -425,7 +462,9 @@ def grad_case(fns):
 def test_warp_gradient_wrt_depth(grad_case):
     c = grad_case
     f = jax.jit(lambda d: g.warp(c["image"], d, c["K"], c["T"])[0][c["mask"]])
-    check_grads(f, (jnp.asarray(c["depth"]),), order=1, modes=("rev",), eps=1e-3, atol=2e-3, rtol=2e-3)
+    check_grads(
+        f, (jnp.asarray(c["depth"]),), order=1, modes=("rev",), eps=1e-3, atol=2e-3, rtol=2e-3
+    )
     assert np.abs(np.asarray(jax.grad(lambda d: f(d).sum())(jnp.asarray(c["depth"])))).max() > 1e-3
 
 
@@ -440,7 +479,9 @@ def test_warp_gradient_wrt_pose(grad_case):
     check_grads(jax.jit(f), args, order=1, modes=("rev",), eps=1e-4, atol=5e-3, rtol=5e-3)
 
     def f_inv(aa, t):
-        return g.warp(c["image"], c["depth"], c["K"], g.pose_to_matrix(aa, t, invert=True))[0][c["mask_inv"]]
+        return g.warp(c["image"], c["depth"], c["K"], g.pose_to_matrix(aa, t, invert=True))[0][
+            c["mask_inv"]
+        ]
 
     check_grads(jax.jit(f_inv), args, order=1, modes=("rev",), eps=1e-4, atol=5e-3, rtol=5e-3)
 
@@ -448,7 +489,9 @@ def test_warp_gradient_wrt_pose(grad_case):
 def test_warp_gradient_wrt_image(grad_case):
     c = grad_case
     f = jax.jit(lambda img: g.warp(img, c["depth"], c["K"], c["T"])[0])
-    check_grads(f, (jnp.asarray(c["image"]),), order=1, modes=("rev",), eps=1e-2, atol=2e-3, rtol=2e-3)
+    check_grads(
+        f, (jnp.asarray(c["image"]),), order=1, modes=("rev",), eps=1e-2, atol=2e-3, rtol=2e-3
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -480,7 +523,9 @@ def test_stereo_warp_on_real_kitti(shared_data, fns):
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
     left, right = read_rgb(2), read_rgb(3)
-    lidar = np.load(drive / "proj_depth" / "velodyne" / "image_02" / f"{frame}.npz")["velodyne_depth"]
+    lidar = np.load(drive / "proj_depth" / "velodyne" / "image_02" / f"{frame}.npz")[
+        "velodyne_depth"
+    ]
     calib = _read_calib(root / "calib_cam_to_cam.txt")
     P2, P3 = calib["P_rect_02"].reshape(3, 4), calib["P_rect_03"].reshape(3, 4)
     fx = P2[0, 0]
@@ -490,7 +535,9 @@ def test_stereo_warp_on_real_kitti(shared_data, fns):
     assert left.shape == right.shape and left.shape[:2] == lidar.shape
 
     lidar_valid = lidar > 0
-    depth = np.where(lidar_valid, lidar, 1.0).astype(np.float32)[None]  # only lidar pixels are scored
+    depth = np.where(lidar_valid, lidar, 1.0).astype(np.float32)[
+        None
+    ]  # only lidar pixels are scored
 
     def mean_l1(warp_tx):
         T = _eye4(1)

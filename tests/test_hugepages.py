@@ -54,16 +54,27 @@ _PROBE = textwrap.dedent("""
 def _probe(tmp_path, **env):
     script = tmp_path / "probe.py"
     script.write_text(_PROBE)
-    environ = {k: v for k, v in os.environ.items()
-               if k not in ("GLIBC_TUNABLES", hugepages.ENV_SWITCH, hugepages._ENV_DONE)}
+    environ = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("GLIBC_TUNABLES", hugepages.ENV_SWITCH, hugepages._ENV_DONE)
+    }
     environ.update(env, PYTHONPATH=str(ROOT))
-    out = subprocess.run([sys.executable, str(script)], env=environ, capture_output=True, text=True,
-                         check=True, timeout=120).stdout.split()
+    out = subprocess.run(
+        [sys.executable, str(script)],
+        env=environ,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    ).stdout.split()
     return int(out[0]), int(out[1]), out[2] == "True", int(out[3])
 
 
-@pytest.mark.skipif(hugepages.unavailable_reason() is not None,
-                    reason=f"huge pages unavailable: {hugepages.unavailable_reason()}")
+@pytest.mark.skipif(
+    hugepages.unavailable_reason() is not None,
+    reason=f"huge pages unavailable: {hugepages.unavailable_reason()}",
+)
 def test_reexec_gives_huge_pages_and_the_switch_turns_it_off(tmp_path):
     pid_before, pid_after, on, faults_on = _probe(tmp_path)
     assert on and pid_before == pid_after  # execv: the same process, restarted
@@ -76,11 +87,20 @@ def test_reexec_gives_huge_pages_and_the_switch_turns_it_off(tmp_path):
 
 
 def test_no_reexec_for_stdin_scripts():
-    environ = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", hugepages._ENV_DONE)}
+    environ = {
+        k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", hugepages._ENV_DONE)
+    }
     environ["PYTHONPATH"] = str(ROOT)
     code = "from fmdepth_jax.runtime import hugepages; hugepages.reexec_with_huge_pages(); print('ran once')"
-    out = subprocess.run([sys.executable, "-"], input=code, env=environ, capture_output=True,
-                         text=True, check=True, timeout=60).stdout
+    out = subprocess.run(
+        [sys.executable, "-"],
+        input=code,
+        env=environ,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    ).stdout
     assert out.strip() == "ran once"
 
 
@@ -102,6 +122,11 @@ os.kill(os.getpid(), signal.SIGINT)  # arrives between the block and the exec
 os.execv(sys.executable, [sys.executable, "-c", sys.argv[1], sys.argv[1]])
 """
     # as from a shell: pytest-xdist's workers ignore SIGINT, and an ignored signal stays ignored
-    proc = subprocess.run([sys.executable, "-c", code, code], capture_output=True, text=True, timeout=60,
-                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.run(
+        [sys.executable, "-c", code, code],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     assert (proc.returncode, proc.stdout, proc.stderr) == (130, "", "error: interrupted (Ctrl-C)\n")

@@ -41,7 +41,12 @@ def sparse_warp_l1(target, source, depth, K, T):
     a, b = (us - u0)[:, None], (vs - v0)[:, None]
     src = source.astype(np.float64) / 255.0
     tgt = target.astype(np.float64) / 255.0
-    warped = (1 - a) * (1 - b) * src[v0, u0] + a * (1 - b) * src[v0, u1] + (1 - a) * b * src[v1, u0] + a * b * src[v1, u1]
+    warped = (
+        (1 - a) * (1 - b) * src[v0, u0]
+        + a * (1 - b) * src[v0, u1]
+        + (1 - a) * b * src[v1, u0]
+        + a * b * src[v1, u1]
+    )
     return np.abs(warped - tgt[v, u]).mean(), np.abs(src[v, u] - tgt[v, u]).mean()
 
 
@@ -66,8 +71,11 @@ def velo_frame(shared_data):
 @pytest.fixture(scope="module")
 def velo_depth(velo_frame):
     """Ground truth of the single Velodyne frame, object-format calibration."""
-    return kitti.generate_depth_map(velo_frame / "calib" / "000001.txt", velo_frame / "velodyne" / "0000000001.bin",
-                                    image_shape=(375, 1242))
+    return kitti.generate_depth_map(
+        velo_frame / "calib" / "000001.txt",
+        velo_frame / "velodyne" / "0000000001.bin",
+        image_shape=(375, 1242),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -78,8 +86,13 @@ def velo_depth(velo_frame):
 def test_real_split_files_parse(shared_data):
     eigen = kitti.read_split(shared_data / "splits" / "eigen" / "test_files.txt")
     assert len(eigen) == 697
-    assert eigen[0] == kitti.SplitEntry("2011_09_26/2011_09_26_drive_0002_sync", 69, "l",
-                                        str(shared_data / "splits" / "eigen" / "test_files.txt"), 1)
+    assert eigen[0] == kitti.SplitEntry(
+        "2011_09_26/2011_09_26_drive_0002_sync",
+        69,
+        "l",
+        str(shared_data / "splits" / "eigen" / "test_files.txt"),
+        1,
+    )
     assert {e.side for e in eigen} == {"l"}
     zhou = kitti.read_split(shared_data / "splits" / "eigen_zhou" / "train_files.txt")
     assert len(zhou) == 39810 and zhou[1].frame == 1 and zhou[0].side == "r"
@@ -87,12 +100,15 @@ def test_real_split_files_parse(shared_data):
     assert odom[0].folder == "09" and odom[2].frame == 2 and odom[0].text("odom") == "9 0 l"
 
 
-@pytest.mark.parametrize("bad, why", [
-    ("2011_09_26/2011_09_26_drive_0002_sync 0000000069", "2 fields"),
-    ("2011_09_26/2011_09_26_drive_0002_sync 12a l", "frame"),
-    ("2011_09_26/2011_09_26_drive_0002_sync 5 x", "side"),
-    ("2011_09_26_drive_0002_sync 5 l", "date/drive"),
-])
+@pytest.mark.parametrize(
+    "bad, why",
+    [
+        ("2011_09_26/2011_09_26_drive_0002_sync 0000000069", "2 fields"),
+        ("2011_09_26/2011_09_26_drive_0002_sync 12a l", "frame"),
+        ("2011_09_26/2011_09_26_drive_0002_sync 5 x", "side"),
+        ("2011_09_26_drive_0002_sync 5 l", "date/drive"),
+    ],
+)
 def test_bad_split_line_names_file_and_line(tmp_path, bad, why):
     path = tmp_path / "split.txt"
     path.write_text(f"2011_09_26/2011_09_26_drive_0002_sync 1 l\n\n{bad}\n")
@@ -121,15 +137,28 @@ def test_intrinsics_equal_calibration_file(raw_root):
     width, height = numbers_after(c2c, "S_rect_02")
     source = kitti.KittiRawSource(raw_root, [f"{DRIVE} 1 l", f"{DRIVE} 1 r"], frame_ids=(0,))
     K_norm = source.load(source[0])["K_norm"]
-    np.testing.assert_allclose(K_norm, [[P2[0, 0] / width, 0, P2[0, 2] / width],
-                                        [0, P2[1, 1] / height, P2[1, 2] / height], [0, 0, 1]], rtol=1e-6)
-    np.testing.assert_allclose([K_norm[0, 0], K_norm[1, 1], K_norm[0, 2], K_norm[1, 2]],
-                               [0.581, 1.924, 0.491, 0.461], atol=1e-3)  # PROVENANCE
+    np.testing.assert_allclose(
+        K_norm,
+        [
+            [P2[0, 0] / width, 0, P2[0, 2] / width],
+            [0, P2[1, 1] / height, P2[1, 2] / height],
+            [0, 0, 1],
+        ],
+        rtol=1e-6,
+    )
+    np.testing.assert_allclose(
+        [K_norm[0, 0], K_norm[1, 1], K_norm[0, 2], K_norm[1, 2]],
+        [0.581, 1.924, 0.491, 0.461],
+        atol=1e-3,
+    )  # PROVENANCE
     P3 = numbers_after(c2c, "P_rect_03").reshape(3, 4)
-    np.testing.assert_allclose(source.load(source[1])["K_norm"][:2], (P3[:2, :3] / [[width], [height]]), rtol=1e-6)
+    np.testing.assert_allclose(
+        source.load(source[1])["K_norm"][:2], (P3[:2, :3] / [[width], [height]]), rtol=1e-6
+    )
     md2 = kitti.KittiRawSource(raw_root, [f"{DRIVE} 1 l"], frame_ids=(0,), intrinsics="monodepth2")
-    np.testing.assert_array_equal(md2.load(md2[0])["K_norm"],
-                                  np.float32([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]))
+    np.testing.assert_array_equal(
+        md2.load(md2[0])["K_norm"], np.float32([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])
+    )
 
 
 def test_stereo_baseline_and_transforms(raw_root):
@@ -169,15 +198,24 @@ def test_calibration_missing_key_names_file_and_key(tmp_path, raw_root, velo_fra
     for name in ("calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
         (date / name).write_text((src / name).read_text())
     lines = (src / "calib_cam_to_cam.txt").read_text().splitlines()
-    (date / "calib_cam_to_cam.txt").write_text("\n".join(l for l in lines if not l.startswith("P_rect_02")))
+    (date / "calib_cam_to_cam.txt").write_text(
+        "\n".join(l for l in lines if not l.startswith("P_rect_02"))
+    )
     with pytest.raises(kitti.KittiDataError) as err:
         kitti.load_raw_calibration(date)
     assert "calib_cam_to_cam.txt" in str(err.value) and "'P_rect_02'" in str(err.value)
     obj = tmp_path / "000001.txt"
-    obj.write_text("\n".join(l for l in (velo_frame / "calib" / "000001.txt").read_text().splitlines()
-                             if not l.startswith("Tr_velo_to_cam")))
+    obj.write_text(
+        "\n".join(
+            l
+            for l in (velo_frame / "calib" / "000001.txt").read_text().splitlines()
+            if not l.startswith("Tr_velo_to_cam")
+        )
+    )
     with pytest.raises(kitti.KittiDataError, match=r"000001.txt has no key 'Tr_velo_to_cam'"):
-        kitti.generate_depth_map(obj, velo_frame / "velodyne" / "0000000001.bin", image_shape=(375, 1242))
+        kitti.generate_depth_map(
+            obj, velo_frame / "velodyne" / "0000000001.bin", image_shape=(375, 1242)
+        )
     with pytest.raises(FileNotFoundError, match="calib_cam_to_cam.txt"):
         kitti.load_raw_calibration(tmp_path)
 
@@ -213,13 +251,19 @@ def test_oxts_poses_make_temporal_warp_better(raw_root, warp_fn):
         err_inv, _ = sparse_warp_l1(images[0], images[1], depth, K, np.linalg.inv(T))
     else:
         img = images.astype(np.float32) / 255.0
-        warped, valid = warp_fn(np.stack([img[1], img[1]]), np.stack([depth, depth]),
-                                np.stack([K, K]).astype(np.float32), np.stack([T, np.linalg.inv(T)]).astype(np.float32))
+        warped, valid = warp_fn(
+            np.stack([img[1], img[1]]),
+            np.stack([depth, depth]),
+            np.stack([K, K]).astype(np.float32),
+            np.stack([T, np.linalg.inv(T)]).astype(np.float32),
+        )
         warped, valid = np.asarray(warped), np.asarray(valid) & (depth > 0)
         l1 = np.abs(warped - img[0]).mean(-1)
         err, err_inv = l1[0][valid[0]].mean(), l1[1][valid[1]].mean()
         unwarped = np.abs(img[1] - img[0]).mean(-1)[valid[0]].mean()
-    logging.getLogger(__name__).info("OXTS warp L1 %.4f, unwarped %.4f, inverse %.4f", err, unwarped, err_inv)
+    logging.getLogger(__name__).info(
+        "OXTS warp L1 %.4f, unwarped %.4f, inverse %.4f", err, unwarped, err_inv
+    )
     print(f"OXTS temporal warp: L1 {err:.4f}, unwarped {unwarped:.4f}, inverse pose {err_inv:.4f}")
     assert err < 0.5 * unwarped  # PROVENANCE: about 0.065 against 0.17
     assert err_inv > unwarped
@@ -229,8 +273,10 @@ def test_oxts_translation_matches_integrated_speed(raw_root):
     """Independent physics: the 0->6 displacement equals the integrated forward speed (vf, vl)."""
     drive = raw_root / DRIVE / "oxts"
     packets = np.stack([np.loadtxt(drive / "data" / f"{i:010d}.txt") for i in range(7)])
-    stamps = [datetime.datetime.strptime(l[:26], "%Y-%m-%d %H:%M:%S.%f")
-              for l in (drive / "timestamps.txt").read_text().splitlines()[:7]]
+    stamps = [
+        datetime.datetime.strptime(l[:26], "%Y-%m-%d %H:%M:%S.%f")
+        for l in (drive / "timestamps.txt").read_text().splitlines()[:7]
+    ]
     dt = np.diff([(s - stamps[0]).total_seconds() for s in stamps])
     speed = np.hypot(packets[:, 8], packets[:, 9])
     travelled = np.sum(dt * (speed[1:] + speed[:-1]) / 2)
@@ -258,14 +304,22 @@ def test_generate_depth_map_matches_loop_projection(velo_frame, velo_depth):
     R0[:3, :3] = calib["R0_rect"].reshape(3, 3)
     Tr = np.vstack([calib["Tr_velo_to_cam"].reshape(3, 4), [0, 0, 0, 1]])
     M = P2 @ R0 @ Tr
-    points = np.fromfile(velo_frame / "velodyne" / "0000000001.bin", np.float32).reshape(-1, 4).astype(np.float64)
+    points = (
+        np.fromfile(velo_frame / "velodyne" / "0000000001.bin", np.float32)
+        .reshape(-1, 4)
+        .astype(np.float64)
+    )
     expected = np.zeros((375, 1242))
     for x, y, z, _ in points:
         if x < 0:
             continue
         a, b, c = M @ (x, y, z, 1.0)
         col, row = int(np.round(a / c)) - 1, int(np.round(b / c)) - 1
-        if 0 <= col < 1242 and 0 <= row < 375 and (expected[row, col] == 0 or x < expected[row, col]):
+        if (
+            0 <= col < 1242
+            and 0 <= row < 375
+            and (expected[row, col] == 0 or x < expected[row, col])
+        ):
             expected[row, col] = x
     assert velo_depth.dtype == np.float32 and velo_depth.shape == (375, 1242)
     np.testing.assert_allclose(velo_depth, expected, rtol=1e-6)
@@ -273,10 +327,14 @@ def test_generate_depth_map_matches_loop_projection(velo_frame, velo_depth):
 
 
 def test_generate_depth_map_raw_dir_equals_object_format(raw_root, velo_frame, velo_depth):
-    from_raw = kitti.generate_depth_map(raw_root / "2011_09_26", velo_frame / "velodyne" / "0000000001.bin")
+    from_raw = kitti.generate_depth_map(
+        raw_root / "2011_09_26", velo_frame / "velodyne" / "0000000001.bin"
+    )
     np.testing.assert_array_equal(from_raw, velo_depth)
     with pytest.raises(ValueError, match="image_shape"):
-        kitti.generate_depth_map(velo_frame / "calib" / "000001.txt", velo_frame / "velodyne" / "0000000001.bin")
+        kitti.generate_depth_map(
+            velo_frame / "calib" / "000001.txt", velo_frame / "velodyne" / "0000000001.bin"
+        )
 
 
 def test_velodyne_depth_lands_on_image_structure(velo_frame, velo_depth):
@@ -287,7 +345,9 @@ def test_velodyne_depth_lands_on_image_structure(velo_frame, velo_depth):
     K = calib.P_rect[2][:3, :3]
     err, unwarped = sparse_warp_l1(left, right, velo_depth, K, T)
     wrong, _ = sparse_warp_l1(left, right, velo_depth, K, np.linalg.inv(T))
-    print(f"Velodyne stereo warp: L1 {err:.4f}, unwarped {unwarped:.4f}, wrong direction {wrong:.4f}")
+    print(
+        f"Velodyne stereo warp: L1 {err:.4f}, unwarped {unwarped:.4f}, wrong direction {wrong:.4f}"
+    )
     assert err < 0.5 * unwarped and wrong > unwarped
 
 
@@ -297,29 +357,46 @@ def test_velodyne_depth_lands_on_image_structure(velo_frame, velo_depth):
 
 
 def test_raw_source_sample(raw_root):
-    source = kitti.KittiRawSource(raw_root, [f"{DRIVE} 6 l", f"{DRIVE} 3 r"], frame_ids=(0, -1, 1, "s"))
+    source = kitti.KittiRawSource(
+        raw_root, [f"{DRIVE} 6 l", f"{DRIVE} 3 r"], frame_ids=(0, -1, 1, "s")
+    )
     assert len(source) == 2 and source.frame_ids == (0, -1, 1, "s")
     record = source[0]
     img = raw_root / DRIVE
-    assert record["image_paths"] == [str(img / "image_02/data/0000000006.png"), str(img / "image_02/data/0000000005.png"),
-                                     str(img / "image_02/data/0000000006.png"), str(img / "image_03/data/0000000006.png")]
+    assert record["image_paths"] == [
+        str(img / "image_02/data/0000000006.png"),
+        str(img / "image_02/data/0000000005.png"),
+        str(img / "image_02/data/0000000006.png"),
+        str(img / "image_03/data/0000000006.png"),
+    ]
     sample = source.load(record)
     assert sample["images"].shape == (4, 375, 1242, 3) and sample["images"].dtype == np.uint8
     bgr = cv2.imread(str(img / "image_02/data/0000000005.png"))
     np.testing.assert_array_equal(sample["images"][1], bgr[:, :, ::-1])  # RGB order
-    np.testing.assert_array_equal(sample["images"][2], sample["images"][0])  # frame 7 absent -> centre
+    np.testing.assert_array_equal(
+        sample["images"][2], sample["images"][0]
+    )  # frame 7 absent -> centre
     assert sample["side_sign"] == np.float32(-1.0) and sample["index"] == 0
     assert sample["poses_gt"].shape == (3, 4, 4) and sample["poses_gt"].dtype == np.float32
     np.testing.assert_allclose(sample["poses_gt"][1], np.eye(4), atol=1e-6)  # fallback: identity
-    assert sample["poses_gt"][0][2, 3] > 0.8  # the previous camera is ~0.9 m behind: points move forward
+    assert (
+        sample["poses_gt"][0][2, 3] > 0.8
+    )  # the previous camera is ~0.9 m behind: points move forward
     assert sample["poses_gt"][2][0, 3] == pytest.approx(-0.5327, abs=1e-4)
     assert sample["depth_gt"].shape == (375, 1242) and sample["depth_gt"].dtype == np.float32
     right = source.load(source[1])
-    assert right["side_sign"] == np.float32(1.0) and right["poses_gt"][2][0, 3] == pytest.approx(0.5327, abs=1e-4)
-    np.testing.assert_array_equal(right["depth_gt"], np.load(img / "proj_depth/velodyne/image_03/0000000003.npz")["velodyne_depth"])
+    assert right["side_sign"] == np.float32(1.0) and right["poses_gt"][2][0, 3] == pytest.approx(
+        0.5327, abs=1e-4
+    )
+    np.testing.assert_array_equal(
+        right["depth_gt"],
+        np.load(img / "proj_depth/velodyne/image_03/0000000003.npz")["velodyne_depth"],
+    )
     # the true stereo transform aligns the partner (here image_02 seen from image_03)
     K = right["K_norm"].astype(np.float64) * [[1242], [375], [1]]
-    err, unwarped = sparse_warp_l1(right["images"][0], right["images"][3], right["depth_gt"], K, right["poses_gt"][2])
+    err, unwarped = sparse_warp_l1(
+        right["images"][0], right["images"][3], right["depth_gt"], K, right["poses_gt"][2]
+    )
     print(f"raw stereo warp (image_02 into image_03): L1 {err:.4f}, unwarped {unwarped:.4f}")
     assert err < 0.5 * unwarped  # PROVENANCE: about 0.05 against 0.15
 
@@ -337,7 +414,9 @@ def tmp_raw(tmp_path, raw_root, velo_frame):
         path.parent.mkdir(parents=True)
         assert cv2.imwrite(str(path), cv2.imread(str(velo_frame / sub / "0000000001.png")))
     (drive / "velodyne_points" / "data").mkdir(parents=True)
-    (drive / "velodyne_points" / "data" / "0000000001.bin").symlink_to(velo_frame / "velodyne" / "0000000001.bin")
+    (drive / "velodyne_points" / "data" / "0000000001.bin").symlink_to(
+        velo_frame / "velodyne" / "0000000001.bin"
+    )
     return tmp_path
 
 
@@ -345,7 +424,10 @@ def test_raw_source_jpg_and_velodyne_depth(tmp_raw, velo_depth):
     line = "2011_09_26/2011_09_26_drive_0099_sync 1 l"
     source = kitti.KittiRawSource(tmp_raw, [line], frame_ids=(0, -1, 1, "s"))
     record = source[0]
-    assert record["image_paths"][0].endswith("image_02/data/0000000001.jpg") and record["depth_kind"] == "velodyne"
+    assert (
+        record["image_paths"][0].endswith("image_02/data/0000000001.jpg")
+        and record["depth_kind"] == "velodyne"
+    )
     sample = source.load(record)
     np.testing.assert_array_equal(sample["depth_gt"], velo_depth)
     assert "poses_gt" not in sample  # no OXTS packets in this tree
@@ -357,23 +439,42 @@ def test_raw_source_jpg_and_velodyne_depth(tmp_raw, velo_depth):
 
 
 def test_unreadable_images_raise_or_skip(tmp_raw, caplog):
-    jpg = tmp_raw / "2011_09_26" / "2011_09_26_drive_0099_sync" / "image_02" / "data" / "0000000001.jpg"
+    jpg = (
+        tmp_raw
+        / "2011_09_26"
+        / "2011_09_26_drive_0099_sync"
+        / "image_02"
+        / "data"
+        / "0000000001.jpg"
+    )
     good = jpg.read_bytes()
     png = jpg.with_suffix(".png")  # auto picks the png first: a truncated one
-    png.write_bytes(cv2.imencode(".png", cv2.imdecode(np.frombuffer(good, np.uint8), cv2.IMREAD_COLOR))[1].tobytes()[:5000])
-    lines = ["2011_09_26/2011_09_26_drive_0099_sync 1 l", "2011_09_26/2011_09_26_drive_0099_sync 2 l"]
+    png.write_bytes(
+        cv2.imencode(".png", cv2.imdecode(np.frombuffer(good, np.uint8), cv2.IMREAD_COLOR))[
+            1
+        ].tobytes()[:5000]
+    )
+    lines = [
+        "2011_09_26/2011_09_26_drive_0099_sync 1 l",
+        "2011_09_26/2011_09_26_drive_0099_sync 2 l",
+    ]
     source = kitti.KittiRawSource(tmp_raw, lines, frame_ids=(0,), depth="none")
     with pytest.raises(kitti.KittiDataError, match=r"0000000001.png cannot be decoded"):
         source.load(source[0])
     with pytest.raises(FileNotFoundError, match=r"0000000002.png does not exist"):
         source.load(source[1])
-    skipping = kitti.KittiRawSource(tmp_raw, lines, frame_ids=(0,), depth="none", skip_unreadable=True)
+    skipping = kitti.KittiRawSource(
+        tmp_raw, lines, frame_ids=(0,), depth="none", skip_unreadable=True
+    )
     with caplog.at_level(logging.WARNING):
         assert skipping.load(skipping[0]) is None and skipping.load(skipping[1]) is None
     assert skipping.num_skipped == 2 and "0000000002.png" in skipping.last_skip_message
     assert "skipping unreadable" in caplog.text
     png.unlink()
-    assert skipping.load(skipping[0])["images"].shape == (1, 375, 1242, 3) and skipping.num_skipped == 2
+    assert (
+        skipping.load(skipping[0])["images"].shape == (1, 375, 1242, 3)
+        and skipping.num_skipped == 2
+    )
 
 
 def test_truncated_velodyne_scan(tmp_path, velo_frame):
@@ -390,7 +491,9 @@ def test_truncated_velodyne_scan(tmp_path, velo_frame):
 
 def test_export_and_load_eigen_gt(tmp_raw, velo_depth, capsys):
     split = tmp_raw / "test_files.txt"
-    split.write_text("2011_09_26/2011_09_26_drive_0099_sync 0000000001 l\n2011_09_26/2011_09_26_drive_0099_sync 1 r\n")
+    split.write_text(
+        "2011_09_26/2011_09_26_drive_0099_sync 0000000001 l\n2011_09_26/2011_09_26_drive_0099_sync 1 r\n"
+    )
     out = kitti.export_eigen_gt(tmp_raw, split, tmp_raw / "gt" / "gt_depths.npz")
     assert "2/2" in capsys.readouterr().err
     with np.load(out, allow_pickle=False) as archive:  # plain arrays only
@@ -401,22 +504,35 @@ def test_export_and_load_eigen_gt(tmp_raw, velo_depth, capsys):
     right = kitti.generate_depth_map(tmp_raw / "2011_09_26", velo_frame_bin(tmp_raw), cam=3)
     np.testing.assert_array_equal(depths[1], right)
     assert not np.array_equal(depths[0], depths[1])
-    assert kitti.read_gt_split_lines(out) == ["2011_09_26/2011_09_26_drive_0099_sync 1 l",
-                                              "2011_09_26/2011_09_26_drive_0099_sync 1 r"]
+    assert kitti.read_gt_split_lines(out) == [
+        "2011_09_26/2011_09_26_drive_0099_sync 1 l",
+        "2011_09_26/2011_09_26_drive_0099_sync 1 r",
+    ]
     with pytest.raises(ValueError) as err:
         kitti.load_gt_depths(out, num_expected=697)
-    assert str(out) in str(err.value) and "2 depth maps" in str(err.value) and "697" in str(err.value)
+    assert (
+        str(out) in str(err.value) and "2 depth maps" in str(err.value) and "697" in str(err.value)
+    )
 
 
 def velo_frame_bin(root):
-    return root / "2011_09_26" / "2011_09_26_drive_0099_sync" / "velodyne_points" / "data" / "0000000001.bin"
+    return (
+        root
+        / "2011_09_26"
+        / "2011_09_26_drive_0099_sync"
+        / "velodyne_points"
+        / "data"
+        / "0000000001.bin"
+    )
 
 
 def test_load_gt_formats(tmp_path):
     rng = np.random.default_rng(0)
     maps = [rng.random((4, 6)).astype(np.float32), rng.random((5, 7)).astype(np.float32)]
     per_image = tmp_path / "ours.npz"
-    np.savez(per_image, **{f"gt_{i:04d}": m for i, m in enumerate(maps * 6)})  # 12 keys: numeric order
+    np.savez(
+        per_image, **{f"gt_{i:04d}": m for i, m in enumerate(maps * 6)}
+    )  # 12 keys: numeric order
     loaded = kitti.load_gt_depths(per_image, num_expected=12)
     for i, m in enumerate(loaded):
         np.testing.assert_array_equal(m, maps[i % 2])
@@ -424,7 +540,9 @@ def test_load_gt_formats(tmp_path):
     data = np.empty(2, dtype=object)
     data[0], data[1] = maps[0].astype(np.float64), maps[1].astype(np.float64)
     np.savez_compressed(monodepth2, data=data)
-    with pytest.raises(kitti.KittiDataError, match=r"gt_depths.npz stores an object array.*allow_pickle=True"):
+    with pytest.raises(
+        kitti.KittiDataError, match=r"gt_depths.npz stores an object array.*allow_pickle=True"
+    ):
         kitti.load_gt_depths(monodepth2)
     loaded = kitti.load_gt_depths(monodepth2, num_expected=2, allow_pickle=True)
     assert loaded[1].dtype == np.float32
@@ -451,8 +569,12 @@ def test_odometry_calib_and_poses(shared_data):
     np.testing.assert_array_equal(poses[:11, :3].reshape(11, 12), rows)
     np.testing.assert_array_equal(poses[:, 3], np.tile([0, 0, 0, 1.0], (len(poses), 1)))
 
-    source = kitti.KittiOdometrySource(shared_data / "kitti_odom_sample", [0], frame_ids=(0, -1, 1, "s"),
-                                       poses_dir=shared_data / "kitti_odom_gt_poses")
+    source = kitti.KittiOdometrySource(
+        shared_data / "kitti_odom_sample",
+        [0],
+        frame_ids=(0, -1, 1, "s"),
+        poses_dir=shared_data / "kitti_odom_gt_poses",
+    )
     assert len(source) == 11
     sample = source.load(source[5])
     images = sample["images"]
@@ -478,10 +600,16 @@ def test_odometry_calib_and_poses(shared_data):
 
 
 def test_odometry_split_lines_and_right_camera(shared_data):
-    source = kitti.KittiOdometrySource(shared_data / "kitti_odom_sample", ["0 3 r"], frame_ids=(0, 1, "s"),
-                                       poses_dir=shared_data / "kitti_odom_gt_poses")
+    source = kitti.KittiOdometrySource(
+        shared_data / "kitti_odom_sample",
+        ["0 3 r"],
+        frame_ids=(0, 1, "s"),
+        poses_dir=shared_data / "kitti_odom_gt_poses",
+    )
     record = source[0]
-    assert record["image_paths"][0].endswith("00/image_1/000003.png") and record["image_paths"][2].endswith("00/image_0/000003.png")
+    assert record["image_paths"][0].endswith("00/image_1/000003.png") and record["image_paths"][
+        2
+    ].endswith("00/image_0/000003.png")
     sample = source.load(record)
     assert sample["side_sign"] == np.float32(1.0)
     assert sample["poses_gt"][1][0, 3] == pytest.approx(386.1448 / 718.856, rel=1e-6)
@@ -491,6 +619,10 @@ def test_odometry_split_lines_and_right_camera(shared_data):
     T0 = np.linalg.inv(gt[4]) @ gt[3]
     offset = np.array([-386.1448 / 718.856, 0, 0])
     np.testing.assert_allclose(sample["poses_gt"][0][:3, :3], T0[:3, :3], atol=1e-6)
-    np.testing.assert_allclose(sample["poses_gt"][0][:3, 3], T0[:3, 3] + offset - T0[:3, :3] @ offset, atol=1e-5)
-    without = kitti.KittiOdometrySource(shared_data / "kitti_odom_sample", ["0 3 l"], frame_ids=(0, 1))
+    np.testing.assert_allclose(
+        sample["poses_gt"][0][:3, 3], T0[:3, 3] + offset - T0[:3, :3] @ offset, atol=1e-5
+    )
+    without = kitti.KittiOdometrySource(
+        shared_data / "kitti_odom_sample", ["0 3 l"], frame_ids=(0, 1)
+    )
     assert "poses_gt" not in without.load(without[0])  # no poses/ folder beside the sample

@@ -8,9 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import geometry
+from fmdepth_jax import geometry, losses
 from fmdepth_jax.analysis import landscape
-from fmdepth_jax import losses
 from fmdepth_jax.data.synthetic import FAR_DEPTH_M, SyntheticSource
 
 H, W = 64, 192
@@ -19,7 +18,9 @@ H, W = 64, 192
 @pytest.fixture(scope="module")
 def views():
     """One synthetic target/source pair (frames n, n+1) with its true depth, pose and masks."""
-    src = SyntheticSource("test", num_samples=10, height=H, width=W, frame_ids=(0, 1), frames_per_world=10)
+    src = SyntheticSource(
+        "test", num_samples=10, height=H, width=W, frame_ids=(0, 1), frames_per_world=10
+    )
     s = src.load(src[3])
     images = s["images"].astype(np.float32) / 255.0
     K = geometry.scale_intrinsics(s["K_norm"][None], H, W)
@@ -28,12 +29,23 @@ def views():
     textureless = s["textureless"][None] & (depth < FAR_DEPTH_M)
     assert textured.mean() > 0.2 and textureless.mean() > 0.05, "sample lacks one of the pixel sets"
     T = s["poses_gt"][:1]
-    weights = np.stack([np.asarray(landscape.pixel_weights(m, depth, K, T)) for m in (textured, textureless)])
-    return dict(target=images[None, 0], source=images[None, 1], depth=depth, K=K, T=T, weights=weights)
+    weights = np.stack(
+        [np.asarray(landscape.pixel_weights(m, depth, K, T)) for m in (textured, textureless)]
+    )
+    return dict(
+        target=images[None, 0], source=images[None, 1], depth=depth, K=K, T=T, weights=weights
+    )
 
 
 def _args(v, weights=None):
-    return v["target"], v["source"], v["depth"], v["K"], v["T"], v["weights"] if weights is None else weights
+    return (
+        v["target"],
+        v["source"],
+        v["depth"],
+        v["K"],
+        v["T"],
+        v["weights"] if weights is None else weights,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -68,9 +80,17 @@ def test_pixel_weights_margin_hand_computed():
     T[0, 0, 3] = t  # shift of 10 * 0.5 / 4 = 1.25 px
     mask = np.ones((1, h, w), bool)
     mask[0, 4, 5] = False
-    got = np.asarray(landscape.pixel_weights(mask, np.full((1, h, w), depth_m, np.float32), K, T, margin=margin))
+    got = np.asarray(
+        landscape.pixel_weights(mask, np.full((1, h, w), depth_m, np.float32), K, T, margin=margin)
+    )
     v, u = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    want = (u >= margin) & (u + 1.25 <= w - 1 - margin) & (v >= margin) & (v <= h - 1 - margin) & mask[0]
+    want = (
+        (u >= margin)
+        & (u + 1.25 <= w - 1 - margin)
+        & (v >= margin)
+        & (v <= h - 1 - margin)
+        & mask[0]
+    )
     np.testing.assert_array_equal(got[0], want.astype(np.float32))
 
 
@@ -123,7 +143,8 @@ def test_vmap_matches_python_loop(views):
     @jax.jit
     def point(x, w):
         return jax.value_and_grad(
-            lambda s: landscape.warp_loss(target, source, depth * jnp.exp(s), K, T, w))(x)
+            lambda s: landscape.warp_loss(target, source, depth * jnp.exp(s), K, T, w)
+        )(x)
 
     for i, x in enumerate(xs):
         for j in range(weights.shape[0]):
@@ -149,21 +170,36 @@ def test_feature_landscape_is_aligned_at_half_resolution(views):
     feature-metric minimum at the truth only if depth, K and weights are brought to H/2 consistently."""
     phi_t = views["target"][:, ::2, ::2]
     phi_s = views["source"][:, ::2, ::2]
-    depth_h, K_h, weights_h = landscape.half_resolution_inputs(views["depth"], views["K"], views["weights"])
+    depth_h, K_h, weights_h = landscape.half_resolution_inputs(
+        views["depth"], views["K"], views["weights"]
+    )
     assert depth_h.shape == (1, H // 2, W // 2) and weights_h.shape == (2, 1, H // 2, W // 2)
     np.testing.assert_allclose(np.asarray(K_h)[0, :2], views["K"][0, :2] / 2)
     xs = landscape.offset_grid(-0.2, 0.2, 21)
-    values, _ = landscape.pose_landscape(phi_t, phi_s, depth_h, K_h, views["T"], weights_h, xs, "ry",
-                                         losses.feature_metric_error)
+    values, _ = landscape.pose_landscape(
+        phi_t, phi_s, depth_h, K_h, views["T"], weights_h, xs, "ry", losses.feature_metric_error
+    )
     assert abs(xs[np.argmin(values[:, 0])]) <= (xs[1] - xs[0]) + 1e-9
 
 
 def test_compare_landscapes_structure(views):
     masks = {"textured": views["weights"][0] > 0, "textureless": views["weights"][1] > 0}
     phi = {"subsampled": lambda x: x[:, ::2, ::2]}
-    xs = landscape.log_scale_grid(0.5, 2.0, 33)  # the grid of the first test: reuses its compilation
-    res = landscape.compare_landscapes(views["target"], views["source"], views["depth"], views["K"], views["T"],
-                                       masks, phi, log_scales=xs, rotation_offsets=xs / 4, params=("ry",))
+    xs = landscape.log_scale_grid(
+        0.5, 2.0, 33
+    )  # the grid of the first test: reuses its compilation
+    res = landscape.compare_landscapes(
+        views["target"],
+        views["source"],
+        views["depth"],
+        views["K"],
+        views["T"],
+        masks,
+        phi,
+        log_scales=xs,
+        rotation_offsets=xs / 4,
+        params=("ry",),
+    )
     assert set(res) == {"depth_scale", "ry"}
     assert set(res["ry"]["textureless"]) == {"photometric", "subsampled"}
     curve = res["depth_scale"]["textured"]["photometric"]
@@ -185,7 +221,9 @@ def test_basin_width_cosine_well():
     xs = np.linspace(-5.0, 5.0, 1001)
     b = landscape.basin_width(xs, np.sin(xs - x0), optimum=x0)
     assert not (b.censored_left or b.censored_right)
-    np.testing.assert_allclose([b.left, b.right, b.width], [x0 - np.pi, x0 + np.pi, 2 * np.pi], atol=1e-5)
+    np.testing.assert_allclose(
+        [b.left, b.right, b.width], [x0 - np.pi, x0 + np.pi, 2 * np.pi], atol=1e-5
+    )
 
 
 def test_basin_width_three_gaussian_wells():
@@ -198,7 +236,9 @@ def test_basin_width_three_gaussian_wells():
         return sum((x - c) * np.exp(-0.5 * (x - c) ** 2) for c in (-d1, 0.0, d2))
 
     b = landscape.basin_width(xs, grad(xs))
-    np.testing.assert_allclose([b.left, b.right, b.width], [-d1 / 2, d2 / 2, (d1 + d2) / 2], atol=1e-3)
+    np.testing.assert_allclose(
+        [b.left, b.right, b.width], [-d1 / 2, d2 / 2, (d1 + d2) / 2], atol=1e-3
+    )
 
 
 def test_basin_width_clipped_quadratic_plateaus():

@@ -16,7 +16,18 @@ from fmdepth_jax import losses
 
 B, H, W, C = 2, 16, 48, 3
 
-_STATIC = {"orders", "edge_coef", "normalize", "ssim_weight", "use_robust_l1", "alpha", "beta", "height", "width", "cascade"}
+_STATIC = {
+    "orders",
+    "edge_coef",
+    "normalize",
+    "ssim_weight",
+    "use_robust_l1",
+    "alpha",
+    "beta",
+    "height",
+    "width",
+    "cascade",
+}
 
 
 class _Jitted:
@@ -146,7 +157,9 @@ def test_photometric_error_matches_reference(images, use_robust):
     got = L.photometric_error(x, y, ssim_weight=0.85, use_robust_l1=use_robust)
     np.testing.assert_allclose(got, want, atol=2e-5)
     # The default arguments are the FeatDepth ones.
-    np.testing.assert_allclose(L.photometric_error(x, y), 0.85 * np_ssim_loss(x, y) + 0.15 * np_robust_l1(x, y), atol=2e-5)
+    np.testing.assert_allclose(
+        L.photometric_error(x, y), 0.85 * np_ssim_loss(x, y) + 0.15 * np_robust_l1(x, y), atol=2e-5
+    )
 
 
 @pytest.mark.parametrize("use_robust", [True, False])
@@ -234,7 +247,9 @@ def test_min_reprojection_gradient_goes_to_chosen_entry():
 # ---------------------------------------------------------------- smoothness
 def _ramp(a, b, h=H // 2, w=W // 2, c0=0.3):
     yy, xx = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-    return np.broadcast_to((c0 + a * xx + b * yy)[None, :, :, None], (B, h, w, 1)).astype(np.float32)
+    return np.broadcast_to((c0 + a * xx + b * yy)[None, :, :, None], (B, h, w, 1)).astype(
+        np.float32
+    )
 
 
 def test_smoothness_constant_is_zero(images):
@@ -304,7 +319,9 @@ def test_feature_regularization_weights_and_signs(images):
     feats = [rng.normal(size=(B, H // 2**i, W // 2**i, 4)).astype(np.float32) for i in range(3)]
     alpha, beta = 2e-3, 3e-3
     dis, cvt = L.feature_regularization(feats, x, alpha=alpha, beta=beta)
-    want_dis = sum(-alpha * np_smoothness(f, x, (1,), 1.0) / (2**i * 3) for i, f in enumerate(feats))
+    want_dis = sum(
+        -alpha * np_smoothness(f, x, (1,), 1.0) / (2**i * 3) for i, f in enumerate(feats)
+    )
     want_cvt = sum(beta * np_smoothness(f, x, (2,), 1.0) / (2**i * 3) for i, f in enumerate(feats))
     assert float(dis) == pytest.approx(want_dis, rel=1e-5)
     assert float(cvt) == pytest.approx(want_cvt, rel=1e-5)
@@ -318,12 +335,16 @@ def test_smoothness_of_maps_too_small_for_a_difference(images):
     # No vertical differences exist: only dx (first order) and dxx (second order) terms remain.
     got1 = L.edge_aware_smoothness(row, x, orders=(1,), edge_coef=1.0)
     img = np_area(x.astype(np.float64), 1, 3)
-    want1 = (np.abs(np.diff(row, axis=2)) * np.exp(-np.abs(np.diff(img, axis=2)).mean(-1, keepdims=True))).mean()
+    want1 = (
+        np.abs(np.diff(row, axis=2)) * np.exp(-np.abs(np.diff(img, axis=2)).mean(-1, keepdims=True))
+    ).mean()
     assert float(got1) == pytest.approx(want1, rel=1e-5)
     got2 = L.edge_aware_smoothness(row, x, orders=(2,), edge_coef=1.0)
     w2 = np.exp(-np.abs(np.diff(img, n=2, axis=2)).mean(-1, keepdims=True))
     assert float(got2) == pytest.approx((np.abs(np.diff(row, n=2, axis=2)) * w2).mean(), rel=1e-5)
-    assert np.isfinite(float(L.convergent_loss(rng.normal(size=(B, 1, 1, 4)).astype(np.float32), x)))
+    assert np.isfinite(
+        float(L.convergent_loss(rng.normal(size=(B, 1, 1, 4)).astype(np.float32), x))
+    )
 
 
 def test_reconstruction_loss_perfect_and_imperfect(images):
@@ -387,11 +408,24 @@ def test_check_grads_photometric_maps(small):
     x, y = small
     with jax.enable_x64(True):
         x, y = jnp.asarray(x, jnp.float64), jnp.asarray(y, jnp.float64)
-        for fn in [losses.robust_l1, losses.l1, losses.ssim_loss, losses.photometric_error, losses.feature_metric_error]:
+        for fn in [
+            losses.robust_l1,
+            losses.l1,
+            losses.ssim_loss,
+            losses.photometric_error,
+            losses.feature_metric_error,
+        ]:
             # jit: check_grads evaluates the function many times; eager dispatch is far slower.
             check_grads(jax.jit(fn), (x, y), order=1, modes=("rev",), atol=1e-5, rtol=1e-4)
         many = jnp.stack([x, 0.5 * (x + y)], axis=1)  # [1,2,6,7,3]
-        check_grads(jax.jit(losses.photometric_error_many), (many, y), order=1, modes=("rev",), atol=1e-5, rtol=1e-4)
+        check_grads(
+            jax.jit(losses.photometric_error_many),
+            (many, y),
+            order=1,
+            modes=("rev",),
+            atol=1e-5,
+            rtol=1e-4,
+        )
 
 
 def test_check_grads_min_reprojection_and_smoothness(small):
@@ -400,18 +434,33 @@ def test_check_grads_min_reprojection_and_smoothness(small):
     with jax.enable_x64(True):
         reproj = jnp.asarray(rng.uniform(0.1, 1.0, (1, 3, 6, 7)))
         ident = jnp.asarray(rng.uniform(0.1, 1.0, (1, 3, 6, 7)))
-        check_grads(jax.jit(lambda r, i: losses.min_reprojection(r, i)[0]), (reproj, ident), order=1, modes=("rev",))
+        check_grads(
+            jax.jit(lambda r, i: losses.min_reprojection(r, i)[0]),
+            (reproj, ident),
+            order=1,
+            modes=("rev",),
+        )
         img = jnp.asarray(np.repeat(np.repeat(x, 2, 1), 2, 2))  # [1,12,14,3]
         # Random maps have some differences within ~1e-4 of the |.| kink: keep the finite
         # difference step well below that (float64 makes this accurate).
         disp = jnp.asarray(rng.uniform(0.1, 0.9, (1, 6, 7, 1)))
         for fn in [losses.featdepth_smoothness, losses.monodepth2_smoothness]:
             check_grads(jax.jit(fn), (disp, img), order=1, modes=("rev",), eps=1e-6)
-        feats = (jnp.asarray(rng.normal(size=(1, 6, 7, 4))), jnp.asarray(rng.normal(size=(1, 3, 3, 4))))
+        feats = (
+            jnp.asarray(rng.normal(size=(1, 6, 7, 4))),
+            jnp.asarray(rng.normal(size=(1, 3, 3, 4))),
+        )
         check_grads(
-            jax.jit(lambda f0, f1: sum(losses.feature_regularization((f0, f1), img))), feats, order=1, modes=("rev",), eps=1e-6
+            jax.jit(lambda f0, f1: sum(losses.feature_regularization((f0, f1), img))),
+            feats,
+            order=1,
+            modes=("rev",),
+            eps=1e-6,
         )
         recs = (jnp.asarray(y), jnp.asarray(y[:, ::2, ::2]))
         check_grads(
-            jax.jit(lambda r0, r1: losses.reconstruction_loss((r0, r1), jnp.asarray(x))), recs, order=1, modes=("rev",)
+            jax.jit(lambda r0, r1: losses.reconstruction_loss((r0, r1), jnp.asarray(x))),
+            recs,
+            order=1,
+            modes=("rev",),
         )

@@ -67,6 +67,7 @@ def _random_variables(model, shape, seed=0):
 # numpy references (written independently of the module code)
 # ------------------------------------------------------------------------------------------------
 
+
 def np_conv2d(x, k, stride, pad):
     """Cross-correlation like torch.nn.Conv2d with zero padding; x [B,H,W,C], k [kh,kw,C,O]."""
     xp = np.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
@@ -76,7 +77,7 @@ def np_conv2d(x, k, stride, pad):
     out = np.zeros((x.shape[0], ho, wo, k.shape[3]), np.float64)
     for i in range(ho):
         for j in range(wo):
-            patch = xp[:, i * stride:i * stride + kh, j * stride:j * stride + kw, :]
+            patch = xp[:, i * stride : i * stride + kh, j * stride : j * stride + kw, :]
             out[:, i, j, :] = np.einsum("bhwc,hwco->bo", patch, k)
     return out
 
@@ -89,13 +90,16 @@ def np_max_pool(x, window, stride, pad):
     out = np.empty((x.shape[0], ho, wo, x.shape[3]), x.dtype)
     for i in range(ho):
         for j in range(wo):
-            out[:, i, j] = xp[:, i * stride:i * stride + window, j * stride:j * stride + window].max(axis=(1, 2))
+            out[:, i, j] = xp[
+                :, i * stride : i * stride + window, j * stride : j * stride + window
+            ].max(axis=(1, 2))
     return out
 
 
 # ------------------------------------------------------------------------------------------------
 # full-size parameter counts and shapes (abstract evaluation only)
 # ------------------------------------------------------------------------------------------------
+
 
 def test_full_size_parameter_counts():
     depth = _abstract_variables(DepthNet(50), (1, 192, 640, 3))["params"]
@@ -130,7 +134,16 @@ def test_parameter_names_follow_torch_layout():
     enc, dec = params["encoder"], params["decoder"]
     assert enc["conv1"]["kernel"].shape == (7, 7, 3, 64)
     assert "bias" not in enc["conv1"]
-    assert set(enc["layer1_0"]) == {"conv1", "bn1", "conv2", "bn2", "conv3", "bn3", "downsample_0", "downsample_1"}
+    assert set(enc["layer1_0"]) == {
+        "conv1",
+        "bn1",
+        "conv2",
+        "bn2",
+        "conv3",
+        "bn3",
+        "downsample_0",
+        "downsample_1",
+    }
     assert enc["layer4_2"]["conv3"]["kernel"].shape == (1, 1, 512, 2048)
     assert "downsample_0" not in enc["layer4_1"]
     assert [k for k in enc if k.startswith("layer3_")] == [f"layer3_{j}" for j in range(6)]
@@ -158,9 +171,13 @@ def test_full_size_output_shapes():
     assert shapes(DepthNet(50), x) == tuple((2, 192 // 2**s, 640 // 2**s, 1) for s in (1, 2, 3, 4))
     assert output_shapes(192, 640) == ((96, 320), (48, 160), (24, 80), (12, 40))
     assert output_shapes(192, 640, "monodepth2") == ((192, 640), (96, 320), (48, 160), (24, 80))
-    assert shapes(DepthNet(18, "monodepth2"), x) == tuple((2, 192 // 2**s, 640 // 2**s, 1) for s in range(4))
+    assert shapes(DepthNet(18, "monodepth2"), x) == tuple(
+        (2, 192 // 2**s, 640 // 2**s, 1) for s in range(4)
+    )
     feats, recon = shapes(FeatureNet(50), x)
-    assert feats == tuple((2, 192 // 2**(s + 1), 640 // 2**(s + 1), c) for s, c in enumerate(encoder_channels(50)))
+    assert feats == tuple(
+        (2, 192 // 2 ** (s + 1), 640 // 2 ** (s + 1), c) for s, c in enumerate(encoder_channels(50))
+    )
     assert recon == tuple((2, 192 // 2**s, 640 // 2**s, 3) for s in range(4))
     pair = jax.ShapeDtypeStruct((2, 192, 640, 6), jnp.float32)
     assert shapes(PoseNet(18, 2), pair) == ((2, 3), (2, 3))
@@ -176,19 +193,24 @@ def test_encoder_channels():
 # torch-style padding, pooling and layer helpers against numpy
 # ------------------------------------------------------------------------------------------------
 
+
 def test_max_pool_pads_with_minus_infinity():
     # All-negative input: zero padding would put 0 on the border, -inf padding must not.
     x = -1.0 - np.random.default_rng(0).random((1, 6, 7, 2)).astype(np.float32)
     got = np.asarray(max_pool_torch(jnp.asarray(x), 3, 2, 1))
     np.testing.assert_array_equal(got, np_max_pool(x, 3, 2, 1))
     assert got.shape == (1, 3, 4, 2)  # floor((6 + 2 - 3)/2) + 1, floor((7 + 2 - 3)/2) + 1
-    np.testing.assert_array_equal(np.asarray(max_pool_torch(jnp.asarray(x), 5, 1, 2)), np_max_pool(x, 5, 1, 2))
+    np.testing.assert_array_equal(
+        np.asarray(max_pool_torch(jnp.asarray(x), 5, 1, 2)), np_max_pool(x, 5, 1, 2)
+    )
 
 
 def test_reflect_pad_and_nearest_upsample_by_hand():
     x = jnp.arange(1.0, 4.0).reshape(1, 1, 3, 1) * jnp.ones((1, 2, 1, 1))  # rows [1 2 3], [1 2 3]
     padded = reflect_pad(x, 1)[0, :, :, 0]
-    np.testing.assert_array_equal(padded[0], [2, 1, 2, 3, 2])  # ReflectionPad2d does not repeat the edge
+    np.testing.assert_array_equal(
+        padded[0], [2, 1, 2, 3, 2]
+    )  # ReflectionPad2d does not repeat the edge
     assert padded.shape == (4, 5)
     up = upsample_nearest2x(jnp.array([[1.0, 2.0], [3.0, 4.0]]).reshape(1, 2, 2, 1))[0, :, :, 0]
     np.testing.assert_array_equal(up, [[1, 1, 2, 2], [1, 1, 2, 2], [3, 3, 4, 4], [3, 3, 4, 4]])
@@ -206,10 +228,14 @@ def _with_random_bn1(variables, seed):
     c = variables["params"]["bn1"]["scale"].shape[0]
     params = dict(variables["params"])
     stats = dict(variables["batch_stats"])
-    params["bn1"] = {"scale": jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32),
-                     "bias": jnp.asarray(rng.normal(0, 0.1, c), jnp.float32)}
-    stats["bn1"] = {"mean": jnp.asarray(rng.normal(0, 0.1, c), jnp.float32),
-                    "var": jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32)}
+    params["bn1"] = {
+        "scale": jnp.asarray(rng.uniform(0.5, 1.5, c), jnp.float32),
+        "bias": jnp.asarray(rng.normal(0, 0.1, c), jnp.float32),
+    }
+    stats["bn1"] = {
+        "mean": jnp.asarray(rng.normal(0, 0.1, c), jnp.float32),
+        "var": jnp.asarray(rng.uniform(0.5, 2.0, c), jnp.float32),
+    }
     return {"params": params, "batch_stats": stats}
 
 
@@ -221,7 +247,9 @@ def test_stem_matches_numpy_stride2_pad3_conv_and_eval_batchnorm(tiny_encoder):
     kernel = np.asarray(v["params"]["conv1"]["kernel"], np.float64)
     y = np_conv2d(x.astype(np.float64), kernel, 2, 3)
     bn, st = v["params"]["bn1"], v["batch_stats"]["bn1"]
-    expected = np.maximum((y - st["mean"]) / np.sqrt(np.asarray(st["var"]) + 1e-5) * bn["scale"] + bn["bias"], 0)
+    expected = np.maximum(
+        (y - st["mean"]) / np.sqrt(np.asarray(st["var"]) + 1e-5) * bn["scale"] + bn["bias"], 0
+    )
     assert got.shape == (1, 5, 7, 8)
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5)
 
@@ -230,17 +258,25 @@ def test_train_mode_batchnorm_uses_batch_statistics_and_momentum_0_1(tiny_encode
     enc, variables = tiny_encoder
     v = _with_random_bn1(variables, 2)
     x = np.random.default_rng(3).random((2, 8, 12, 3)).astype(np.float32)
-    got, updates = enc.apply(v, jnp.asarray(x), train=True, mutable=["batch_stats"], method=ResNetEncoder.stem)
-    y = np_conv2d(x.astype(np.float64), np.asarray(v["params"]["conv1"]["kernel"], np.float64), 2, 3)
+    got, updates = enc.apply(
+        v, jnp.asarray(x), train=True, mutable=["batch_stats"], method=ResNetEncoder.stem
+    )
+    y = np_conv2d(
+        x.astype(np.float64), np.asarray(v["params"]["conv1"]["kernel"], np.float64), 2, 3
+    )
     mu, var = y.mean(axis=(0, 1, 2)), y.var(axis=(0, 1, 2))
     bn, old = v["params"]["bn1"], v["batch_stats"]["bn1"]
     expected = np.maximum((y - mu) / np.sqrt(var + 1e-5) * bn["scale"] + bn["bias"], 0)
     np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-3, atol=1e-4)
     new = updates["batch_stats"]["bn1"]
-    np.testing.assert_allclose(new["mean"], 0.9 * np.asarray(old["mean"]) + 0.1 * mu, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        new["mean"], 0.9 * np.asarray(old["mean"]) + 0.1 * mu, rtol=1e-4, atol=1e-6
+    )
     # torch's running average takes the unbiased variance
     unbiased = y.var(axis=(0, 1, 2), ddof=1)
-    np.testing.assert_allclose(new["var"], 0.9 * np.asarray(old["var"]) + 0.1 * unbiased, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(
+        new["var"], 0.9 * np.asarray(old["var"]) + 0.1 * unbiased, rtol=1e-4, atol=1e-6
+    )
 
 
 def test_crp_block_matches_numpy():
@@ -270,7 +306,9 @@ def test_decoder_conv_default_init_matches_torch_bounds():
     bound = 1 / np.sqrt(9 * 24)  # torch: U(-1/sqrt(fan_in), 1/sqrt(fan_in)), fan_in = 9*Cin
     for a in (k, b):
         assert np.abs(a).max() <= bound and np.abs(a).max() > 0.9 * bound
-        np.testing.assert_allclose(a.std(), bound / np.sqrt(3), rtol=0.3)  # std of U(-c, c) is c/sqrt(3)
+        np.testing.assert_allclose(
+            a.std(), bound / np.sqrt(3), rtol=0.3
+        )  # std of U(-c, c) is c/sqrt(3)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -294,13 +332,20 @@ class Compiled:
         self.variables = _random_variables(model, shape, seed)
 
         def evaluate(v, x):
-            out, state = model.apply(v, x, train=False, mutable=["intermediates", "batch_stats"],
-                                     capture_intermediates=lambda m, _: m.name == "encoder")
+            out, state = model.apply(
+                v,
+                x,
+                train=False,
+                mutable=["intermediates", "batch_stats"],
+                capture_intermediates=lambda m, _: m.name == "encoder",
+            )
             return out, state["intermediates"]["encoder"]["__call__"][0], state["batch_stats"]
 
         self.eval = fast_jit(evaluate)
         self.train = fast_jit(
-            lambda v, x, k: model.apply(v, x, train=True, rngs={"dropout": k}, mutable=["batch_stats"])
+            lambda v, x, k: model.apply(
+                v, x, train=True, rngs={"dropout": k}, mutable=["batch_stats"]
+            )
         )
 
 
@@ -341,7 +386,10 @@ def test_depth_net_normalises_its_input(depth_tiny):
 def test_dropout_only_in_train_mode(depth_tiny):
     x = _images(7)
     v = depth_tiny.variables
-    (e1, _, _), (e2, _, _) = depth_tiny.eval(v, x), depth_tiny.eval(v, x)  # no dropout rng needed in eval
+    (e1, _, _), (e2, _, _) = (
+        depth_tiny.eval(v, x),
+        depth_tiny.eval(v, x),
+    )  # no dropout rng needed in eval
     for a, b in zip(e1, e2):
         np.testing.assert_array_equal(a, b)
     (t1, _), (t1b, _), (t2, _) = (depth_tiny.train(v, x, jax.random.key(k)) for k in (1, 1, 2))
@@ -356,7 +404,9 @@ def test_batch_stats_update_only_in_train_mode(depth_tiny):
     v = depth_tiny.variables
     _, train_upd = depth_tiny.train(v, x, jax.random.key(0))
     _, _, eval_stats = depth_tiny.eval(v, x)
-    changed = jax.tree_util.tree_map(lambda a, b: bool(jnp.any(a != b)), train_upd["batch_stats"], v["batch_stats"])
+    changed = jax.tree_util.tree_map(
+        lambda a, b: bool(jnp.any(a != b)), train_upd["batch_stats"], v["batch_stats"]
+    )
     assert all(jax.tree_util.tree_leaves(changed))
     same = jax.tree_util.tree_map(lambda a, b: bool(jnp.all(a == b)), eval_stats, v["batch_stats"])
     assert all(jax.tree_util.tree_leaves(same))
@@ -366,30 +416,40 @@ def test_feature_net_outputs_and_phi(feature_tiny):
     x = _images(9)
     v = feature_tiny.variables
     (feats, recon), _, _ = feature_tiny.eval(v, x)
-    assert [f.shape for f in feats] == [(B, H // 2**(s + 1), W // 2**(s + 1), c)
-                                        for s, c in enumerate(encoder_channels(50, 8))]
+    assert [f.shape for f in feats] == [
+        (B, H // 2 ** (s + 1), W // 2 ** (s + 1), c) for s, c in enumerate(encoder_channels(50, 8))
+    ]
     assert [r.shape for r in recon] == [(B, H // 2**s, W // 2**s, 3) for s in range(4)]
     assert all(bool(jnp.all((r > 0) & (r < 1))) for r in recon)
     phi = feature_tiny.model.apply(v, x, method=FeatureNet.features)
     np.testing.assert_allclose(phi, feats[0], rtol=1e-5, atol=1e-6)
     # train=True is passed through to the stem's BatchNorm (batch statistics, updated stats).
-    phi_t, upd = feature_tiny.model.apply(v, x, True, mutable=["batch_stats"], method=FeatureNet.features)
+    phi_t, upd = feature_tiny.model.apply(
+        v, x, True, mutable=["batch_stats"], method=FeatureNet.features
+    )
     enc_vars = {"params": v["params"]["encoder"], "batch_stats": v["batch_stats"]["encoder"]}
-    ref_t, _ = ResNetEncoder(50, 1, **TINY).apply(enc_vars, x, True, mutable=["batch_stats"],
-                                                  method=ResNetEncoder.stem)
+    ref_t, _ = ResNetEncoder(50, 1, **TINY).apply(
+        enc_vars, x, True, mutable=["batch_stats"], method=ResNetEncoder.stem
+    )
     np.testing.assert_allclose(phi_t, ref_t, rtol=1e-5, atol=1e-6)
     assert float(jnp.max(jnp.abs(phi_t - phi))) > 1e-4  # eval (running stats) differs from train
     new, old = upd["batch_stats"]["encoder"], v["batch_stats"]["encoder"]
     assert bool(jnp.all(new["bn1"]["mean"] != old["bn1"]["mean"]))
-    assert bool(jnp.all(new["layer1_0"]["bn1"]["mean"] == old["layer1_0"]["bn1"]["mean"]))  # only the stem ran
+    assert bool(
+        jnp.all(new["layer1_0"]["bn1"]["mean"] == old["layer1_0"]["bn1"]["mean"])
+    )  # only the stem ran
 
 
 def test_feature_net_has_no_input_normalisation(feature_tiny):
     v = feature_tiny.variables
     x = _images(10)
     enc_vars = {"params": v["params"]["encoder"], "batch_stats": v["batch_stats"]["encoder"]}
-    ref = ResNetEncoder(50, 1, normalize_input=False, **TINY).apply(enc_vars, x, method=ResNetEncoder.stem)
-    np.testing.assert_allclose(feature_tiny.model.apply(v, x, method=FeatureNet.features), ref, rtol=1e-5, atol=1e-6)
+    ref = ResNetEncoder(50, 1, normalize_input=False, **TINY).apply(
+        enc_vars, x, method=ResNetEncoder.stem
+    )
+    np.testing.assert_allclose(
+        feature_tiny.model.apply(v, x, method=FeatureNet.features), ref, rtol=1e-5, atol=1e-6
+    )
 
 
 def test_pose_net_outputs_and_scaling(pose_tiny):
@@ -400,8 +460,13 @@ def test_pose_net_outputs_and_scaling(pose_tiny):
     # Zero kernel in the last 1x1 conv: every pixel outputs the bias, so pose = 0.01 * bias.
     bias = jnp.arange(1.0, 7.0)
     params = jax.tree_util.tree_map(lambda a: a, v["params"])
-    params["decoder"]["conv3"] = {"kernel": jnp.zeros_like(params["decoder"]["conv3"]["kernel"]), "bias": bias}
-    (axis0, trans0), _, _ = pose_tiny.eval({"params": params, "batch_stats": v["batch_stats"]}, pair)
+    params["decoder"]["conv3"] = {
+        "kernel": jnp.zeros_like(params["decoder"]["conv3"]["kernel"]),
+        "bias": bias,
+    }
+    (axis0, trans0), _, _ = pose_tiny.eval(
+        {"params": params, "batch_stats": v["batch_stats"]}, pair
+    )
     np.testing.assert_allclose(axis0, np.tile([0.01, 0.02, 0.03], (B, 1)), rtol=1e-6)
     np.testing.assert_allclose(trans0, np.tile([0.04, 0.05, 0.06], (B, 1)), rtol=1e-6)
 
@@ -409,11 +474,20 @@ def test_pose_net_outputs_and_scaling(pose_tiny):
 def test_resnet18_encoder_depth_net_and_monodepth2_decoder():
     x = _images(12)
     for decoder, first in (("featdepth", 1), ("monodepth2", 0)):
-        model = DepthNet(18, decoder, decoder_channels=16 if decoder == "featdepth" else (4, 4, 8, 8, 16), **TINY)
+        model = DepthNet(
+            18, decoder, decoder_channels=16 if decoder == "featdepth" else (4, 4, 8, 8, 16), **TINY
+        )
         v = jax.eval_shape(lambda x: model.init(KEY, x, train=False), x)
-        assert v["params"]["encoder"]["layer1_0"].keys() == {"conv1", "bn1", "conv2", "bn2"}  # basic block
+        assert v["params"]["encoder"]["layer1_0"].keys() == {
+            "conv1",
+            "bn1",
+            "conv2",
+            "bn2",
+        }  # basic block
         out = jax.eval_shape(lambda v, x: model.apply(v, x, train=False), v, x)
-        assert [d.shape for d in out] == [(B, H // 2**s, W // 2**s, 1) for s in range(first, first + 4)]
+        assert [d.shape for d in out] == [
+            (B, H // 2**s, W // 2**s, 1) for s in range(first, first + 4)
+        ]
     # Run the Monodepth2 variant once for real: finite sigmoid outputs.
     model = DepthNet(18, "monodepth2", decoder_channels=(4, 4, 8, 8, 16), **TINY)
     v = _random_variables(model, x.shape)
@@ -424,6 +498,7 @@ def test_resnet18_encoder_depth_net_and_monodepth2_decoder():
 # ------------------------------------------------------------------------------------------------
 # bad input
 # ------------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize(
     "model, shape, fragment",
@@ -454,6 +529,7 @@ def test_bad_encoder_depth_raises():
 # bfloat16 compute
 # ------------------------------------------------------------------------------------------------
 
+
 def test_bf16_compute_float32_params_close_outputs(depth_tiny):
     x = _images(13)
     model16 = DepthNet(50, "featdepth", dtype=jnp.bfloat16, decoder_channels=16, **TINY)
@@ -463,7 +539,9 @@ def test_bf16_compute_float32_params_close_outputs(depth_tiny):
     v = depth_tiny.variables
     wanted = lambda m, _: m.name in ("encoder", "iconv3")  # noqa: E731
     out16, inter = fast_jit(
-        lambda v, x: model16.apply(v, x, train=False, capture_intermediates=wanted, mutable=["intermediates"])
+        lambda v, x: model16.apply(
+            v, x, train=False, capture_intermediates=wanted, mutable=["intermediates"]
+        )
     )(v, x)
     out32, _, _ = depth_tiny.eval(v, x)
     for a, b in zip(out16, out32):

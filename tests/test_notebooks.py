@@ -31,8 +31,12 @@ def _execute(name: str, figures: pathlib.Path, monkeypatch, timeout_s: int = 900
     monkeypatch.setenv("FMDEPTH_FIGURES_DIR", str(figures))
     monkeypatch.setenv("PYTHONPATH", subprocess_env()["PYTHONPATH"])
     monkeypatch.setenv("XLA_FLAGS", FAST_COMPILE_FLAG)
-    client = nbclient.NotebookClient(nb, timeout=timeout_s, kernel_name="python3",
-                                     resources={"metadata": {"path": str(NOTEBOOKS)}})
+    client = nbclient.NotebookClient(
+        nb,
+        timeout=timeout_s,
+        kernel_name="python3",
+        resources={"metadata": {"path": str(NOTEBOOKS)}},
+    )
     client.execute()  # raises CellExecutionError (with the cell and traceback) on any error
     return nb
 
@@ -57,19 +61,30 @@ def test_loss_landscape_notebook(tmp_path, monkeypatch):
     nb = _execute("loss_landscape.ipynb", figures, monkeypatch)
     text = _outputs_text(nb)
     assert "ERROR" not in text
-    expected = ["featurenet_training.png", "landscape_textureless.png", "landscape_textured.png",
-                "landscape_depth_textureless.png", "phi_pca.png"]
+    expected = [
+        "featurenet_training.png",
+        "landscape_textureless.png",
+        "landscape_textured.png",
+        "landscape_depth_textureless.png",
+        "phi_pca.png",
+    ]
     for name in expected:
         path = figures / name
-        assert path.is_file(), f"the notebook did not write {name} (wrote {sorted(p.name for p in figures.glob('*'))})"
+        assert path.is_file(), (
+            f"the notebook did not write {name} (wrote {sorted(p.name for p in figures.glob('*'))})"
+        )
         with open(path, "rb") as handle:
             assert handle.read(8) == PNG_MAGIC, f"{path} is not a PNG"
         assert path.stat().st_size > 5_000, f"{path} is suspiciously small (an empty figure?)"
     # The basin table was printed for every sweep and both pixel sets, one column per loss.
     for sweep in ("depth_scale", "ry", "tx", "tz"):
         for pixels in ("textureless", "textured"):
-            assert any(line.split()[:2] == [sweep, pixels] and len(line.split()) == 6
-                       for line in text.splitlines()), f"basin table row {sweep}/{pixels} missing"
+            assert any(
+                line.split()[:2] == [sweep, pixels] and len(line.split()) == 6
+                for line in text.splitlines()
+            ), f"basin table row {sweep}/{pixels} missing"
     # The saved notebook keeps its outputs (the README shows them), including the table.
     saved = nbformat.read(NOTEBOOKS / "loss_landscape.ipynb", as_version=4)
-    assert "depth_scale  textureless" in _outputs_text(saved), "saved notebook has no outputs; re-execute it"
+    assert "depth_scale  textureless" in _outputs_text(saved), (
+        "saved notebook has no outputs; re-execute it"
+    )

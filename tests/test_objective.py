@@ -45,8 +45,12 @@ def _build_scene(coarse_noise, fine_noise, t_prev, t_next):
     coarse = jax.image.resize(coarse_noise, (B, H, W, 3), "cubic")
     fine = jax.image.resize(fine_noise, (B, H, W, 3), "linear")
     target = jnp.clip(0.6 * coarse + 0.4 * fine, 0.0, 1.0)
-    K = jnp.asarray(np.broadcast_to(geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, H, W), (B, 3, 3)))
-    T_stereo = geometry.stereo_transform(jnp.array([-1.0, 1.0]), jnp.array([1.0, -1.0]), baseline=0.1)
+    K = jnp.asarray(
+        np.broadcast_to(geometry.scale_intrinsics(geometry.KITTI_NORMALIZED_K, H, W), (B, 3, 3))
+    )
+    T_stereo = geometry.stereo_transform(
+        jnp.array([-1.0, 1.0]), jnp.array([1.0, -1.0]), baseline=0.1
+    )
     T_list = [_translation(t_prev), _translation(t_next), T_stereo]
     sources = []
     for T in T_list:
@@ -58,7 +62,14 @@ def _build_scene(coarse_noise, fine_noise, t_prev, t_next):
     source_T = jnp.stack(T_list, axis=1)  # [B,3,4,4]
     phi_target = _phi(target)
     phi_sources = _phi(sources.reshape(-1, H, W, 3)).reshape(B, 3, H // 2, W // 2, 8)
-    return dict(target=target, sources=sources, source_T=source_T, K=K, phi_target=phi_target, phi_sources=phi_sources)
+    return dict(
+        target=target,
+        sources=sources,
+        source_T=source_T,
+        K=K,
+        phi_target=phi_target,
+        phi_sources=phi_sources,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +79,10 @@ def scene():
     t_prev = np.array([[0.12, 0.0, 0.10], [0.10, 0.01, 0.08]], np.float32)
     t_next = np.array([[-0.10, 0.02, -0.10], [-0.12, 0.0, -0.05]], np.float32)
     return _build_scene(
-        rng.uniform(0, 1, (B, 8, 24, 3)).astype(np.float32), rng.uniform(0, 1, (B, 16, 48, 3)).astype(np.float32),
-        t_prev, t_next,
+        rng.uniform(0, 1, (B, 8, 24, 3)).astype(np.float32),
+        rng.uniform(0, 1, (B, 16, 48, 3)).astype(np.float32),
+        t_prev,
+        t_next,
     )
 
 
@@ -79,7 +92,9 @@ def _disparities(depth, shapes):
     out = []
     for h, w in shapes:
         base = _sigmoid_for_depth(depth)
-        out.append(jnp.asarray(base * (1.0 + 0.01 * rng.standard_normal((B, h, w, 1))), jnp.float32))
+        out.append(
+            jnp.asarray(base * (1.0 + 0.01 * rng.standard_normal((B, h, w, 1))), jnp.float32)
+        )
     return tuple(out)
 
 
@@ -107,8 +122,15 @@ class _Compiled:
 
             def fn(d, sc, key):
                 return featdepth_objective(
-                    d, sc["target"], sc["sources"], sc["source_T"], sc["K"], sc["phi_target"], sc["phi_sources"],
-                    config=config, rng=key,
+                    d,
+                    sc["target"],
+                    sc["sources"],
+                    sc["source_T"],
+                    sc["K"],
+                    sc["phi_target"],
+                    sc["phi_sources"],
+                    config=config,
+                    rng=key,
                 )
 
             # chex keys its trace counter on the function's name (and source/stack): one per config.
@@ -135,8 +157,12 @@ def np_smoothness(x, image, orders, coef, normalize):
     if 1 in orders:
         ops += [lambda a: np.diff(a, axis=2), lambda a: np.diff(a, axis=1)]
     if 2 in orders:
-        ops += [lambda a: np.diff(a, n=2, axis=2), lambda a: np.diff(np.diff(a, axis=2), axis=1),
-                lambda a: np.diff(np.diff(a, axis=1), axis=2), lambda a: np.diff(a, n=2, axis=1)]
+        ops += [
+            lambda a: np.diff(a, n=2, axis=2),
+            lambda a: np.diff(np.diff(a, axis=2), axis=1),
+            lambda a: np.diff(np.diff(a, axis=1), axis=2),
+            lambda a: np.diff(a, n=2, axis=1),
+        ]
     # A term with no valid difference (a 1-row map has no dy) contributes 0, as documented in losses.
     return sum(
         (np.abs(op(x)) * np.exp(-coef * np.abs(op(img)).mean(-1, keepdims=True))).mean()
@@ -165,9 +191,15 @@ def test_config_defaults_resolution_and_validation():
     assert (md2.orders, md2.normalize) == ((1,), True)
     assert ObjectiveConfig(smooth_orders=[2, 1]).smooth_orders == (1, 2)
     hash(ObjectiveConfig(smooth_orders=[2]))  # static jit argument: must be hashable
-    for bad in [dict(smoothness="tv"), dict(smooth_orders=(3,)), dict(smooth_orders=()),
-                dict(smoothness="monodepth2", smooth_orders=(1, 2)), dict(smoothness="monodepth2", normalize_disp=False),
-                dict(num_scales=0), dict(min_depth=10.0, max_depth=1.0)]:
+    for bad in [
+        dict(smoothness="tv"),
+        dict(smooth_orders=(3,)),
+        dict(smooth_orders=()),
+        dict(smoothness="monodepth2", smooth_orders=(1, 2)),
+        dict(smoothness="monodepth2", normalize_disp=False),
+        dict(num_scales=0),
+        dict(min_depth=10.0, max_depth=1.0),
+    ]:
         with pytest.raises(ValueError):
             ObjectiveConfig(**bad)
 
@@ -180,7 +212,15 @@ def test_input_errors_name_the_argument(scene):
     with pytest.raises(ValueError, match="phi_target"):
         featdepth_objective(d, *args, None, None, config=BASE)
     with pytest.raises(ValueError, match="source_T"):
-        featdepth_objective(d, *args[:2], args[2][:, :2], args[3], scene["phi_target"], scene["phi_sources"], config=BASE)
+        featdepth_objective(
+            d,
+            *args[:2],
+            args[2][:, :2],
+            args[3],
+            scene["phi_target"],
+            scene["phi_sources"],
+            config=BASE,
+        )
 
 
 # ---------------------------------------------------------------- behaviour
@@ -203,17 +243,23 @@ def test_terms_finite_with_expected_signs(base_results):
     assert float(terms["smoothness"]) >= 0 and float(terms["feature_metric"]) >= 0
     assert 0 <= float(terms["automask_fraction"]) <= 1 and 0 <= float(terms["valid_fraction"]) <= 1
     np.testing.assert_allclose(
-        float(total), float(terms["photometric"] + terms["smoothness"] + terms["feature_metric"]), rtol=1e-6
+        float(total),
+        float(terms["photometric"] + terms["smoothness"] + terms["feature_metric"]),
+        rtol=1e-6,
     )
     np.testing.assert_allclose(
-        float(terms["photometric"]), sum(float(terms[f"photometric_s{s}"]) for s in range(4)) / 4, rtol=1e-6
+        float(terms["photometric"]),
+        sum(float(terms[f"photometric_s{s}"]) for s in range(4)) / 4,
+        rtol=1e-6,
     )
     np.testing.assert_allclose(
         float(terms["smoothness"]),
         sum(1e-3 * float(terms[f"smoothness_s{s}"]) / (2**s * 4) for s in range(4)),
         rtol=1e-6,
     )
-    np.testing.assert_allclose(float(terms["feature_metric"]), 1e-3 * float(terms["feature_metric_raw"]), rtol=1e-6)
+    np.testing.assert_allclose(
+        float(terms["feature_metric"]), 1e-3 * float(terms["feature_metric_raw"]), rtol=1e-6
+    )
 
 
 def test_matches_per_source_loop_reference(scene, compiled):
@@ -229,17 +275,24 @@ def test_matches_per_source_loop_reference(scene, compiled):
             up = jax.image.resize(d[s], (B, H, W, 1), "linear", antialias=False)[..., 0]
             depth = 1.0 / (0.01 + (10.0 - 0.01) * up)
             errs = [
-                losses.photometric_error(geometry.warp(sc["sources"][:, j], depth, K, sc["source_T"][:, j])[0], tgt)
+                losses.photometric_error(
+                    geometry.warp(sc["sources"][:, j], depth, K, sc["source_T"][:, j])[0], tgt
+                )
                 for j in range(3)
             ]
             ph += jnp.min(jnp.stack(errs), axis=0).mean() / 4
-            sm += 1e-3 * losses.featdepth_smoothness(d[s], tgt, normalize=True, orders=(1, 2)) / (2**s * 4)
+            sm += (
+                1e-3
+                * losses.featdepth_smoothness(d[s], tgt, normalize=True, orders=(1, 2))
+                / (2**s * 4)
+            )
         up = jax.image.resize(d[0], (B, H // 2, W // 2, 1), "linear", antialias=False)[..., 0]
         depth = 1.0 / (0.01 + (10.0 - 0.01) * up)
         K_half = K.at[:, :2].multiply(0.5)
         fms = [
             losses.robust_l1(
-                sc["phi_target"], geometry.warp(sc["phi_sources"][:, j], depth, K_half, sc["source_T"][:, j])[0]
+                sc["phi_target"],
+                geometry.warp(sc["phi_sources"][:, j], depth, K_half, sc["source_T"][:, j])[0],
             )
             for j in range(3)
         ]
@@ -283,7 +336,8 @@ def test_monodepth2_decoder_and_variant(scene, compiled):
         assert float(true["feature_metric"]) < float(wrong["feature_metric"])
     # Monodepth2 smoothness: first order, coefficient 1, normalised even though scale 0 is at H.
     want_sm = sum(
-        1e-3 * np_smoothness(d, scene["target"], (1,), 1.0, True) / (2**s * 4) for s, d in enumerate(d_true)
+        1e-3 * np_smoothness(d, scene["target"], (1,), 1.0, True) / (2**s * 4)
+        for s, d in enumerate(d_true)
     )
     assert float(true["smoothness"]) == pytest.approx(want_sm, rel=1e-4)
 
@@ -292,19 +346,32 @@ def test_compiles_once_for_new_values(scene, compiled):
     step = compiled(BASE)  # wrapped in chex.assert_max_traces(n=1)
     a, _ = step(_disparities(TRUE_DEPTH, FEATDEPTH_SHAPES), scene, jax.random.key(0))
     moved = dict(scene, target=scene["target"] * 0.9)
-    b, _ = step(_disparities(4.0, FEATDEPTH_SHAPES), moved, jax.random.key(1))  # new values, same shapes
+    b, _ = step(
+        _disparities(4.0, FEATDEPTH_SHAPES), moved, jax.random.key(1)
+    )  # new values, same shapes
     assert float(a) != float(b)
     # A genuinely new trace of the same wrapped function would be refused.
     with pytest.raises(AssertionError, match="traced > 1"):
-        step(_disparities(TRUE_DEPTH, FEATDEPTH_SHAPES), dict(scene, target=scene["target"][:, :16]), jax.random.key(0))
+        step(
+            _disparities(TRUE_DEPTH, FEATDEPTH_SHAPES),
+            dict(scene, target=scene["target"][:, :16]),
+            jax.random.key(0),
+        )
 
 
 @pytest.mark.slow  # compiling value_and_grad of the full objective: ~20 s CPU, ~40 s on a busy 2-core box
 def test_gradient_wrt_disparities_is_finite(scene):
     def loss(d):
         return featdepth_objective(
-            d, scene["target"], scene["sources"], scene["source_T"], scene["K"], scene["phi_target"],
-            scene["phi_sources"], config=BASE, rng=jax.random.key(0),
+            d,
+            scene["target"],
+            scene["sources"],
+            scene["source_T"],
+            scene["K"],
+            scene["phi_target"],
+            scene["phi_sources"],
+            config=BASE,
+            rng=jax.random.key(0),
         )[0]
 
     value, grads = jax.jit(jax.value_and_grad(loss))(_disparities(3.0, FEATDEPTH_SHAPES))
@@ -341,10 +408,16 @@ def test_autoencoder_objective_terms(scene):
     total, terms = f(perfect, image, feats, config=cfg)
     assert float(terms["rec"]) == pytest.approx(2.0 * 0.15e-3, rel=1e-3)  # SSIM 0, rho = 1e-3
     assert float(terms["dis"]) < 0 < float(terms["cvt"])
-    assert float(total) == pytest.approx(float(terms["rec"] + terms["dis"] + terms["cvt"]), rel=1e-6)
+    assert float(total) == pytest.approx(
+        float(terms["rec"] + terms["dis"] + terms["cvt"]), rel=1e-6
+    )
     # (-alpha D1(f_i) + beta D2(f_i)) / (2^i * 5), edge coefficient 1, no normalisation.
-    want_dis = sum(-2e-3 * np_smoothness(x, image, (1,), 1.0, False) / (2**i * 5) for i, x in enumerate(feats))
-    want_cvt = sum(3e-3 * np_smoothness(x, image, (2,), 1.0, False) / (2**i * 5) for i, x in enumerate(feats))
+    want_dis = sum(
+        -2e-3 * np_smoothness(x, image, (1,), 1.0, False) / (2**i * 5) for i, x in enumerate(feats)
+    )
+    want_cvt = sum(
+        3e-3 * np_smoothness(x, image, (2,), 1.0, False) / (2**i * 5) for i, x in enumerate(feats)
+    )
     assert float(terms["dis"]) == pytest.approx(want_dis, rel=1e-5)
     assert float(terms["cvt"]) == pytest.approx(want_cvt, rel=1e-5)
     # L_dis rewards feature gradients: doubling the features doubles its (negative) value; worse

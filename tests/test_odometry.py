@@ -26,6 +26,7 @@ DEG_PER_100M = 180.0 / math.pi * 100.0  # rad/m -> deg/100 m
 # Independent helpers (written separately from the library on purpose)
 # ---------------------------------------------------------------------------------------------
 
+
 def rodrigues(v):
     """Axis-angle [3] -> rotation [3,3] via the matrix exponential series of the cross matrix."""
     v = np.asarray(v, dtype=np.float64)
@@ -116,6 +117,7 @@ def gt09_relative(gt09):
 # Files, shapes, chaining
 # ---------------------------------------------------------------------------------------------
 
+
 def test_read_matches_loadtxt_and_round_trips(gt09, shared_data, tmp_path):
     raw = np.loadtxt(shared_data / "kitti_odom_gt_poses" / "09.txt").reshape(-1, 3, 4)
     assert gt09.shape == (1591, 4, 4)
@@ -163,10 +165,16 @@ def test_network_target_to_next_is_inverted():
 
 def test_chain_and_relative_round_trip_on_09(gt09, gt09_relative):
     np.testing.assert_allclose(relative_poses(gt09), gt09_relative, atol=1e-9)
-    np.testing.assert_allclose(chain_relative_poses(gt09_relative), chain_by_loop(gt09_relative), atol=1e-9)
-    np.testing.assert_allclose(chain_relative_poses(gt09_relative, initial=gt09[0]), gt09, atol=1e-6)
+    np.testing.assert_allclose(
+        chain_relative_poses(gt09_relative), chain_by_loop(gt09_relative), atol=1e-9
+    )
+    np.testing.assert_allclose(
+        chain_relative_poses(gt09_relative, initial=gt09[0]), gt09, atol=1e-6
+    )
     inverted = np.linalg.inv(gt09_relative)
-    np.testing.assert_allclose(trajectory_from_target_to_next(inverted, initial=gt09[0]), gt09, atol=1e-6)
+    np.testing.assert_allclose(
+        trajectory_from_target_to_next(inverted, initial=gt09[0]), gt09, atol=1e-6
+    )
     with pytest.raises(ValueError, match="unknown convention"):
         chain_relative_poses(gt09_relative, convention="forward")
 
@@ -174,6 +182,7 @@ def test_chain_and_relative_round_trip_on_09(gt09, gt09_relative):
 # ---------------------------------------------------------------------------------------------
 # KITTI metric
 # ---------------------------------------------------------------------------------------------
+
 
 def test_ground_truth_against_itself_is_zero_and_segment_count_09(gt09):
     result = kitti_odometry_errors(gt09, gt09)
@@ -184,9 +193,13 @@ def test_ground_truth_against_itself_is_zero_and_segment_count_09(gt09):
     np.testing.assert_array_equal(result["segments"]["first"], [e[0] for e in reference])
     np.testing.assert_array_equal(result["segments"]["last"], [e[1] for e in reference])
     for length in KITTI_LENGTHS:
-        assert result["per_length"][length]["num_segments"] == sum(e[2] == length for e in reference)
-    print(f"sequence 09: {result['num_segments']} segments "
-          f"({ {k: v['num_segments'] for k, v in result['per_length'].items()} })")
+        assert result["per_length"][length]["num_segments"] == sum(
+            e[2] == length for e in reference
+        )
+    print(
+        f"sequence 09: {result['num_segments']} segments "
+        f"({ {k: v['num_segments'] for k, v in result['per_length'].items()} })"
+    )
 
 
 def _expected_straight_line(num_frames, per_segment):
@@ -234,8 +247,10 @@ def test_one_percent_scale_error_on_09(gt09, gt09_relative):
     assert 0.9 < result["per_length"][100]["t_err"] <= 1.0101  # short segments: chord ~ path
     assert result["t_err"] < 1.0
     assert result["r_err"] < 1e-3
-    print(f"1 % scale error on 09: t_err {result['t_err']:.4f} %, per length "
-          f"{ {k: round(v['t_err'], 3) for k, v in result['per_length'].items()} }")
+    print(
+        f"1 % scale error on 09: t_err {result['t_err']:.4f} %, per length "
+        f"{ {k: round(v['t_err'], 3) for k, v in result['per_length'].items()} }"
+    )
 
 
 def test_constant_yaw_drift_gives_predicted_rotation_error():
@@ -246,17 +261,21 @@ def test_constant_yaw_drift_gives_predicted_rotation_error():
     expected, count = _expected_straight_line(num_frames, lambda L: (L + 1) * delta / L)
     assert result["num_segments"] == count
     assert result["r_err"] == pytest.approx(expected * DEG_PER_100M, rel=1e-7)
-    assert result["per_length"][100]["r_err"] == pytest.approx(101 * delta / 100 * DEG_PER_100M, rel=1e-7)
+    assert result["per_length"][100]["r_err"] == pytest.approx(
+        101 * delta / 100 * DEG_PER_100M, rel=1e-7
+    )
     # Sanity on units: 2e-4 rad/m ~ 1.15 deg/100 m.
     assert 1.1 < result["r_err"] < 1.2
 
 
 def test_noisy_trajectory_matches_independent_devkit_loop(gt09, gt09_relative):
     rng = np.random.default_rng(2020)
-    rel = np.stack([
-        step @ rigid(rodrigues(rng.normal(0.0, 1e-3, 3)), rng.normal(0.0, 0.02, 3))
-        for step in gt09_relative
-    ])
+    rel = np.stack(
+        [
+            step @ rigid(rodrigues(rng.normal(0.0, 1e-3, 3)), rng.normal(0.0, 0.02, 3))
+            for step in gt09_relative
+        ]
+    )
     pred = chain_by_loop(rel)
     result = kitti_odometry_errors(pred, gt09)
     reference = devkit_reference(pred, gt09)
@@ -269,7 +288,8 @@ def test_noisy_trajectory_matches_independent_devkit_loop(gt09, gt09_relative):
     for length in KITTI_LENGTHS:
         chosen = [e for e in reference if e[2] == length]
         assert result["per_length"][length]["t_err"] == pytest.approx(
-            100 * sum(e[4] for e in chosen) / len(chosen), rel=1e-6)
+            100 * sum(e[4] for e in chosen) / len(chosen), rel=1e-6
+        )
     assert result["t_err"] > 0.5 and result["r_err"] > 0.1  # the noise is visible
     print(f"noisy 09: t_err {result['t_err']:.3f} %, r_err {result['r_err']:.3f} deg/100 m")
 
@@ -282,6 +302,7 @@ def test_too_short_trajectory_is_an_error():
 # ---------------------------------------------------------------------------------------------
 # Scale alignment
 # ---------------------------------------------------------------------------------------------
+
 
 def test_align_scale_recovers_known_scale(gt09, gt09_relative):
     rel = gt09_relative.copy()
@@ -300,7 +321,9 @@ def test_align_scale_is_least_squares(gt09):
     pred[0] = np.eye(4)
     _, scale = align_scale(pred, gt09)
     gt_positions = gt09[:, :3, 3] - gt09[0, :3, 3]  # gt09[0] is the identity up to 1e-10
-    solution = np.linalg.lstsq(pred[:, :3, 3].reshape(-1, 1), gt_positions.reshape(-1), rcond=None)[0]
+    solution = np.linalg.lstsq(pred[:, :3, 3].reshape(-1, 1), gt_positions.reshape(-1), rcond=None)[
+        0
+    ]
     assert scale == pytest.approx(float(solution[0]), rel=1e-6)
 
 
@@ -309,14 +332,22 @@ def _horn_rotation(p_c: np.ndarray, g_c: np.ndarray) -> np.ndarray:
     eigenvector of the largest eigenvalue of the symmetric 4x4 matrix built from M = sum p_c g_c^T."""
     M = p_c.T @ g_c
     (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = M
-    N = np.array([[sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
-                  [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
-                  [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
-                  [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz]])
+    N = np.array(
+        [
+            [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+            [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+            [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+            [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+        ]
+    )
     w, x, y, z = np.linalg.eigh(N)[1][:, -1]
-    return np.array([[w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z]])
+    return np.array(
+        [
+            [w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z],
+        ]
+    )
 
 
 def test_umeyama_scale_against_the_closed_form_of_a_similarity_fit(gt09):
@@ -327,7 +358,10 @@ def test_umeyama_scale_against_the_closed_form_of_a_similarity_fit(gt09):
     g = gt09[:, :3, 3] - gt09[0, :3, 3]
     n = len(g)
     yaw = np.linspace(0.0, 0.15, n)  # radians of heading drift along the sequence
-    drift = np.stack([np.cos(yaw), np.zeros(n), np.sin(yaw)], 1), np.stack([-np.sin(yaw), np.zeros(n), np.cos(yaw)], 1)
+    drift = (
+        np.stack([np.cos(yaw), np.zeros(n), np.sin(yaw)], 1),
+        np.stack([-np.sin(yaw), np.zeros(n), np.cos(yaw)], 1),
+    )
     drifted = np.stack([np.sum(g * drift[0], 1), g[:, 1], np.sum(g * drift[1], 1)], 1)
     pred = gt09.copy()
     pred[:, :3, 3] = 0.4 * drifted + np.array([3.0, -1.0, 2.0])
@@ -350,6 +384,7 @@ def test_umeyama_scale_against_the_closed_form_of_a_similarity_fit(gt09):
 # ---------------------------------------------------------------------------------------------
 # Snippet ATE
 # ---------------------------------------------------------------------------------------------
+
 
 def test_snippets_from_trajectory_windows(gt09):
     snippets = snippets_from_trajectory(gt09[:12], length=5)

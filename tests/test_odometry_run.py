@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import config_base
-from fmdepth_jax.train import training
 from fmdepth_jax.data import synthetic
 from fmdepth_jax.evaluation import odometry, odometry_run
+from fmdepth_jax.train import training
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
 NUM_FRAMES = 40
@@ -37,7 +37,9 @@ def drive(world):
     first = world.camera_to_world(0)
     gt = np.stack([np.linalg.inv(first) @ world.camera_to_world(i) for i in range(NUM_FRAMES)])
     # Independently of the chaining code: the world's own target -> source transform for source i+1.
-    target_to_next = np.stack([world.relative_pose((i, "l"), (i + 1, "l")) for i in range(NUM_FRAMES - 1)])
+    target_to_next = np.stack(
+        [world.relative_pose((i, "l"), (i + 1, "l")) for i in range(NUM_FRAMES - 1)]
+    )
     return gt, target_to_next
 
 
@@ -66,8 +68,9 @@ def model():
 
 def test_ground_truth_transforms_score_zero(drive, tmp_path):
     gt, target_to_next = drive
-    result = odometry_run.evaluate_transforms(target_to_next, gt, out_dir=tmp_path, name="gt",
-                                              lengths=SHORT_LENGTHS, step_size=5)
+    result = odometry_run.evaluate_transforms(
+        target_to_next, gt, out_dir=tmp_path, name="gt", lengths=SHORT_LENGTHS, step_size=5
+    )
     assert result["num_segments"] > 0
     assert result["t_err"] < 1e-6 and result["r_err"] < 1e-4  # arccos near 1: ~1e-8 rad noise
     assert abs(result["scale"] - 1.0) < 1e-9
@@ -111,14 +114,17 @@ def test_short_sequence_reports_why_there_is_no_kitti_error(drive):
 def test_pose_path_matches_training_predict_poses(model, world):
     config, nets, params, stats = model
     d = config.data
-    frames = np.stack([world.render(i, "l", d.pose_height, d.pose_width)["image"] for i in range(5)])
+    frames = np.stack(
+        [world.render(i, "l", d.pose_height, d.pose_width)["image"] for i in range(5)]
+    )
     got = odometry_run.predict_sequence_poses(nets, params, stats, frames, batch_size=3)
     assert got.shape == (4, 4, 4)
     # Training's path for frame_ids (0, 1): target i, source i+1, same network call.
     nets01 = dataclasses.replace(nets, frame_ids=(0, 1))
     pose_images = jnp.asarray(np.stack([frames[:-1], frames[1:]], axis=1))
     expected, _ = jax.jit(lambda p, s, x: training.predict_poses(nets01, p, s, x, train=False))(
-        params, stats, pose_images)
+        params, stats, pose_images
+    )
     np.testing.assert_allclose(got, np.asarray(expected)[:, 0], atol=1e-5)
     R = got[:, :3, :3]
     np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.tile(np.eye(3), (4, 1, 1)), atol=1e-5)
@@ -129,9 +135,21 @@ def test_untrained_model_end_to_end_on_the_synthetic_drive(model, world, drive, 
     d = config.data
     gt, _ = drive
     count = 16
-    frames = np.stack([world.render(i, "l", d.pose_height, d.pose_width)["image"] for i in range(count)])
-    result = odometry_run.evaluate_odometry(nets, params, stats, frames, gt[:count], out_dir=tmp_path,
-                                            name="synthetic", batch_size=8, lengths=(5, 10), step_size=2)
+    frames = np.stack(
+        [world.render(i, "l", d.pose_height, d.pose_width)["image"] for i in range(count)]
+    )
+    result = odometry_run.evaluate_odometry(
+        nets,
+        params,
+        stats,
+        frames,
+        gt[:count],
+        out_dir=tmp_path,
+        name="synthetic",
+        batch_size=8,
+        lengths=(5, 10),
+        step_size=2,
+    )
     assert result["num_frames"] == count and result["num_segments"] > 0
     for key in ("t_err", "r_err", "ate_mean", "rot_err_deg", "scale"):
         assert np.isfinite(result[key]), key
@@ -145,12 +163,22 @@ def test_real_kitti_frames(model, shared_data, tmp_path):
     d = config.data
     sequence = shared_data / "kitti_odom_sample" / "00"
     paths = sorted((sequence / "image_0").glob("*.png"))
-    gt = odometry.read_kitti_poses(shared_data / "kitti_odom_gt_poses" / "00.txt")[:len(paths)]
+    gt = odometry.read_kitti_poses(shared_data / "kitti_odom_gt_poses" / "00.txt")[: len(paths)]
     frames = odometry_run.read_sequence_frames(paths, d.pose_height, d.pose_width)
     assert frames.shape == (len(paths), d.pose_height, d.pose_width, 3)
     np.testing.assert_array_equal(frames[..., 0], frames[..., 2])  # greyscale repeated
-    result = odometry_run.evaluate_odometry(nets, params, stats, frames, gt, out_dir=tmp_path, name="00",
-                                            batch_size=8, lengths=(2, 4), step_size=1)
+    result = odometry_run.evaluate_odometry(
+        nets,
+        params,
+        stats,
+        frames,
+        gt,
+        out_dir=tmp_path,
+        name="00",
+        batch_size=8,
+        lengths=(2, 4),
+        step_size=1,
+    )
     assert result["num_segments"] > 0 and np.isfinite(result["t_err"])
     # The ground truth's own transforms score zero on real poses as well.
     gt_T = np.linalg.inv(odometry.relative_poses(gt))
@@ -164,20 +192,24 @@ def test_config_sequences_synthetic_drive(model, tmp_path):
     config.eval.odometry_sequences, config.eval.odometry_frames = ("0",), 12
     config.eval.odometry_lengths = (4, 8)
     frames, gt = odometry_run.load_sequence(config, "0")
-    world = synthetic.SyntheticWorld(synthetic.world_seed("test", 0, odometry_run.SYNTHETIC_DRIVE_SEED),
-                                     num_frames=12)
-    np.testing.assert_array_equal(frames[5], world.render(5, "l", config.data.pose_height,
-                                                          config.data.pose_width)["image"])
+    world = synthetic.SyntheticWorld(
+        synthetic.world_seed("test", 0, odometry_run.SYNTHETIC_DRIVE_SEED), num_frames=12
+    )
+    np.testing.assert_array_equal(
+        frames[5], world.render(5, "l", config.data.pose_height, config.data.pose_width)["image"]
+    )
     # Frame 0 is the origin and the ground truth's steps are the world's own relative poses.
     np.testing.assert_allclose(gt[0], np.eye(4), atol=1e-12)
-    np.testing.assert_allclose(np.linalg.inv(gt[4]) @ gt[3], world.relative_pose((3, "l"), (4, "l")),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        np.linalg.inv(gt[4]) @ gt[3], world.relative_pose((3, "l"), (4, "l")), atol=1e-9
+    )
     # evaluate.py's path: depth off, odometry on -> results.json and a trajectory picture.
     from fmdepth_jax.evaluation import run as eval_run
 
     config.eval.depth = False
-    results = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets,
-                                           state={"params": params, "batch_stats": stats})
+    results = eval_run.evaluate_checkpoint(
+        config, tmp_path, nets=nets, state={"params": params, "batch_stats": stats}
+    )
     row = results["odometry"]["0"]
     assert row["num_frames"] == 12 and row["num_segments"] > 0 and np.isfinite(row["t_err"])
     assert (tmp_path / "odometry" / "0_trajectory.png").stat().st_size > 1000
@@ -199,8 +231,12 @@ def test_config_sequences_kitti_layout_and_errors(model, shared_data, tmp_path):
     config.eval.odometry_frames = len(paths)
     frames, gt = odometry_run.load_sequence(config, "00")
     assert frames.shape == (len(paths), config.data.pose_height, config.data.pose_width, 3)
-    np.testing.assert_array_equal(gt, odometry.to_homogeneous(odometry.read_kitti_poses(
-        shared_data / "kitti_odom_gt_poses" / "00.txt"))[:len(paths)])
+    np.testing.assert_array_equal(
+        gt,
+        odometry.to_homogeneous(
+            odometry.read_kitti_poses(shared_data / "kitti_odom_gt_poses" / "00.txt")
+        )[: len(paths)],
+    )
     with pytest.raises(FileNotFoundError, match="sequences/05"):
         odometry_run.load_sequence(config, "05")
     config.eval.odometry_poses = str(tmp_path)

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import config_base
-from fmdepth_jax.train import training
 from fmdepth_jax.evaluation import run as eval_run
+from fmdepth_jax.train import training
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "overfit_kitti_tiny.py"
 
@@ -37,15 +37,23 @@ def overfit_config(shared_data):
 def test_overfitting_real_frames_lowers_the_lidar_error(shared_data, tmp_path):
     config = overfit_config(shared_data)
     nets = training.build_networks(config)
-    untrained_params, untrained_stats = training.initial_variables(config, nets)  # what train() starts from
+    untrained_params, untrained_stats = training.initial_variables(
+        config, nets
+    )  # what train() starts from
     training.train(config, tmp_path)
-    before = eval_run.evaluate_checkpoint(config, tmp_path / "untrained", nets=nets, baselines=False,
-                                           state={"params": untrained_params,
-                                                  "batch_stats": untrained_stats})
+    before = eval_run.evaluate_checkpoint(
+        config,
+        tmp_path / "untrained",
+        nets=nets,
+        baselines=False,
+        state={"params": untrained_params, "batch_stats": untrained_stats},
+    )
     after = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets, baselines=False)
     before_abs = before["depth"]["model (median scaling)"]["abs_rel"]
     after_abs = after["depth"]["model (median scaling)"]["abs_rel"]
-    print(f"abs_rel against the projected lidar (median scaling, Garg crop): untrained {before_abs:.3f}, "
-          f"after {config.train.num_steps} steps {after_abs:.3f}")
+    print(
+        f"abs_rel against the projected lidar (median scaling, Garg crop): untrained {before_abs:.3f}, "
+        f"after {config.train.num_steps} steps {after_abs:.3f}"
+    )
     assert after["num_test_images"] == 5
     assert np.isfinite(after_abs) and after_abs < 0.8 * before_abs

@@ -17,8 +17,13 @@ WORKER = pathlib.Path(__file__).resolve().parent / "helpers" / "one_step_worker.
 def _run(args, timeout=900):
     env = subprocess_env()
     env.pop("XLA_FLAGS", None)  # the worker sets its own device count and optimisation level
-    return subprocess.Popen([sys.executable, str(WORKER), *map(str, args)], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        [sys.executable, str(WORKER), *map(str, args)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
 
 
 @pytest.mark.slow
@@ -30,8 +35,10 @@ def test_two_processes_match_one_process(tmp_path):
     assert single.returncode == 0, out_single[-3000:]
     workers = [_run([tmp_path / "multi.npz", 2, i, port, 2]) for i in range(2)]
     outs = [w.communicate(timeout=900)[0] for w in workers]
-    report = "\n".join(f"--- process {i} (exit {w.returncode}) ---\n{out[-2500:]}"
-                       for i, (w, out) in enumerate(zip(workers, outs)))
+    report = "\n".join(
+        f"--- process {i} (exit {w.returncode}) ---\n{out[-2500:]}"
+        for i, (w, out) in enumerate(zip(workers, outs))
+    )
     assert all(w.returncode == 0 for w in workers), report
     a = np.load(tmp_path / "single.npz")
     b = np.load(tmp_path / "multi.npz")

@@ -60,9 +60,13 @@ class FakeSource:
         rng = np.random.default_rng(record["seed"])
         F = len(self.frame_ids)
         if self.kind == "grey":
-            images = np.stack([np.full((NATIVE_H, NATIVE_W, 3), g, np.uint8) for g in GREY_LEVELS[:F]])
+            images = np.stack(
+                [np.full((NATIVE_H, NATIVE_W, 3), g, np.uint8) for g in GREY_LEVELS[:F]]
+            )
         elif self.kind == "same":
-            images = np.repeat(rng.integers(0, 256, (1, NATIVE_H, NATIVE_W, 3), dtype=np.uint8), F, axis=0)
+            images = np.repeat(
+                rng.integers(0, 256, (1, NATIVE_H, NATIVE_W, 3), dtype=np.uint8), F, axis=0
+            )
         else:
             images = rng.integers(0, 256, (F, NATIVE_H, NATIVE_W, 3), dtype=np.uint8)
         depth = rng.uniform(1.0, 80.0, (NATIVE_H, NATIVE_W)).astype(np.float32)
@@ -105,7 +109,9 @@ def _assert_batches_equal(a, b):
 
 def _samples(batches):
     """Batches -> list of per-sample dicts (key -> row)."""
-    return [{k: np.asarray(v)[i] for k, v in b.items()} for b in batches for i in range(len(b["index"]))]
+    return [
+        {k: np.asarray(v)[i] for k, v in b.items()} for b in batches for i in range(len(b["index"]))
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -154,13 +160,21 @@ def test_resize_matches_opencv_and_nearest_gt(source):
         native = source.load(source[int(index)])
         for f in range(len(FRAME_IDS)):
             area = cv2.resize(native["images"][f], (W, H), interpolation=cv2.INTER_AREA)
-            np.testing.assert_array_equal(np.round(batch["images"][row, f] * 255).astype(np.uint8), area)
+            np.testing.assert_array_equal(
+                np.round(batch["images"][row, f] * 255).astype(np.uint8), area
+            )
             linear = cv2.resize(native["images"][f], (192, 64), interpolation=cv2.INTER_LINEAR)
-            np.testing.assert_array_equal(np.round(batch["pose_images_aug"][row, f] * 255).astype(np.uint8), linear)
+            np.testing.assert_array_equal(
+                np.round(batch["pose_images_aug"][row, f] * 255).astype(np.uint8), linear
+            )
         rows = np.floor((np.arange(H) + 0.5) * NATIVE_H / H).astype(int)
         cols = np.floor((np.arange(W) + 0.5) * NATIVE_W / W).astype(int)
-        np.testing.assert_array_equal(batch["depth_gt"][row], native["depth_gt"][np.ix_(rows, cols)])
-        np.testing.assert_array_equal(batch["textureless"][row], native["textureless"][np.ix_(rows, cols)])
+        np.testing.assert_array_equal(
+            batch["depth_gt"][row], native["depth_gt"][np.ix_(rows, cols)]
+        )
+        np.testing.assert_array_equal(
+            batch["textureless"][row], native["textureless"][np.ix_(rows, cols)]
+        )
         np.testing.assert_array_equal(batch["poses_gt"][row], native["poses_gt"])
 
 
@@ -177,14 +191,18 @@ def test_intrinsics_and_stereo_unflipped(source):
     batch = _map(source, augment=False, shuffle=False, repeat=False)[0]
     hand = np.array([[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1]], np.float32)
     np.testing.assert_allclose(batch["K"], np.stack([hand, hand]), rtol=1e-6)
-    np.testing.assert_allclose(batch["K"], np.asarray(geometry.scale_intrinsics(K_NORM[None], H, W)).repeat(2, 0))
+    np.testing.assert_allclose(
+        batch["K"], np.asarray(geometry.scale_intrinsics(K_NORM[None], H, W)).repeat(2, 0)
+    )
     # Index 0 is a left target (side -1), index 1 a right one: T[0,3] = side * 0.015, rest identity.
     for row, side in enumerate((-1.0, 1.0)):
         expected = np.eye(4, dtype=np.float32)
         expected[0, 3] = side * 0.015
         np.testing.assert_allclose(batch["stereo_T"][row], expected, atol=1e-8)
     np.testing.assert_allclose(
-        batch["stereo_T"], np.asarray(geometry.stereo_transform(np.array([-1.0, 1.0]), np.ones(2))), atol=1e-8
+        batch["stereo_T"],
+        np.asarray(geometry.stereo_transform(np.array([-1.0, 1.0]), np.ones(2))),
+        atol=1e-8,
     )
     np.testing.assert_array_equal(batch["flip"], [0.0, 0.0])
     np.testing.assert_array_equal(batch["images_aug"], batch["images"])
@@ -208,10 +226,14 @@ def test_flip_mirrors_images_geometry_and_ground_truth():
             np.testing.assert_array_equal(a["images"], p["images"][:, :, ::-1])
             np.testing.assert_array_equal(a["depth_gt"], p["depth_gt"][:, ::-1])
             np.testing.assert_array_equal(a["textureless"], p["textureless"][:, ::-1])
-            np.testing.assert_allclose(a["poses_gt"], p["poses_gt"] * sign[:, None] * sign[None, :], atol=1e-6)
+            np.testing.assert_allclose(
+                a["poses_gt"], p["poses_gt"] * sign[:, None] * sign[None, :], atol=1e-6
+            )
             assert a["stereo_T"][0, 3] == pytest.approx(-p["stereo_T"][0, 3])
             assert a["K"][0, 2] == pytest.approx(W - 1 - p["K"][0, 2])
-            np.testing.assert_array_equal(np.delete(a["K"].ravel(), 2), np.delete(p["K"].ravel(), 2))
+            np.testing.assert_array_equal(
+                np.delete(a["K"].ravel(), 2), np.delete(p["K"].ravel(), 2)
+            )
             # A point X seen at column u is seen at W-1-u by the mirrored camera viewing (-x, y, z).
             X = np.array([1.3, -0.4, 7.0])
             u = (p["K"] @ X)[0] / X[2]
@@ -227,11 +249,15 @@ def test_jitter_only_on_inputs_and_identical_across_frames():
     with the frame's own mean, saturation with the pixel's grey, hue has no effect on grey), so
     jittered frames keep the ratios of the grey levels: one factor for all frames of a sample."""
     src = FakeSource(16, kind="grey")
-    batches = list(_map(src, augment=True, shuffle=False, repeat=False, pose_height=16, pose_width=48))
+    batches = list(
+        _map(src, augment=True, shuffle=False, repeat=False, pose_height=16, pose_width=48)
+    )
     levels = np.array(GREY_LEVELS, np.float32) / 255.0
     num_jittered = 0
     for s in _samples(batches):
-        np.testing.assert_allclose(s["images"].mean(axis=(1, 2, 3)), levels, rtol=1e-6)  # never jittered
+        np.testing.assert_allclose(
+            s["images"].mean(axis=(1, 2, 3)), levels, rtol=1e-6
+        )  # never jittered
         means = s["images_aug"].mean(axis=(1, 2, 3))
         np.testing.assert_allclose(means / means[0], levels / levels[0], rtol=2e-4)
         factor = means[0] / levels[0]
@@ -259,7 +285,9 @@ def test_color_ops_match_independent_formulas():
     grey = 0.2989 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]
     np.testing.assert_allclose(pl.adjust_brightness(x, 1.15), np.clip(x * 1.15, 0, 1), atol=1e-6)
     mean = grey.mean(axis=(1, 2))[:, None, None, None]
-    np.testing.assert_allclose(pl.adjust_contrast(x, 0.85), np.clip(0.85 * x + 0.15 * mean, 0, 1), atol=1e-6)
+    np.testing.assert_allclose(
+        pl.adjust_contrast(x, 0.85), np.clip(0.85 * x + 0.15 * mean, 0, 1), atol=1e-6
+    )
     np.testing.assert_allclose(
         pl.adjust_saturation(x, 1.2), np.clip(1.2 * x - 0.2 * grey[..., None], 0, 1), atol=1e-6
     )
@@ -284,7 +312,11 @@ def test_draw_augmentation_ranges_and_probabilities():
     assert 0.4 < flip_rate < 0.6 and 0.4 < jitter_rate < 0.6
     for _, p in draws:
         if p is not None:
-            assert 0.8 <= p.brightness <= 1.2 and 0.8 <= p.contrast <= 1.2 and 0.8 <= p.saturation <= 1.2
+            assert (
+                0.8 <= p.brightness <= 1.2
+                and 0.8 <= p.contrast <= 1.2
+                and 0.8 <= p.saturation <= 1.2
+            )
             assert -0.1 <= p.hue <= 0.1 and sorted(p.order) == [0, 1, 2, 3]
 
 
@@ -297,7 +329,8 @@ def test_same_seed_same_batches_different_seed_different(source):
     _assert_batches_equal(a, b)
     c = _take(_make(source, seed=6), 4)
     differs = any(
-        not np.array_equal(x["index"], y["index"]) or not np.array_equal(x["images_aug"], y["images_aug"])
+        not np.array_equal(x["index"], y["index"])
+        or not np.array_equal(x["images_aug"], y["images_aug"])
         for x, y in zip(a, c)
     )
     assert differs
@@ -387,7 +420,14 @@ def test_unreadable_samples_are_replaced_and_counted():
     replaced = batches[1]
     np.testing.assert_array_equal(replaced["images"][1], batches[2]["images"][0])  # same sample 4
     with pytest.raises(RuntimeError, match="consecutive"):
-        list(_make(FakeSource(20, unreadable=set(range(20))), batch_size=1, repeat=False, skip_unreadable=True))
+        list(
+            _make(
+                FakeSource(20, unreadable=set(range(20))),
+                batch_size=1,
+                repeat=False,
+                skip_unreadable=True,
+            )
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -395,7 +435,8 @@ def test_unreadable_samples_are_replaced_and_counted():
 # ----------------------------------------------------------------------------------------------
 def test_to_global_batch_shards_leading_axis():
     import jax
-    from jax.sharding import NamedSharding, PartitionSpec as P
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     assert jax.device_count() == 8, "conftest should provide 8 fake CPU devices"
     mesh = jax.make_mesh((8,), ("data",), axis_types=(jax.sharding.AxisType.Explicit,))
@@ -412,7 +453,9 @@ def test_to_global_batch_shards_leading_axis():
         for shard in arr.addressable_shards:
             row = shard.index[0].start
             assert shard.data.shape == (1, *batch[key].shape[1:])
-            np.testing.assert_array_equal(np.asarray(shard.data), batch[key][row : row + 1], err_msg=key)
+            np.testing.assert_array_equal(
+                np.asarray(shard.data), batch[key][row : row + 1], err_msg=key
+            )
         np.testing.assert_array_equal(np.asarray(arr), batch[key])
     with pytest.raises(ValueError, match="images"):
         pl.to_global_batch({"images": batch["images"][:4]}, mesh)
@@ -427,7 +470,9 @@ def test_to_global_batch_shards_leading_axis():
 def synthetic_source():
     synthetic = pytest.importorskip("fmdepth_jax.data.synthetic")
     # Samples 0 and 1 of this seed have a left and a right target.
-    return synthetic.SyntheticSource("train", 4, height=NATIVE_H, width=NATIVE_W, seed=0, right_fraction=0.5)
+    return synthetic.SyntheticSource(
+        "train", 4, height=NATIVE_H, width=NATIVE_W, seed=0, right_fraction=0.5
+    )
 
 
 def test_synthetic_source_through_the_pipeline(synthetic_source):
@@ -441,7 +486,9 @@ def test_synthetic_source_through_the_pipeline(synthetic_source):
     assert batch["depth_gt"].shape == (2, H, W) and batch["textureless"].dtype == np.bool_
     sample = src.load(src[int(batch["index"][0])])
     np.testing.assert_allclose(
-        batch["K"][0][[0, 1], [0, 1]], np.asarray(sample["K_norm"])[[0, 1], [0, 1]] * [W, H], rtol=1e-5
+        batch["K"][0][[0, 1], [0, 1]],
+        np.asarray(sample["K_norm"])[[0, 1], [0, 1]] * [W, H],
+        rtol=1e-5,
     )
 
 
@@ -454,7 +501,10 @@ def test_synthetic_nominal_stereo_agrees_with_rendered_geometry(synthetic_source
         batches = list(_map(src, shuffle=False, repeat=False, flip_prob=flip_prob, jitter_prob=0.0))
         sides = np.concatenate([b["stereo_T"][:, 0, 3] for b in batches])
         true_x = np.concatenate([b["poses_gt"][:, -1, 0, 3] for b in batches])
-        assert set(np.sign(sides * (1 if flip_prob == 0 else -1)).tolist()) == {-1.0, 1.0}  # both sides
+        assert set(np.sign(sides * (1 if flip_prob == 0 else -1)).tolist()) == {
+            -1.0,
+            1.0,
+        }  # both sides
         np.testing.assert_array_equal(np.sign(sides), np.sign(true_x))
         np.testing.assert_allclose(np.abs(sides), 0.015, rtol=1e-6)
 
@@ -471,8 +521,17 @@ def test_real_kitti_frames_native_gt_and_stereo_direction(shared_data):
     src = kitti.KittiRawSource(shared_data / "kitti_raw_tiny", [f"{drive} 2 l", f"{drive} 3 r"])
     native = [src.load(src[i]) for i in range(2)]
     for flip_prob in (0.0, 1.0):
-        batches = list(_map(src, batch_size=1, shuffle=False, repeat=False, keep_gt_native=True,
-                            flip_prob=flip_prob, jitter_prob=0.0))
+        batches = list(
+            _map(
+                src,
+                batch_size=1,
+                shuffle=False,
+                repeat=False,
+                keep_gt_native=True,
+                flip_prob=flip_prob,
+                jitter_prob=0.0,
+            )
+        )
         assert [int(b["index"][0]) for b in batches] == [0, 1]
         for b, n in zip(batches, native):
             assert b["images"].shape == (1, 4, H, W, 3)

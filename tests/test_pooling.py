@@ -26,22 +26,26 @@ def loop_reference(x, g, window, stride, padding):
     ho = (h + 2 * padding - window) // stride + 1
     wo = (w + 2 * padding - window) // stride + 1
     xp = np.full((b, h + 2 * padding, w + 2 * padding, c), -np.inf, np.float64)
-    xp[:, padding:padding + h, padding:padding + w] = x
+    xp[:, padding : padding + h, padding : padding + w] = x
     out = np.zeros((b, ho, wo, c))
     dxp = np.zeros_like(xp)
     for n in range(b):
         for k in range(c):
             for i in range(ho):
                 for j in range(wo):
-                    cell = xp[n, i * stride:i * stride + window, j * stride:j * stride + window, k]
+                    cell = xp[
+                        n, i * stride : i * stride + window, j * stride : j * stride + window, k
+                    ]
                     r, s = np.unravel_index(np.argmax(cell), cell.shape)  # first maximum, row-major
                     out[n, i, j, k] = cell[r, s]
                     dxp[n, i * stride + r, j * stride + s, k] += g[n, i, j, k]
-    return out, dxp[:, padding:padding + h, padding:padding + w]
+    return out, dxp[:, padding : padding + h, padding : padding + w]
 
 
 def xla_pool(x, window, stride, padding):
-    return nn.max_pool(x, (window, window), strides=(stride, stride), padding=((padding, padding),) * 2)
+    return nn.max_pool(
+        x, (window, window), strides=(stride, stride), padding=((padding, padding),) * 2
+    )
 
 
 @pytest.mark.parametrize("h,w,window,stride,padding", CASES)
@@ -69,8 +73,9 @@ def test_matches_torch_maxpool2d_with_ties():
     (yt * torch.tensor(g.transpose(0, 3, 1, 2))).sum().backward()
     y, vjp = jax.vjp(lambda x: pooling.max_pool(x, 5, 1, 2), jnp.asarray(x))
     np.testing.assert_array_equal(y, yt.detach().numpy().transpose(0, 2, 3, 1))
-    np.testing.assert_allclose(vjp(jnp.asarray(g))[0], xt.grad.numpy().transpose(0, 2, 3, 1),
-                               rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        vjp(jnp.asarray(g))[0], xt.grad.numpy().transpose(0, 2, 3, 1), rtol=1e-6, atol=1e-6
+    )
 
 
 def test_vmap_and_bfloat16():
@@ -78,11 +83,15 @@ def test_vmap_and_bfloat16():
     g = np.random.default_rng(3).normal(size=(3, 2, 10, 12, 3)).astype(np.float32)
     grad = jax.vmap(jax.grad(lambda x, g: jnp.sum(pooling.max_pool(x, 5, 1, 2) * g)))(x, g)
     for i in range(3):
-        np.testing.assert_allclose(grad[i], loop_reference(x[i], g[i], 5, 1, 2)[1], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(
+            grad[i], loop_reference(x[i], g[i], 5, 1, 2)[1], rtol=1e-6, atol=1e-6
+        )
     xb = jnp.asarray(x[0], jnp.bfloat16)
     got = pooling.max_pool(xb, 3, 2, 1)
     assert got.dtype == jnp.bfloat16
-    np.testing.assert_array_equal(np.asarray(got, np.float32), np.asarray(xla_pool(xb, 3, 2, 1), np.float32))
+    np.testing.assert_array_equal(
+        np.asarray(got, np.float32), np.asarray(xla_pool(xb, 3, 2, 1), np.float32)
+    )
 
 
 def test_lowering_has_no_window_reduction():
@@ -105,12 +114,15 @@ def test_forward_mode_needs_the_xla_switch():
     np.testing.assert_allclose(tangent, want, rtol=1e-6)
 
 
-@pytest.mark.parametrize("shape,window,stride,padding,message", [
-    ((2, 8, 8), 3, 1, 1, "NHWC"),
-    ((1, 8, 8, 1), 3, 1, 2, "padding <= window // 2"),
-    ((1, 8, 8, 1), 3, 0, 1, "stride >= 1"),
-    ((1, 2, 8, 1), 5, 1, 1, "does not fit"),
-])
+@pytest.mark.parametrize(
+    "shape,window,stride,padding,message",
+    [
+        ((2, 8, 8), 3, 1, 1, "NHWC"),
+        ((1, 8, 8, 1), 3, 1, 2, "padding <= window // 2"),
+        ((1, 8, 8, 1), 3, 0, 1, "stride >= 1"),
+        ((1, 2, 8, 1), 5, 1, 1, "does not fit"),
+    ],
+)
 def test_bad_arguments_raise_clear_errors(shape, window, stride, padding, message):
     with pytest.raises(ValueError, match=message):
         pooling.max_pool(jnp.zeros(shape), window, stride, padding)

@@ -38,7 +38,9 @@ def _frames(height: int, width: int, count: int, seed: int) -> np.ndarray:
     out = []
     for k in range(count):
         phase = seed + 0.7 * k
-        rgb = np.stack([np.sin(xx / 9.0 + phase), np.cos(yy / 7.0 - phase), np.sin((xx + yy) / 13.0)], -1)
+        rgb = np.stack(
+            [np.sin(xx / 9.0 + phase), np.cos(yy / 7.0 - phase), np.sin((xx + yy) / 13.0)], -1
+        )
         out.append(((rgb * 0.5 + 0.5) * 255).astype(np.uint8))
     return np.stack(out)
 
@@ -50,10 +52,21 @@ def run(tmp_path_factory):
     config = tiny_config()
     # train.py runs training.train(config, workdir) with these overrides (those of tiny_config).
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "train.py"), f"--config={CONFIG_FILE}:tiny", f"--workdir={workdir}",
-         "--config.eval.at_end=False", "--config.train.num_steps=2", "--config.train.val_batches=0",
-         "--config.num_devices=1"],
-        capture_output=True, text=True, env=subprocess_env(), timeout=1800)
+        [
+            sys.executable,
+            str(ROOT / "train.py"),
+            f"--config={CONFIG_FILE}:tiny",
+            f"--workdir={workdir}",
+            "--config.eval.at_end=False",
+            "--config.train.num_steps=2",
+            "--config.train.val_batches=0",
+            "--config.num_devices=1",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=1800,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (workdir / "config.json").is_file()
     inputs = base / "inputs"
@@ -74,10 +87,21 @@ def run(tmp_path_factory):
 def test_command_line_writes_depth_and_pictures(run):
     out = run["base"] / "out"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "predict.py"), f"--checkpoint={run['workdir']}",
-         str(run["inputs"] / "a.png"), str(run["inputs"] / "b.png"), str(run["video"]), f"--out={out}",
-         "--batch_size=2"],
-        capture_output=True, text=True, env=subprocess_env(), timeout=900)
+        [
+            sys.executable,
+            str(ROOT / "predict.py"),
+            f"--checkpoint={run['workdir']}",
+            str(run["inputs"] / "a.png"),
+            str(run["inputs"] / "b.png"),
+            str(run["video"]),
+            f"--out={out}",
+            "--batch_size=2",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "metres" in proc.stderr and "36 x predicted depth" in proc.stderr
     assert "5/5 frames" in proc.stderr  # progress line
@@ -99,17 +123,21 @@ def test_command_line_writes_depth_and_pictures(run):
     ok, frame = movie.read()
     assert ok and frame.shape == (2 * h, w, 3)
     first = cv2.imread(str(out / "clip_000000_disp.png")).astype(np.float32)
-    assert np.abs(frame[h:].astype(np.float32) - first).mean() < 12  # MPEG-4's loss, not another picture
+    assert (
+        np.abs(frame[h:].astype(np.float32) - first).mean() < 12
+    )  # MPEG-4's loss, not another picture
 
     # Independent expectation: restore the checkpoint here, resize as the pipeline does, predict.
-    from fmdepth_jax.train import checkpointing, training
     from fmdepth_jax.data import pipeline
+    from fmdepth_jax.train import checkpointing, training
 
     raw = checkpointing.Checkpointer(run["workdir"] / "checkpoints", async_save=False).restore_raw()
     nets = training.build_networks(config)
     image = cv2.cvtColor(cv2.imread(str(run["inputs"] / "b.png")), cv2.COLOR_BGR2RGB)
     resized = pipeline.resize_frames(image[None], h, w).astype(np.float32) / 255.0
-    expected = np.asarray(training.predict_depth(nets, raw["params"], raw["batch_stats"], jnp.asarray(resized)))[0]
+    expected = np.asarray(
+        training.predict_depth(nets, raw["params"], raw["batch_stats"], jnp.asarray(resized))
+    )[0]
     np.testing.assert_allclose(np.load(out / "b.npy"), 36.0 * expected, rtol=1e-4)
 
 
@@ -117,8 +145,14 @@ def test_command_line_writes_depth_and_pictures(run):
 def test_native_size_and_config_override(run):
     out = run["base"] / "native"
     config = run["config"]
-    summary = predict.predict_files(run["workdir"] / "checkpoints", [str(run["inputs"] / "a.png")], out,
-                                    config=config, native_size=True, progress=False)
+    summary = predict.predict_files(
+        run["workdir"] / "checkpoints",
+        [str(run["inputs"] / "a.png")],
+        out,
+        config=config,
+        native_size=True,
+        progress=False,
+    )
     assert summary["resolution"] == "native input size"
     assert np.load(out / "a.npy").shape == (50, 150)
 
@@ -151,13 +185,26 @@ def test_clear_errors_for_missing_inputs(tmp_path):
     (tmp_path / "imgs" / "sub").mkdir(parents=True)
     _write_png(tmp_path / "imgs" / "sub" / "z.png", _frames(8, 8, 1, 0)[0])
     _write_png(tmp_path / "imgs" / "y.jpg", _frames(8, 8, 1, 0)[0])
-    assert [p.name for _, p in predict.expand_inputs([str(tmp_path / "imgs")])] == ["z.png", "y.jpg"]
+    assert [p.name for _, p in predict.expand_inputs([str(tmp_path / "imgs")])] == [
+        "z.png",
+        "y.jpg",
+    ]
 
 
 def test_command_line_error_is_a_message_not_a_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "predict.py"), f"--checkpoint={tmp_path}",
-                           str(tmp_path / "missing.png"), f"--out={tmp_path / 'out'}"],
-                          capture_output=True, text=True, env=subprocess_env(), timeout=300)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "predict.py"),
+            f"--checkpoint={tmp_path}",
+            str(tmp_path / "missing.png"),
+            f"--out={tmp_path / 'out'}",
+        ],
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=300,
+    )
     assert proc.returncode != 0
     assert "missing.png does not exist" in proc.stderr
     assert "Traceback" not in proc.stderr

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import config_base
-from fmdepth_jax.runtime.errors import DataError
 from fmdepth_jax.data import kitti, make_source
 from fmdepth_jax.evaluation import depth as depth_eval
+from fmdepth_jax.runtime.errors import DataError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
@@ -27,14 +27,21 @@ def test_post_processing_takes_each_border_from_the_prediction_that_saw_it_insid
     # mirrored weight falls by 20 per unit of u; the mean takes what neither border weight holds.
     assert out[0] == pytest.approx(6.0) and out[2] == pytest.approx(6.0)
     assert out[3] == pytest.approx(0.5 * 6.0 + 0.5 * 4.0)
-    assert out[4] == pytest.approx(4.0) and out[20] == pytest.approx(4.0) and out[36] == pytest.approx(4.0)
+    assert (
+        out[4] == pytest.approx(4.0)
+        and out[20] == pytest.approx(4.0)
+        and out[36] == pytest.approx(4.0)
+    )
     assert out[37] == pytest.approx(0.5 * 2.0 + 0.5 * 4.0)
     assert out[-1] == pytest.approx(2.0)
     # Symmetric: mirroring both inputs mirrors the output.
     rng = np.random.default_rng(0)
     a, b = rng.random((2, 3, 5, width), dtype=np.float32)
-    np.testing.assert_allclose(depth_eval.post_process_disparity(a, b)[..., ::-1],
-                               depth_eval.post_process_disparity(b[..., ::-1], a[..., ::-1]), rtol=1e-6)
+    np.testing.assert_allclose(
+        depth_eval.post_process_disparity(a, b)[..., ::-1],
+        depth_eval.post_process_disparity(b[..., ::-1], a[..., ::-1]),
+        rtol=1e-6,
+    )
 
 
 @pytest.fixture
@@ -62,28 +69,46 @@ def test_ground_truth_is_pinned_never_swapped(kitti_root):
     metres[200:, 100:300] = 12.5
     cv2.imwrite(str(improved), (metres * 256).astype(np.uint16))
 
-    source = make_source(_kitti_test_config(kitti_root, "velodyne").data, "test", ground_truth="velodyne")
+    source = make_source(
+        _kitti_test_config(kitti_root, "velodyne").data, "test", ground_truth="velodyne"
+    )
     assert source[0]["depth_path"].endswith("velodyne/image_02/0000000001.npz")
-    with pytest.raises(kitti.KittiDataError, match=r"no Velodyne ground truth .* 3 l: looked for .*velodyne_points"
-                                                   r"/data/0000000003.bin and .*0000000003.npz.*'improved'"):
+    with pytest.raises(
+        kitti.KittiDataError,
+        match=r"no Velodyne ground truth .* 3 l: looked for .*velodyne_points"
+        r"/data/0000000003.bin and .*0000000003.npz.*'improved'",
+    ):
         source[2]
-    source = make_source(_kitti_test_config(kitti_root, "improved").data, "test", ground_truth="improved")
+    source = make_source(
+        _kitti_test_config(kitti_root, "improved").data, "test", ground_truth="improved"
+    )
     np.testing.assert_array_equal(source.load(source[2])["depth_gt"], metres)
-    with pytest.raises(kitti.KittiDataError, match=r"no improved ground truth .* 1 l: .*groundtruth/image_02/"
-                                                   r"0000000001.png.*eval.ground_truth='velodyne'"):
+    with pytest.raises(
+        kitti.KittiDataError,
+        match=r"no improved ground truth .* 1 l: .*groundtruth/image_02/"
+        r"0000000001.png.*eval.ground_truth='velodyne'",
+    ):
         source[0]
     # Training's sources still take depth wherever it is (the layout prior's).
-    assert make_source(_kitti_test_config(kitti_root, "velodyne").data, "test")[2]["depth_path"] == str(improved)
+    assert make_source(_kitti_test_config(kitti_root, "velodyne").data, "test")[2][
+        "depth_path"
+    ] == str(improved)
 
 
 def test_the_evaluation_names_its_ground_truth_and_split(kitti_root):
     from fmdepth_jax.evaluation import run as eval_run
 
     test = eval_run.collect_test_set(_kitti_test_config(kitti_root, "velodyne"))
-    assert test["ground_truth"] == {"ground_truth": "velodyne", "split": "data.test_lines (5 lines)",
-                                    "files": {"proj_depth/velodyne": 5}}
-    with pytest.raises(DataError, match=r"test split: data.test_lines, line 1 .* no improved ground truth .*"
-                                        r"\(4 more of the 5 samples too\)"):
+    assert test["ground_truth"] == {
+        "ground_truth": "velodyne",
+        "split": "data.test_lines (5 lines)",
+        "files": {"proj_depth/velodyne": 5},
+    }
+    with pytest.raises(
+        DataError,
+        match=r"test split: data.test_lines, line 1 .* no improved ground truth .*"
+        r"\(4 more of the 5 samples too\)",
+    ):
         eval_run.collect_test_set(_kitti_test_config(kitti_root, "improved"))
 
 
@@ -91,15 +116,23 @@ def test_intrinsics_fixed_or_calibrated(shared_data):
     config = _kitti_test_config(shared_data / "kitti_raw_tiny", "velodyne")
     config.data.intrinsics = "fixed"
     fixed = make_source(config.data, "test")
-    np.testing.assert_allclose(fixed.load(fixed[0])["K_norm"], [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])
+    np.testing.assert_allclose(
+        fixed.load(fixed[0])["K_norm"], [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
+    )
     config.data.intrinsics = "calibrated"
     calibrated = make_source(config.data, "test")
     K = calibrated.load(calibrated[0])["K_norm"]
     # 2011_09_26's P_rect_02 (calib_cam_to_cam.txt) over the 1242 x 375 image.
-    np.testing.assert_allclose([K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
-                               [721.5377 / 1242, 721.5377 / 375, 609.5593 / 1242, 172.854 / 375], rtol=1e-5)
+    np.testing.assert_allclose(
+        [K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+        [721.5377 / 1242, 721.5377 / 375, 609.5593 / 1242, 172.854 / 375],
+        rtol=1e-5,
+    )
     config.data.intrinsics = "true"
-    assert "data.intrinsics='true': must be one of fixed, calibrated" in config_base.config_problems(config)
+    assert (
+        "data.intrinsics='true': must be one of fixed, calibrated"
+        in config_base.config_problems(config)
+    )
 
 
 def test_post_processing_adds_its_own_rows(tmp_path, capsys):
@@ -107,21 +140,27 @@ def test_post_processing_adds_its_own_rows(tmp_path, capsys):
     same networks (untrained: the two differ, as a network is not mirror-symmetric). The baselines'
     rows include the layout prior on the textureless pixels, scored here by hand."""
     from fmdepth_jax import system
-    from fmdepth_jax.train import training
     from fmdepth_jax.evaluation import run as eval_run
-
+    from fmdepth_jax.train import training
     from tiny import tiny_config
 
     config = tiny_config(**{"eval.post_process": True})
     nets = system.build_networks(config)
     # As train() starts (seed 0), jitted: the program other tests and train.py runs load from the cache.
     params, batch_stats = training.initial_variables(config, nets)
-    results = eval_run.evaluate_checkpoint(config, tmp_path, nets=nets,
-                                           state={"params": params, "batch_stats": batch_stats})
+    results = eval_run.evaluate_checkpoint(
+        config, tmp_path, nets=nets, state={"params": params, "batch_stats": batch_stats}
+    )
     rows = results["depth"]
-    assert set(rows) >= {"model (median scaling)", "model + flip post-processing (median scaling)",
-                         "model + post-processing (x36 stereo scale)"}
-    assert rows["model + flip post-processing (median scaling)"]["abs_rel"] != rows["model (median scaling)"]["abs_rel"]
+    assert set(rows) >= {
+        "model (median scaling)",
+        "model + flip post-processing (median scaling)",
+        "model + post-processing (x36 stereo scale)",
+    }
+    assert (
+        rows["model + flip post-processing (median scaling)"]["abs_rel"]
+        != rows["model (median scaling)"]["abs_rel"]
+    )
     assert results["ground_truth"]["ground_truth"].startswith("rendered")
 
     # The layout prior's textureless row: per image, median scaling over the textureless pixels with
@@ -133,12 +172,18 @@ def test_post_processing_adds_its_own_rows(tmp_path, capsys):
     for gt, mask in zip(test["depth_gt"], test["textureless"]):
         valid = mask & (gt > 1e-3) & (gt < 80.0)
         if valid.sum() > 10:
-            scaled = np.clip(prior[valid] * np.median(gt[valid]) / np.median(prior[valid]), 1e-3, 80.0)
+            scaled = np.clip(
+                prior[valid] * np.median(gt[valid]) / np.median(prior[valid]), 1e-3, 80.0
+            )
             per_image.append(np.mean(np.abs(scaled - gt[valid]) / gt[valid]))
     assert per_image, "no test image with textureless pixels"
-    assert rows["layout prior, textureless pixels"]["abs_rel"] == pytest.approx(np.mean(per_image), rel=1e-5)
-    assert (f"textureless pixels: abs_rel {rows['model, textureless pixels']['abs_rel']:.3f} against "
-            f"{np.mean(per_image):.3f} for the layout prior.") in capsys.readouterr().out
+    assert rows["layout prior, textureless pixels"]["abs_rel"] == pytest.approx(
+        np.mean(per_image), rel=1e-5
+    )
+    assert (
+        f"textureless pixels: abs_rel {rows['model, textureless pixels']['abs_rel']:.3f} against "
+        f"{np.mean(per_image):.3f} for the layout prior."
+    ) in capsys.readouterr().out
 
 
 @pytest.mark.slow
@@ -148,30 +193,42 @@ def test_split_refinement_continues_training_with_adam_resumed_and_the_lr_restar
     import jax
     import optax
 
-    from fmdepth_jax.refinement import on_split
     from fmdepth_jax import system
+    from fmdepth_jax.refinement import on_split
     from fmdepth_jax.train import training
-
     from tiny import tiny_config
 
     config = tiny_config()  # 8 test samples, batch 2: 4 steps an epoch
     nets = system.build_networks(config)
     params, batch_stats = training.initial_variables(config, nets)  # seed 0, as train() starts
     tx, _ = training.make_optimizer(config, 1)
-    clip, (adam, schedule) = training.create_state(params, batch_stats, tx, jax.random.PRNGKey(0),
-                                                   nets.feature_mode)["opt_state"]
-    assert isinstance(adam, optax.ScaleByAdamState) and isinstance(schedule, optax.ScaleByScheduleState)
+    clip, (adam, schedule) = training.create_state(
+        params, batch_stats, tx, jax.random.PRNGKey(0), nets.feature_mode
+    )["opt_state"]
+    assert isinstance(adam, optax.ScaleByAdamState) and isinstance(
+        schedule, optax.ScaleByScheduleState
+    )
     # As after 600 training steps: Adam has moved on, and so has the training schedule's count.
-    trained = (clip, (adam._replace(count=adam.count + 600, mu=adam.mu + 1e-3, nu=adam.nu + 1e-6),
-                      schedule._replace(count=schedule.count + 600)))
+    trained = (
+        clip,
+        (
+            adam._replace(count=adam.count + 600, mu=adam.mu + 1e-3, nu=adam.nu + 1e-6),
+            schedule._replace(count=schedule.count + 600),
+        ),
+    )
 
-    new_params, _, info = on_split.continue_training(config, nets, params, batch_stats, epochs=1,
-                                                             opt_state=trained, progress=False)
+    new_params, _, info = on_split.continue_training(
+        config, nets, params, batch_stats, epochs=1, opt_state=trained, progress=False
+    )
     assert info["steps"] == 4 and info["samples"] == 8 and info["resumed_optimizer"]
     base = config.train.lr
-    np.testing.assert_allclose(info["lr"], [base, base, base / 2, base / 2], rtol=1e-6)  # halved at epoch 0.5
+    np.testing.assert_allclose(
+        info["lr"], [base, base, base / 2, base / 2], rtol=1e-6
+    )  # halved at epoch 0.5
     _, (adam_after, schedule_after) = info["opt_state"]
     assert int(adam_after.count) == 604 and int(schedule_after.count) == 4
-    moved = [bool(np.any(np.asarray(a) != np.asarray(b)))
-             for a, b in zip(jax.tree.leaves(params["depth"]), jax.tree.leaves(new_params["depth"]))]
+    moved = [
+        bool(np.any(np.asarray(a) != np.asarray(b)))
+        for a, b in zip(jax.tree.leaves(params["depth"]), jax.tree.leaves(new_params["depth"]))
+    ]
     assert np.mean(moved) > 0.9, np.mean(moved)

@@ -10,20 +10,24 @@ import numpy as np
 import pytest
 from jax import monitoring
 
-from fmdepth_jax.train import checkpointing, training
 from fmdepth_jax import weights
 from fmdepth_jax.evaluation import run as eval_run
+from fmdepth_jax.train import checkpointing, training
 from fmdepth_jax.weights import convert as C
-
 from tiny import tiny_config
 
 _COMPILES: list[str] = []
 monitoring.register_event_duration_secs_listener(
-    lambda event, duration, **kw: _COMPILES.append(event) if event.endswith("backend_compile_duration") else None)
+    lambda event, duration, **kw: (
+        _COMPILES.append(event) if event.endswith("backend_compile_duration") else None
+    )
+)
 
 
 def _config(**overrides):
-    return tiny_config(**{"train.num_steps": 2, "train.val_batches": 0, "train.log_every": 1, **overrides})
+    return tiny_config(
+        **{"train.num_steps": 2, "train.val_batches": 0, "train.log_every": 1, **overrides}
+    )
 
 
 def _stage1(**overrides):
@@ -31,7 +35,9 @@ def _stage1(**overrides):
 
 
 def _stage2(feature_init, **overrides):
-    return _config(**{"train.feature_mode": "frozen", "train.feature_init": str(feature_init), **overrides})
+    return _config(
+        **{"train.feature_mode": "frozen", "train.feature_init": str(feature_init), **overrides}
+    )
 
 
 @pytest.mark.slow
@@ -41,16 +47,24 @@ def test_pretrain_then_frozen_feature_net_then_evaluate(tmp_path, capsys):
     training.train(_stage2(stage1), stage2)
     out = capsys.readouterr().out
     assert "train.feature_init: filled feature (" in out and str(stage1) in out
-    first = checkpointing.Checkpointer(stage1 / "checkpoints", async_save=False, read_only=True).restore_raw()
-    final = checkpointing.Checkpointer(stage2 / "checkpoints", async_save=False, read_only=True).restore_raw()
+    first = checkpointing.Checkpointer(
+        stage1 / "checkpoints", async_save=False, read_only=True
+    ).restore_raw()
+    final = checkpointing.Checkpointer(
+        stage2 / "checkpoints", async_save=False, read_only=True
+    ).restore_raw()
     assert int(final["step"]) == 2
     # The frozen FeatureNet of the final checkpoint is stage 1's, bit for bit ...
     chex.assert_trees_all_equal(final["params"]["feature"], first["params"]["feature"])
     chex.assert_trees_all_equal(final["batch_stats"]["feature"], first["batch_stats"]["feature"])
     # ... and it was trained in stage 1 (not a fresh random one that both happened to share).
     fresh, _ = training.initial_variables(_stage1(), training.build_networks(_stage1()))
-    assert any(np.any(np.asarray(a) != np.asarray(b)) for a, b in
-               zip(jax.tree.leaves(first["params"]["feature"]), jax.tree.leaves(fresh["feature"])))
+    assert any(
+        np.any(np.asarray(a) != np.asarray(b))
+        for a, b in zip(
+            jax.tree.leaves(first["params"]["feature"]), jax.tree.leaves(fresh["feature"])
+        )
+    )
     results = eval_run.evaluate_checkpoint(_stage2(stage1), stage2, baselines=False)
     depth = results["depth"]["model (median scaling)"]
     assert results["num_test_images"] == 8 and 0.0 < depth["abs_rel"] < 1.0
@@ -62,16 +76,20 @@ def _torchvision_resnet18_state_dict() -> dict[str, np.ndarray]:
     rs = np.random.RandomState(0)
     template = C.encoder_template(18)
     shapes = C._flatten(template)
-    return {key: rs.rand(*C._torch_shape(tuple(shapes[t.path].shape), t.transform)).astype(np.float32)
-            for key, t in C.mapping_for(template, {"": ("", C.resnet_module_name)}).items()}
+    return {
+        key: rs.rand(*C._torch_shape(tuple(shapes[t.path].shape), t.transform)).astype(np.float32)
+        for key, t in C.mapping_for(template, {"": ("", C.resnet_module_name)}).items()
+    }
 
 
 def test_stage2_with_a_missing_or_wrong_kind_stage1_stops_before_compiling(tmp_path):
     missing = tmp_path / "no_such_run"
     resnet = tmp_path / "resnet18.npz"
     np.savez(resnet, **_torchvision_resnet18_state_dict())
-    for path, message in ((missing, "no_such_run: no such file or folder"),
-                          (resnet, "is a bare ResNet encoder .* not feature")):
+    for path, message in (
+        (missing, "no_such_run: no such file or folder"),
+        (resnet, "is a bare ResNet encoder .* not feature"),
+    ):
         workdir = tmp_path / f"run_{path.stem}"
         before = len(_COMPILES)
         with pytest.raises(weights.WeightsError, match=message):

@@ -37,11 +37,16 @@ from fmdepth_jax.train import training
 from fmdepth_jax.weights import convert as C
 
 torch = pytest.importorskip("torch")
-REFERENCE = pathlib.Path(os.environ.get("FMDEPTH_REFERENCE",
-                                        pathlib.Path(__file__).resolve().parents[2] / "shared" / "reference"))
+REFERENCE = pathlib.Path(
+    os.environ.get(
+        "FMDEPTH_REFERENCE", pathlib.Path(__file__).resolve().parents[2] / "shared" / "reference"
+    )
+)
 if not (REFERENCE / "featdepth" / "mono" / "model").is_dir():
-    pytest.skip(f"the authors' code is not at {REFERENCE / 'featdepth'} (set FMDEPTH_REFERENCE)",
-                allow_module_level=True)
+    pytest.skip(
+        f"the authors' code is not at {REFERENCE / 'featdepth'} (set FMDEPTH_REFERENCE)",
+        allow_module_level=True,
+    )
 
 import torch_reference  # noqa: E402  (tests/ is on sys.path: conftest)
 
@@ -98,10 +103,23 @@ def reference():
 def _options(height, width, frame_ids, batch):
     stereo = "s" in frame_ids
     return types.SimpleNamespace(
-        depth_num_layers=18, pose_num_layers=18, depth_pretrained_path=None, pose_pretrained_path=None,
-        extractor_pretrained_path=None, imgs_per_gpu=batch, height=height, width=width,
-        frame_ids=list(frame_ids), scales=[0, 1, 2, 3], min_depth=0.1, max_depth=100.0,
-        automask=not stereo, disp_norm=not stereo, perception_weight=1e-3, smoothness_weight=1e-3)
+        depth_num_layers=18,
+        pose_num_layers=18,
+        depth_pretrained_path=None,
+        pose_pretrained_path=None,
+        extractor_pretrained_path=None,
+        imgs_per_gpu=batch,
+        height=height,
+        width=width,
+        frame_ids=list(frame_ids),
+        scales=[0, 1, 2, 3],
+        min_depth=0.1,
+        max_depth=100.0,
+        automask=not stereo,
+        disp_norm=not stereo,
+        perception_weight=1e-3,
+        smoothness_weight=1e-3,
+    )
 
 
 def _their_model(fm_net, opts, seed):
@@ -124,7 +142,9 @@ def _their_model(fm_net, opts, seed):
 def _smooth_images(rng, n, height, width):
     """Photograph-like test images: low-frequency colour fields with some fine texture, in [0, 1]."""
     coarse = rng.uniform(0.1, 0.9, (n, 3, height // 8, width // 8)).astype(np.float32)
-    up = F.interpolate(torch.from_numpy(coarse), (height, width), mode="bilinear", align_corners=False)
+    up = F.interpolate(
+        torch.from_numpy(coarse), (height, width), mode="bilinear", align_corners=False
+    )
     fine = torch.from_numpy(rng.normal(0, 0.03, (n, 3, height, width)).astype(np.float32))
     return (up + fine).clamp(0, 1)
 
@@ -139,21 +159,37 @@ def _batch(frame_ids, height, width, batch, seed):
         aug = (img * 1.1 + 0.02).clamp(0, 1)  # a brightness jitter: the network inputs differ
         inputs[("color", f, 0)], inputs[("color_aug", f, 0)] = img, aug
         colour.append(img), augmented.append(aug)
-    K = np.array([[0.58 * width, 0, 0.5 * width, 0], [0, 1.92 * height, 0.5 * height, 0],
-                  [0, 0, 1, 0], [0, 0, 0, 1]], np.float32)
+    K = np.array(
+        [
+            [0.58 * width, 0, 0.5 * width, 0],
+            [0, 1.92 * height, 0.5 * height, 0],
+            [0, 0, 1, 0],
+            [0, 0, 0, 1],
+        ],
+        np.float32,
+    )
     K = np.repeat(K[None], batch, 0)
     inputs["K"] = torch.from_numpy(K)
     inputs["inv_K"] = torch.from_numpy(np.linalg.pinv(K).astype(np.float32))
     stereo_T = np.repeat(np.eye(4, dtype=np.float32)[None], batch, 0)
-    stereo_T[:, 0, 3] = np.where(np.arange(batch) % 2 == 0, -0.015, 0.015)  # left, then a flipped one
+    stereo_T[:, 0, 3] = np.where(
+        np.arange(batch) % 2 == 0, -0.015, 0.015
+    )  # left, then a flipped one
     inputs["stereo_T"] = torch.from_numpy(stereo_T)
 
     def nhwc(frames):
         return jnp.asarray(torch.stack(frames, 1).permute(0, 1, 3, 4, 2).numpy())
 
-    pose = [F.interpolate(a, list(POSE_SIZE), mode="bilinear", align_corners=False) for a in augmented]
-    ours = {"images": nhwc(colour), "images_aug": nhwc(augmented), "pose_images_aug": nhwc(pose),
-            "K": jnp.asarray(K[:, :3, :3]), "stereo_T": jnp.asarray(stereo_T)}
+    pose = [
+        F.interpolate(a, list(POSE_SIZE), mode="bilinear", align_corners=False) for a in augmented
+    ]
+    ours = {
+        "images": nhwc(colour),
+        "images_aug": nhwc(augmented),
+        "pose_images_aug": nhwc(pose),
+        "K": jnp.asarray(K[:, :3, :3]),
+        "stereo_T": jnp.asarray(stereo_T),
+    }
     return inputs, ours
 
 
@@ -181,8 +217,9 @@ def _our_variables(config, model, tmp_path):
     stats = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), stats)
     path = tmp_path / "featdepth.pth"
     torch.save({"state_dict": model.state_dict()}, path)
-    params, stats, _ = weights.load(params, stats, path, None, what="the reference model",
-                                    encoder_only_ok=("feature",))
+    params, stats, _ = weights.load(
+        params, stats, path, None, what="the reference model", encoder_only_ok=("feature",)
+    )
     return nets, params, stats
 
 
@@ -233,24 +270,44 @@ def ms_case(reference, tmp_path_factory):
         return system.batch_objective(nets, full, stats, batch, jax.random.key(0), train=True)
 
     trainable = {"depth": params["depth"], "pose": params["pose"]}
-    (our_total, (terms, new_stats)), our_grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(trainable)
+    (our_total, (terms, new_stats)), our_grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
+        trainable
+    )
 
     def forward(params, stats, batch):
         """The networks' outputs in eval and train mode, one program (not hundreds of eager ones)."""
         depth_vars = {"params": params["depth"], "batch_stats": stats["depth"]}
         eval_disp = nets.depth.apply(depth_vars, batch["images_aug"][:, 0], train=False)
         eval_T, _ = system.predict_poses(nets, params, stats, batch["pose_images_aug"], train=False)
-        train_disp, _ = nets.depth.apply(depth_vars, batch["images_aug"][:, 0], train=True,
-                                         mutable=["batch_stats"])
+        train_disp, _ = nets.depth.apply(
+            depth_vars, batch["images_aug"][:, 0], train=True, mutable=["batch_stats"]
+        )
         return eval_disp, eval_T, train_disp
 
     our_eval_disp, our_eval_T, our_train_disp = jax.jit(forward)(params, stats, batch)
     return types.SimpleNamespace(
-        model=model, opts=opts, inputs=inputs, batch=batch, config=config, nets=nets, params=params,
-        stats=stats, eval_disp=eval_disp, eval_poses=eval_poses, outputs=outputs, loss_dict=loss_dict,
-        total=float(total.detach()), grads=grads, our_total=float(our_total), terms=terms, new_stats=new_stats,
-        our_grads=our_grads, our_eval_disp=our_eval_disp, our_eval_T=our_eval_T,
-        our_train_disp=our_train_disp)
+        model=model,
+        opts=opts,
+        inputs=inputs,
+        batch=batch,
+        config=config,
+        nets=nets,
+        params=params,
+        stats=stats,
+        eval_disp=eval_disp,
+        eval_poses=eval_poses,
+        outputs=outputs,
+        loss_dict=loss_dict,
+        total=float(total.detach()),
+        grads=grads,
+        our_total=float(our_total),
+        terms=terms,
+        new_stats=new_stats,
+        our_grads=our_grads,
+        our_eval_disp=our_eval_disp,
+        our_eval_T=our_eval_T,
+        our_train_disp=our_train_disp,
+    )
 
 
 def _their_disp(outputs, s):
@@ -260,13 +317,27 @@ def _their_disp(outputs, s):
 def test_networks_agree_in_eval_and_train_mode(ms_case):
     c = ms_case
     for s in range(4):
-        np.testing.assert_allclose(c.our_eval_disp[s], _their_disp(c.eval_disp, s), rtol=1e-4, atol=1e-5,
-                                   err_msg=f"eval-mode disparity, scale {s}")
-        np.testing.assert_allclose(c.our_train_disp[s], _their_disp(c.outputs, s), rtol=1e-4, atol=1e-5,
-                                   err_msg=f"train-mode disparity (batch statistics), scale {s}")
+        np.testing.assert_allclose(
+            c.our_eval_disp[s],
+            _their_disp(c.eval_disp, s),
+            rtol=1e-4,
+            atol=1e-5,
+            err_msg=f"eval-mode disparity, scale {s}",
+        )
+        np.testing.assert_allclose(
+            c.our_train_disp[s],
+            _their_disp(c.outputs, s),
+            rtol=1e-4,
+            atol=1e-5,
+            err_msg=f"train-mode disparity (batch statistics), scale {s}",
+        )
     for i, f in enumerate((-1, 1)):
-        np.testing.assert_allclose(c.our_eval_T[:, i], c.eval_poses[("cam_T_cam", 0, f)].numpy(),
-                                   atol=1e-6, err_msg=f"eval-mode pose, frame {f}")
+        np.testing.assert_allclose(
+            c.our_eval_T[:, i],
+            c.eval_poses[("cam_T_cam", 0, f)].numpy(),
+            atol=1e-6,
+            err_msg=f"eval-mode pose, frame {f}",
+        )
 
 
 def test_running_statistics_after_a_training_pass(ms_case):
@@ -279,19 +350,26 @@ def test_running_statistics_after_a_training_pass(ms_case):
         e = jax.tree.leaves(theirs[name]["batch_stats"])
         assert len(a) == len(e) > 10
         for x, y in zip(a, e):
-            np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-5, err_msg=f"{name} running statistics")
+            np.testing.assert_allclose(
+                x, y, rtol=2e-4, atol=1e-5, err_msg=f"{name} running statistics"
+            )
 
 
 def test_every_loss_term_equals_mono_fm(ms_case):
     c = ms_case
     t, ld, n = c.terms, c.loss_dict, 4
     for s in range(n):
-        assert float(t[f"photometric_s{s}"]) / n == pytest.approx(_theirs(ld, "min_reconstruct_loss", s), rel=1e-4)
-        assert (1e-3 * float(t[f"smoothness_s{s}"]) / (2**s * n)
-                == pytest.approx(_theirs(ld, "smooth_loss", s), rel=1e-4))
+        assert float(t[f"photometric_s{s}"]) / n == pytest.approx(
+            _theirs(ld, "min_reconstruct_loss", s), rel=1e-4
+        )
+        assert 1e-3 * float(t[f"smoothness_s{s}"]) / (2**s * n) == pytest.approx(
+            _theirs(ld, "smooth_loss", s), rel=1e-4
+        )
         # theirs computes the feature-metric term in every scale (from the scale-0 disparity, so the
         # same value each time) and divides by 4; ours computes it once
-        assert float(t["feature_metric"]) / n == pytest.approx(_theirs(ld, "min_perceptional_loss", s), rel=1e-4)
+        assert float(t["feature_metric"]) / n == pytest.approx(
+            _theirs(ld, "min_perceptional_loss", s), rel=1e-4
+        )
     their_fm = sum(_theirs(ld, "min_perceptional_loss", s) for s in range(n))
     assert float(t["feature_metric"]) == pytest.approx(their_fm, rel=1e-4)
     assert float(t["feature_metric"]) > 0 and float(t["smoothness"]) > 0
@@ -343,14 +421,18 @@ def test_one_adam_step_gives_the_same_parameters(ms_case):
         # them of gradients well below the typical one; every other element steps as theirs. (Measured:
         # 0.2 % of DepthNet's and 1.3 % of PoseNet's elements, all under 0.08 x the RMS gradient.)
         g_theirs = _flat(their_grads[name]["params"]).astype(np.float64)
-        rms = np.sqrt(np.mean(g_theirs ** 2))
+        rms = np.sqrt(np.mean(g_theirs**2))
         off = np.abs(our_moved - moved) > 0.01 * lr / 3
         worst = float(np.abs(g_theirs[off]).max() / rms) if off.any() else 0.0
         rel = np.linalg.norm(ours_after - theirs_after) / np.linalg.norm(theirs_after)
-        rel_kept = np.linalg.norm((ours_after - theirs_after)[~off]) / np.linalg.norm(theirs_after[~off])
-        figures = (f"{name}: {off.sum()} of {off.size} elements step differently, the largest of their "
-                   f"gradients {worst:.3f} x the RMS; parameters differ by {rel:.2e} (relative norm), "
-                   f"{rel_kept:.2e} over the others")
+        rel_kept = np.linalg.norm((ours_after - theirs_after)[~off]) / np.linalg.norm(
+            theirs_after[~off]
+        )
+        figures = (
+            f"{name}: {off.sum()} of {off.size} elements step differently, the largest of their "
+            f"gradients {worst:.3f} x the RMS; parameters differ by {rel:.2e} (relative norm), "
+            f"{rel_kept:.2e} over the others"
+        )
         print(figures)
         assert worst <= 0.1, figures
         assert rel_kept <= 1e-6, figures
@@ -378,16 +460,22 @@ def test_m_frames_with_automasking_at_a_second_size(reference, tmp_path):
     model.extractor.eval()
     with torch.no_grad():
         _, ld = model(inputs)
-    (total, (terms, _)) = jax.jit(lambda p: system.batch_objective(
-        nets, p, stats, batch, jax.random.key(1), train=True))(params)
+    (total, (terms, _)) = jax.jit(
+        lambda p: system.batch_objective(nets, p, stats, batch, jax.random.key(1), train=True)
+    )(params)
     assert nets.objective_config.use_automask and nets.objective_config.normalize
     noise_bound = 6 * 1e-5
     for s in range(4):
-        assert abs(float(terms[f"photometric_s{s}"]) / 4 - _theirs(ld, "min_reconstruct_loss", s)) <= noise_bound / 4
-        assert (1e-3 * float(terms[f"smoothness_s{s}"]) / (2**s * 4)
-                == pytest.approx(_theirs(ld, "smooth_loss", s), rel=1e-4))
+        assert (
+            abs(float(terms[f"photometric_s{s}"]) / 4 - _theirs(ld, "min_reconstruct_loss", s))
+            <= noise_bound / 4
+        )
+        assert 1e-3 * float(terms[f"smoothness_s{s}"]) / (2**s * 4) == pytest.approx(
+            _theirs(ld, "smooth_loss", s), rel=1e-4
+        )
     assert float(terms["feature_metric"]) == pytest.approx(
-        sum(_theirs(ld, "min_perceptional_loss", s) for s in range(4)), rel=1e-4)
+        sum(_theirs(ld, "min_perceptional_loss", s) for s in range(4)), rel=1e-4
+    )
     assert 0 < float(terms["automask_fraction"]) < 1
     assert abs(float(total) - float(sum(ld.values()))) <= noise_bound + 1e-4 * float(total)
 
@@ -402,12 +490,17 @@ def autoencoder_case(reference, tmp_path_factory):
     # 96 rows: at 64 the H/32 feature is 2 rows high, and their second-order term of it is the mean
     # of an empty tensor (NaN; ours counts an empty term as 0)
     h, w, b = 96, 160, 2
-    opts = types.SimpleNamespace(depth_num_layers=18, depth_pretrained_path=None, scales=[0, 1, 2, 3],
-                                 dis=1e-3, cvt=1e-3)
+    opts = types.SimpleNamespace(
+        depth_num_layers=18, depth_pretrained_path=None, scales=[0, 1, 2, 3], dis=1e-3, cvt=1e-3
+    )
     torch.manual_seed(31)
     model = ae_net.autoencoder(opts)
-    torch_reference.randomize_batchnorm_(model, lambda m: m.Decoder(m.Encoder(torch.rand(2, 3, h, w)), 0), seed=32)
-    model.count = 1  # their compute_losses writes pictures to a fixed path of theirs when count % 1000 == 0
+    torch_reference.randomize_batchnorm_(
+        model, lambda m: m.Decoder(m.Encoder(torch.rand(2, 3, h, w)), 0), seed=32
+    )
+    model.count = (
+        1  # their compute_losses writes pictures to a fixed path of theirs when count % 1000 == 0
+    )
     rng = np.random.default_rng(33)
     image = _smooth_images(rng, b, h, w)
     model.train()
@@ -428,16 +521,30 @@ def autoencoder_case(reference, tmp_path_factory):
     x = jnp.asarray(image.permute(0, 2, 3, 1).numpy())
 
     def loss_fn(params):
-        (feats, recs), updates = nets.feature.apply({"params": params, "batch_stats": template["batch_stats"]},
-                                                    x, train=True, mutable=["batch_stats"])
+        (feats, recs), updates = nets.feature.apply(
+            {"params": params, "batch_stats": template["batch_stats"]},
+            x,
+            train=True,
+            mutable=["batch_stats"],
+        )
         return objective.autoencoder_objective(recs, x, feats, config=nets.objective_config)
 
-    (our_total, terms), our_grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(template["params"])
+    (our_total, terms), our_grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(
+        template["params"]
+    )
     sd = _state_dict(model)
     sd.update(grads)
     their_grads = C.autoencoder_checkpoint_to_flax(sd)["params"]
-    return types.SimpleNamespace(ld=ld, total=float(total), dis_only=dis_only, our_total=float(our_total),
-                                 terms=terms, our_grads=our_grads, their_grads=their_grads, nets=nets)
+    return types.SimpleNamespace(
+        ld=ld,
+        total=float(total),
+        dis_only=dis_only,
+        our_total=float(our_total),
+        terms=terms,
+        our_grads=our_grads,
+        their_grads=their_grads,
+        nets=nets,
+    )
 
 
 def test_featurenet_terms_equal_the_autoencoders(autoencoder_case):
@@ -455,4 +562,6 @@ def test_featurenet_terms_equal_the_autoencoders(autoencoder_case):
 def test_featurenet_gradients_agree(autoencoder_case):
     """Includes the subgradient of |x| at 0 in L_dis / L_cvt (0, as torch): ReLU features have many
     exactly equal neighbours."""
-    _compare_gradients(autoencoder_case.our_grads, autoencoder_case.their_grads, "FeatureNet gradient")
+    _compare_gradients(
+        autoencoder_case.our_grads, autoencoder_case.their_grads, "FeatureNet gradient"
+    )

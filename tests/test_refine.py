@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import config_base
-from fmdepth_jax.refinement import per_sample
-from fmdepth_jax.train import training
 from fmdepth_jax.data import pipeline, synthetic
 from fmdepth_jax.evaluation import depth as depth_eval
+from fmdepth_jax.refinement import per_sample
+from fmdepth_jax.train import training
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
 NUM_SAMPLES = 3
@@ -41,37 +41,78 @@ def setup():
     d = config.data
     nets = training.build_networks(config)
     params, stats = training.initial_variables(config, nets)  # seed 0: train()'s (cached) program
-    source = synthetic.SyntheticSource("test", NUM_SAMPLES, height=d.height, width=d.width,
-                                       frame_ids=d.frame_ids, seed=0, frames_per_world=1)
-    dataset = pipeline.make_dataset(source, height=d.height, width=d.width, pose_height=d.pose_height,
-                                    pose_width=d.pose_width, batch_size=NUM_SAMPLES, seed=0,
-                                    shuffle=False, repeat=False, augment=False)
+    source = synthetic.SyntheticSource(
+        "test",
+        NUM_SAMPLES,
+        height=d.height,
+        width=d.width,
+        frame_ids=d.frame_ids,
+        seed=0,
+        frames_per_world=1,
+    )
+    dataset = pipeline.make_dataset(
+        source,
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=NUM_SAMPLES,
+        seed=0,
+        shuffle=False,
+        repeat=False,
+        augment=False,
+    )
     batch = next(iter(dataset))
     rng = jax.random.PRNGKey(7)
     predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
     # The objective as training computes it (not through per_sample.py), FeatureNet's own losses left
     # out as refinement does (they do not depend on depth or pose parameters).
     frozen = dataclasses.replace(nets, feature_mode="frozen")
-    objective = jax.jit(lambda p, s, x, r: training.batch_objective(frozen, p, s, x, r, train=False)[0])
+    objective = jax.jit(
+        lambda p, s, x, r: training.batch_objective(frozen, p, s, x, r, train=False)[0]
+    )
 
     # Sequential reference: sample i alone, key fold_in(rng, i) (the documented per-sample key).
     sequential = []
     for i in range(NUM_SAMPLES):
-        sample = {k: jnp.asarray(v[i:i + 1]) for k, v in per_sample.select_inputs(batch, nets).items()}
+        sample = {
+            k: jnp.asarray(v[i : i + 1]) for k, v in per_sample.select_inputs(batch, nets).items()
+        }
         key = jax.random.fold_in(rng, i)
-        refined, losses = per_sample.refine_with_losses_jit(nets, params, stats, sample, steps=STEPS, lr=LR,
-                                                        rng=key)
+        refined, losses = per_sample.refine_with_losses_jit(
+            nets, params, stats, sample, steps=STEPS, lr=LR, rng=key
+        )
         # lr is traced: the second learning rate reuses the compilation.
-        refined_spec, losses_spec = per_sample.refine_with_losses_jit(nets, params, stats, sample, steps=STEPS,
-                                                                  lr=LR_SPEC, rng=key)
-        sequential.append(dict(sample=sample, key=key, params=refined, losses=np.asarray(losses),
-                               params_spec=refined_spec, losses_spec=np.asarray(losses_spec)))
-    return dict(config=config, nets=nets, params=params, stats=stats, batch=batch, rng=rng,
-                predict=predict, objective=objective, sequential=sequential)
+        refined_spec, losses_spec = per_sample.refine_with_losses_jit(
+            nets, params, stats, sample, steps=STEPS, lr=LR_SPEC, rng=key
+        )
+        sequential.append(
+            dict(
+                sample=sample,
+                key=key,
+                params=refined,
+                losses=np.asarray(losses),
+                params_spec=refined_spec,
+                losses_spec=np.asarray(losses_spec),
+            )
+        )
+    return dict(
+        config=config,
+        nets=nets,
+        params=params,
+        stats=stats,
+        batch=batch,
+        rng=rng,
+        predict=predict,
+        objective=objective,
+        sequential=sequential,
+    )
 
 
 def _abs_rel(gt, pred):
-    return depth_eval.depth_metrics(gt, pred, median_scaling=True, crop=None, max_depth=80.0)["abs_rel"]
+    return depth_eval.depth_metrics(gt, pred, median_scaling=True, crop=None, max_depth=80.0)[
+        "abs_rel"
+    ]
 
 
 @pytest.mark.slow
@@ -79,7 +120,9 @@ def test_refinement_lowers_the_objective_of_the_sample(setup):
     for i, seq in enumerate(setup["sequential"]):
         losses = seq["losses"]
         assert losses.shape == (STEPS + 1,) and np.all(np.isfinite(losses))
-        before = float(setup["objective"](setup["params"], setup["stats"], seq["sample"], seq["key"]))
+        before = float(
+            setup["objective"](setup["params"], setup["stats"], seq["sample"], seq["key"])
+        )
         after = float(setup["objective"](seq["params"], setup["stats"], seq["sample"], seq["key"]))
         np.testing.assert_allclose(losses[0], before, rtol=1e-5)  # step 0 sees the given model
         np.testing.assert_allclose(losses[-1], after, rtol=1e-5)  # the last entry: returned params
@@ -91,19 +134,27 @@ def test_refinement_lowers_the_depth_error_of_the_sample(setup):
     gts = setup["batch"]["depth_gt"]
     for i, seq in enumerate(setup["sequential"]):
         image = seq["sample"]["images_aug"][:, 0]
-        before = _abs_rel(gts[i], np.asarray(setup["predict"](setup["params"], setup["stats"], image))[0])
-        after = _abs_rel(gts[i], np.asarray(setup["predict"](seq["params"], setup["stats"], image))[0])
+        before = _abs_rel(
+            gts[i], np.asarray(setup["predict"](setup["params"], setup["stats"], image))[0]
+        )
+        after = _abs_rel(
+            gts[i], np.asarray(setup["predict"](seq["params"], setup["stats"], image))[0]
+        )
         assert after < before, (i, before, after)
 
 
 @pytest.mark.slow
 def test_only_depth_and_pose_change(setup):
     refined = setup["sequential"][0]["params"]
-    for leaf_a, leaf_b in zip(jax.tree.leaves(refined["feature"]), jax.tree.leaves(setup["params"]["feature"])):
+    for leaf_a, leaf_b in zip(
+        jax.tree.leaves(refined["feature"]), jax.tree.leaves(setup["params"]["feature"])
+    ):
         np.testing.assert_array_equal(np.asarray(leaf_a), np.asarray(leaf_b))
     for name in per_sample.TRAINABLE:
-        delta = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(
-            jax.tree.leaves(refined[name]), jax.tree.leaves(setup["params"][name])))
+        delta = max(
+            float(jnp.max(jnp.abs(a - b)))
+            for a, b in zip(jax.tree.leaves(refined[name]), jax.tree.leaves(setup["params"][name]))
+        )
         assert delta > 0, name
     assert jax.tree.structure(refined) == jax.tree.structure(setup["params"])
 
@@ -112,14 +163,25 @@ def test_only_depth_and_pose_change(setup):
 # The two defaults (accelerators: one call per chunk, scan over steps, vmap over samples; CPU: steps
 # from Python, one sample at a time); the mixed forms share their pieces and cost 2 more minutes.
 # scan_vmap runs refine_batch's program (per_sample._refine_each) too, so it checks its numbers.
-@pytest.mark.parametrize("loop,vmap_width", [("scan", None), ("host", 1)],
-                         ids=["scan_vmap", "host_per_sample"])
+@pytest.mark.parametrize(
+    "loop,vmap_width", [("scan", None), ("host", 1)], ids=["scan_vmap", "host_per_sample"]
+)
 def test_refine_split_matches_sequential(setup, loop, vmap_width):
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
     # chunk_size 2 over 3 samples: one full chunk and one padded chunk, one compilation.
-    depths, losses = per_sample.refine_split(nets, params, stats, setup["batch"], chunk_size=2, steps=STEPS,
-                                         lr=LR_SPEC, rng=setup["rng"], with_losses=True, loop=loop,
-                                         vmap_width=vmap_width)
+    depths, losses = per_sample.refine_split(
+        nets,
+        params,
+        stats,
+        setup["batch"],
+        chunk_size=2,
+        steps=STEPS,
+        lr=LR_SPEC,
+        rng=setup["rng"],
+        with_losses=True,
+        loop=loop,
+        vmap_width=vmap_width,
+    )
     assert depths.shape == (NUM_SAMPLES,) + setup["batch"]["images"].shape[2:4]
     assert losses.shape == (NUM_SAMPLES, STEPS + 1)
     for i, seq in enumerate(setup["sequential"]):
@@ -141,8 +203,13 @@ def test_refine_batch_gives_each_sample_its_own_networks(setup):
     # layout of its result, traced without compiling.
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
     two = {k: v[:2] for k, v in per_sample.select_inputs(setup["batch"], nets).items()}
-    batched = jax.eval_shape(lambda p, s, x, r: per_sample.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC,
-                                                                      rng=r), params, stats, two, setup["rng"])
+    batched = jax.eval_shape(
+        lambda p, s, x, r: per_sample.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC, rng=r),
+        params,
+        stats,
+        two,
+        setup["rng"],
+    )
     assert jax.tree.structure(batched) == jax.tree.structure(params)
     for name in per_sample.TRAINABLE:
         for a, b in zip(jax.tree.leaves(batched[name]), jax.tree.leaves(params[name])):
@@ -162,8 +229,13 @@ def test_refine_batch_passes_its_settings_and_per_sample_keys(monkeypatch):
     seen = {}
 
     def recording(nets_, params_, stats_, samples, keys, *, steps, lr, train):
-        seen.update(keys=np.asarray(keys), steps=steps, lr=lr, train=train, n=len(samples["images"]))
-        return {k: jax.tree.map(lambda x: np.stack([x + 1, x + 2]), params_[k]) for k in per_sample.TRAINABLE}, None
+        seen.update(
+            keys=np.asarray(keys), steps=steps, lr=lr, train=train, n=len(samples["images"])
+        )
+        return {
+            k: jax.tree.map(lambda x: np.stack([x + 1, x + 2]), params_[k])
+            for k in per_sample.TRAINABLE
+        }, None
 
     monkeypatch.setattr(per_sample, "_refine_each", recording)
     rng = jax.random.PRNGKey(3)
@@ -203,18 +275,30 @@ def test_zero_steps_returns_the_given_params_and_inputs_are_checked():
     with pytest.raises(ValueError, match="leading batch 1"):
         per_sample.refine(nets, None, None, two, rng=jax.random.PRNGKey(0))
     with pytest.raises(KeyError, match="pose_images_aug"):
-        per_sample.refine(nets, None, None, {k: v for k, v in sample.items() if k != "pose_images_aug"},
-                      rng=jax.random.PRNGKey(0))
+        per_sample.refine(
+            nets,
+            None,
+            None,
+            {k: v for k, v in sample.items() if k != "pose_images_aug"},
+            rng=jax.random.PRNGKey(0),
+        )
     with pytest.raises(KeyError, match="stereo_T"):
-        per_sample.refine_split(nets, None, None, {k: v for k, v in sample.items() if k != "stereo_T"})
+        per_sample.refine_split(
+            nets, None, None, {k: v for k, v in sample.items() if k != "stereo_T"}
+        )
     with pytest.raises(ValueError, match="vmap_width"):
         per_sample.refine_split(nets, None, None, two, chunk_size=2, vmap_width=3)
     with pytest.raises(ValueError, match="loop="):
         per_sample.refine_split(nets, None, None, two, loop="python")
     assert per_sample.default_strategy("cpu") == ("host", 1)
     assert per_sample.default_strategy("gpu") == ("scan", None)
-    assert set(per_sample.select_inputs(sample, nets)) == {"images", "images_aug", "pose_images_aug", "K",
-                                                        "stereo_T"}
+    assert set(per_sample.select_inputs(sample, nets)) == {
+        "images",
+        "images_aug",
+        "pose_images_aug",
+        "K",
+        "stereo_T",
+    }
 
 
 @pytest.mark.slow
@@ -225,13 +309,22 @@ def test_evaluate_adds_refined_rows(setup, tmp_path):
     config.data.num_test = 2
     config.eval.refine_steps, config.eval.refine_lr, config.eval.refine_chunk = 3, LR, 1
     state = {"params": setup["params"], "batch_stats": setup["stats"]}
-    depth = eval_run.evaluate_checkpoint(config, tmp_path, nets=setup["nets"], state=state,
-                                         baselines=False)["depth"]
+    depth = eval_run.evaluate_checkpoint(
+        config, tmp_path, nets=setup["nets"], state=state, baselines=False
+    )["depth"]
     refined_row = depth["model + 3-step online refinement per sample (median scaling)"]
     # The same refinement called directly on the test samples gives the row's numbers.
     test = eval_run.collect_test_set(config)
-    direct = per_sample.refine_split(setup["nets"], setup["params"], setup["stats"], test, chunk_size=1,
-                                 steps=3, lr=LR, rng=jax.random.PRNGKey(config.seed))
+    direct = per_sample.refine_split(
+        setup["nets"],
+        setup["params"],
+        setup["stats"],
+        test,
+        chunk_size=1,
+        steps=3,
+        lr=LR,
+        rng=jax.random.PRNGKey(config.seed),
+    )
     expected = eval_run.depth_results(test["depth_gt"], direct, stereo_scale=None)["median"]
     np.testing.assert_allclose(refined_row["abs_rel"], expected["abs_rel"], rtol=1e-5)
     assert refined_row["abs_rel"] != depth["model (median scaling)"]["abs_rel"]

@@ -19,8 +19,9 @@ FRAME_IDS = (0, -1, 1, "s")
 
 @pytest.fixture(scope="module")
 def source():
-    return syn.SyntheticSource("train", num_samples=300, height=H, width=W, frame_ids=FRAME_IDS,
-                               frames_per_world=100)
+    return syn.SyntheticSource(
+        "train", num_samples=300, height=H, width=W, frame_ids=FRAME_IDS, frames_per_world=100
+    )
 
 
 @pytest.fixture(scope="module")
@@ -95,9 +96,13 @@ def test_view_cache_renders_each_view_once_and_changes_no_sample(monkeypatch):
     cached = syn.SyntheticSource("train", **kwargs)
     renders = []
     original = syn.SyntheticWorld.render
-    monkeypatch.setattr(syn.SyntheticWorld, "render",
-                        lambda self, frame, side, *a: renders.append((self.seed, frame, side)) or
-                        original(self, frame, side, *a))
+    monkeypatch.setattr(
+        syn.SyntheticWorld,
+        "render",
+        lambda self, frame, side, *a: (
+            renders.append((self.seed, frame, side)) or original(self, frame, side, *a)
+        ),
+    )
     order = (4, 0, 2, 1, 5, 3, 0)  # shuffled, and sample 0 twice
     expected = [plain.load(plain[i]) for i in order]
     assert len(renders) == 4 * len(order)
@@ -138,7 +143,9 @@ def test_sample_shapes_and_dtypes(source, samples):
     assert source.frame_ids == FRAME_IDS and len(source) == 300
     assert s["images"].shape == (4, H, W, 3) and s["images"].dtype == np.uint8
     assert s["K_norm"].dtype == np.float32
-    np.testing.assert_array_equal(s["K_norm"], np.float32([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]))
+    np.testing.assert_array_equal(
+        s["K_norm"], np.float32([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])
+    )
     assert s["side_sign"].dtype == np.float32 and s["side_sign"].shape == ()
     assert s["side_sign"] == -1
     assert s["depth_gt"].shape == (H, W) and s["depth_gt"].dtype == np.float32
@@ -228,8 +235,13 @@ def warp_ratios(samples):
         for j, T in enumerate(s["poses_gt"].astype(np.float64), start=1):
             warped, valid = _warp_numpy(img[j], depth, K, T)
             wrong, valid_w = _warp_numpy(img[j], depth, K, np.linalg.inv(T))
-            row.append((_l1(warped, img[0], valid), _l1(img[j], img[0], valid),
-                        _l1(wrong, img[0], valid_w)))
+            row.append(
+                (
+                    _l1(warped, img[0], valid),
+                    _l1(img[j], img[0], valid),
+                    _l1(wrong, img[0], valid_w),
+                )
+            )
         out.append(row)
     return np.array(out)  # [samples, sources, (warped, unwarped, inverse pose)]
 
@@ -256,8 +268,12 @@ def test_geometry_warp_agrees(samples):
     warped, valid = np.asarray(warped), np.asarray(valid)
     ratios = []
     for j in range(n):
-        ref, ref_valid = _warp_numpy(img[j + 1].astype(np.float64), depth[j].astype(np.float64),
-                                     K.astype(np.float64), s["poses_gt"][j].astype(np.float64))
+        ref, ref_valid = _warp_numpy(
+            img[j + 1].astype(np.float64),
+            depth[j].astype(np.float64),
+            K.astype(np.float64),
+            s["poses_gt"][j].astype(np.float64),
+        )
         both = valid[j] & ref_valid
         assert both.mean() > 0.97 * ref_valid.mean()
         np.testing.assert_allclose(warped[j][both], ref[both], atol=2e-3)
@@ -291,9 +307,11 @@ def test_textureless_mask_is_large_and_really_flat(samples):
         inside.append(g[mask].mean())
         outside.append(g[~mask].mean())
         p99.append(np.percentile(g[mask], 99))
-    print(f"\ntextureless share per sample: {np.round(shares, 3)}; mean |grad| inside "
-          f"{np.mean(inside):.4f} vs outside {np.mean(outside):.4f}; "
-          f"99th pct inside {np.max(p99):.4f}")
+    print(
+        f"\ntextureless share per sample: {np.round(shares, 3)}; mean |grad| inside "
+        f"{np.mean(inside):.4f} vs outside {np.mean(outside):.4f}; "
+        f"99th pct inside {np.max(p99):.4f}"
+    )
     assert np.mean(shares) > 0.2 and min(shares) > 0.05
     assert np.mean(inside) < 0.15 * np.mean(outside)
     # Under 8 grey levels per pixel almost everywhere in the mask (the largest steps left are
@@ -318,8 +336,10 @@ def test_render_time():
         t0 = time.perf_counter()
         world.render(f, "l", H, W)
         times.append(time.perf_counter() - t0)
-    print(f"\nrender {H}x{W}: median {1e3 * np.median(times):.1f} ms, "
-          f"min {1e3 * min(times):.1f} ms (wall)")
+    print(
+        f"\nrender {H}x{W}: median {1e3 * np.median(times):.1f} ms, "
+        f"min {1e3 * min(times):.1f} ms (wall)"
+    )
     assert np.median(times) < 0.5  # generous: the CI machine is shared
 
 
@@ -342,8 +362,15 @@ def _parse_calib(path):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic_kitti")
-    info = syn.export_kitti_layout(root, num_train_drives=1, num_test_drives=1, frames_per_drive=4,
-                                   height=48, width=160, seed=3)
+    info = syn.export_kitti_layout(
+        root,
+        num_train_drives=1,
+        num_test_drives=1,
+        frames_per_drive=4,
+        height=48,
+        width=160,
+        seed=3,
+    )
     return root, info
 
 
@@ -373,12 +400,14 @@ def test_export_calibration_and_images(exported):
             assert png.shape == (48, 160, 3)
             expected = np.round(r["image"] * 255).astype(np.uint8)
             np.testing.assert_array_equal(png[..., ::-1], expected)
-            gt = cv2.imread(str(drive_dir / "proj_depth" / "groundtruth" / cam_dir / name),
-                            cv2.IMREAD_UNCHANGED)
+            gt = cv2.imread(
+                str(drive_dir / "proj_depth" / "groundtruth" / cam_dir / name), cv2.IMREAD_UNCHANGED
+            )
             assert gt.dtype == np.uint16
             finite = r["depth"] < world.far_depth
-            np.testing.assert_allclose(gt[finite] / 256.0, r["depth"][finite],
-                                       atol=0.5 / 256 + 1e-6)
+            np.testing.assert_allclose(
+                gt[finite] / 256.0, r["depth"][finite], atol=0.5 / 256 + 1e-6
+            )
             assert np.all(gt[~finite] == 0)
             npz = np.load(drive_dir / "proj_depth" / "velodyne" / cam_dir / f"{f:010d}.npz")
             np.testing.assert_array_equal(npz["velodyne_depth"], np.where(finite, r["depth"], 0))
@@ -403,8 +432,11 @@ def _devkit_oxts_poses(packets):
         Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
         T = np.eye(4)
         T[:3, :3] = Rz @ Ry @ Rx
-        T[:3, 3] = (scale * radius * np.radians(lon),
-                    scale * radius * np.log(np.tan(np.radians(90 + lat) / 2)), alt)
+        T[:3, 3] = (
+            scale * radius * np.radians(lon),
+            scale * radius * np.log(np.tan(np.radians(90 + lat) / 2)),
+            alt,
+        )
         poses.append(T)
     return np.array(poses)
 
@@ -414,7 +446,9 @@ def test_export_oxts_gives_the_true_motion(exported):
     root, info = exported
     _, drive_dir, seed = info["drives"][0]
     world = syn.SyntheticWorld(seed, 4)
-    packets = np.array([np.loadtxt(drive_dir / "oxts" / "data" / f"{f:010d}.txt") for f in range(4)])
+    packets = np.array(
+        [np.loadtxt(drive_dir / "oxts" / "data" / f"{f:010d}.txt") for f in range(4)]
+    )
     assert packets.shape == (4, 30)
     velo = _parse_calib(root / "2000_01_01" / "calib_velo_to_cam.txt")
     imu = _parse_calib(root / "2000_01_01" / "calib_imu_to_velo.txt")
@@ -425,7 +459,9 @@ def test_export_oxts_gives_the_true_motion(exported):
     T_world_cam = _devkit_oxts_poses(packets) @ np.linalg.inv(T_cam_velo @ T_velo_imu)
     for target, source in ((1, 0), (1, 2), (3, 2), (0, 3)):
         rel = np.linalg.inv(T_world_cam[source]) @ T_world_cam[target]
-        np.testing.assert_allclose(rel, world.relative_pose((target, "l"), (source, "l")), atol=2e-5)
+        np.testing.assert_allclose(
+            rel, world.relative_pose((target, "l"), (source, "l")), atol=2e-5
+        )
 
 
 def test_export_split_files_point_at_files(exported):
@@ -459,9 +495,15 @@ def test_export_matches_the_real_kitti_layout(exported, shared_data):
                 np.testing.assert_array_equal(value, _parse_calib(path)[key])
     real_drive = real / "2011_09_26_drive_0023_sync"
     drive = info["drives"][0][1]
-    for rel in ("image_02/data/0000000000.png", "image_03/data/0000000000.png",
-                "image_02/timestamps.txt", "proj_depth/velodyne/image_02/0000000000.npz",
-                "oxts/data/0000000000.txt", "oxts/timestamps.txt", "oxts/dataformat.txt"):
+    for rel in (
+        "image_02/data/0000000000.png",
+        "image_03/data/0000000000.png",
+        "image_02/timestamps.txt",
+        "proj_depth/velodyne/image_02/0000000000.npz",
+        "oxts/data/0000000000.txt",
+        "oxts/timestamps.txt",
+        "oxts/dataformat.txt",
+    ):
         assert (real_drive / rel).exists() and (drive / rel).exists(), rel
     real_oxts = (real_drive / "oxts" / "data" / "0000000000.txt").read_text().split()
     our_oxts = (drive / "oxts" / "data" / "0000000000.txt").read_text().split()

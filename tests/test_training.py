@@ -11,19 +11,26 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax.train import checkpointing, training
-from fmdepth_jax.runtime import parallel
 from fmdepth_jax.data import make_source, pipeline
-
+from fmdepth_jax.runtime import parallel
+from fmdepth_jax.train import checkpointing, training
 from tiny import CONFIG_FILE, tiny_config
 
 
 def batches(config, count, batch_size=None):
     d = config.data
     ds = pipeline.make_dataset(
-        make_source(d, "train"), height=d.height, width=d.width, pose_height=d.pose_height,
-        pose_width=d.pose_width, batch_size=batch_size or config.train.batch_size, seed=config.seed,
-        shuffle=True, repeat=True, augment=d.augment)
+        make_source(d, "train"),
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=batch_size or config.train.batch_size,
+        seed=config.seed,
+        shuffle=True,
+        repeat=True,
+        augment=d.augment,
+    )
     it = iter(ds)
     return [next(it) for _ in range(count)]
 
@@ -44,12 +51,23 @@ def setup():
     tx, jitted, _ = training.train_functions(config, nets, 32, mesh)
     # Placed as train() places them: the mesh's sharding is part of the arrays' types, so a state or
     # batch placed otherwise would be another signature (a second trace, another program).
-    state = jax.device_put(training.create_state(params, stats, tx, jax.random.PRNGKey(config.seed),
-                                                 config.train.feature_mode), parallel.replicated(mesh))
+    state = jax.device_put(
+        training.create_state(
+            params, stats, tx, jax.random.PRNGKey(config.seed), config.train.feature_mode
+        ),
+        parallel.replicated(mesh),
+    )
     data = [training.model_inputs(b, nets) for b in batches(config, 30)]
     _, schedule = training.make_optimizer(config, 32)
-    return dict(config=config, nets=nets, state=state, jitted=jitted, data=data,
-                step_fn=training.make_train_step(nets, tx, schedule), mesh=mesh)
+    return dict(
+        config=config,
+        nets=nets,
+        state=state,
+        jitted=jitted,
+        data=data,
+        step_fn=training.make_train_step(nets, tx, schedule),
+        mesh=mesh,
+    )
 
 
 def train_step(setup, state, batch):
@@ -72,20 +90,31 @@ def test_train_keeps_its_jitted_functions_for_the_same_settings():
     nets = training.build_networks(config)
     mesh = parallel.make_data_mesh(jax.devices()[:1])
     first = training.train_functions(config, nets, 32, mesh)
-    again = training.train_functions(tiny_config(), training.build_networks(tiny_config()), 32,
-                                     parallel.make_data_mesh(jax.devices()[:1]))
+    again = training.train_functions(
+        tiny_config(),
+        training.build_networks(tiny_config()),
+        32,
+        parallel.make_data_mesh(jax.devices()[:1]),
+    )
     assert all(a is b for a, b in zip(first, again))
-    for other in (training.train_functions(tiny_config(**{"train.lr": 3e-4}), nets, 32, mesh),
-                  training.train_functions(config, nets, 16, mesh),
-                  training.train_functions(config, nets, 32, parallel.make_data_mesh(jax.devices()[:2])),
-                  training.train_functions(config, training.build_networks(
-                      tiny_config(**{"train.feature_mode": "frozen"})), 32, mesh)):
+    for other in (
+        training.train_functions(tiny_config(**{"train.lr": 3e-4}), nets, 32, mesh),
+        training.train_functions(config, nets, 16, mesh),
+        training.train_functions(config, nets, 32, parallel.make_data_mesh(jax.devices()[:2])),
+        training.train_functions(
+            config,
+            training.build_networks(tiny_config(**{"train.feature_mode": "frozen"})),
+            32,
+            mesh,
+        ),
+    ):
         assert other[1] is not first[1] and other[2] is not first[2]
 
 
 def test_schedule_warmup_and_halving():
-    schedule = training.learning_rate_schedule(1e-4, steps_per_epoch=100, warmup_steps=500,
-                                               decay_epochs=(20, 30))
+    schedule = training.learning_rate_schedule(
+        1e-4, steps_per_epoch=100, warmup_steps=500, decay_epochs=(20, 30)
+    )
     np.testing.assert_allclose(schedule(0), 1e-4 / 3, rtol=1e-6)
     np.testing.assert_allclose(schedule(250), 1e-4 / 3 + (1e-4 - 1e-4 / 3) * 0.5, rtol=1e-5)
     np.testing.assert_allclose(schedule(500), 1e-4, rtol=1e-6)
@@ -126,8 +155,9 @@ def test_depth_does_not_collapse(setup):
     def evaluate(state):
         pred = np.asarray(predict(state["params"], state["batch_stats"], test["images"][:, 0]))
         metric = config.eval.stereo_scale * pred  # MS: the nominal 0.015 baseline fixes the scale
-        abs_rel = depth_eval.evaluate_depth(list(test["depth_gt"]), list(pred), median_scaling=True,
-                                            crop=None, max_depth=80.0)["abs_rel"]
+        abs_rel = depth_eval.evaluate_depth(
+            list(test["depth_gt"]), list(pred), median_scaling=True, crop=None, max_depth=80.0
+        )["abs_rel"]
         return np.median(metric, axis=(1, 2)), abs_rel
 
     more = [training.model_inputs(b, nets) for b in batches(config, 100)[30:]]
@@ -135,9 +165,11 @@ def test_depth_does_not_collapse(setup):
     medians_before, abs_rel_before = evaluate(setup["state"])
     medians_after, abs_rel_after = evaluate(trained)
     gt_valid = test["depth_gt"][test["depth_gt"] > 0]
-    print(f"median metric depth before {np.median(medians_before):.2f} m, after "
-          f"{np.median(medians_after):.2f} m (ground truth {np.median(gt_valid):.2f} m); abs_rel "
-          f"{abs_rel_before:.3f} -> {abs_rel_after:.3f}")
+    print(
+        f"median metric depth before {np.median(medians_before):.2f} m, after "
+        f"{np.median(medians_after):.2f} m (ground truth {np.median(gt_valid):.2f} m); abs_rel "
+        f"{abs_rel_before:.3f} -> {abs_rel_after:.3f}"
+    )
     # Within the synthetic world's depths (0.1 m .. the 80 m far plane), per image.
     assert np.all(medians_after > 0.1) and np.all(medians_after < 80.0), medians_after
     assert abs_rel_after < abs_rel_before
@@ -146,15 +178,24 @@ def test_depth_does_not_collapse(setup):
 def test_frozen_feature_net_is_untouched(tmp_path):
     """A step of train() in frozen mode changes DepthNet and leaves FeatureNet's parameters and
     BatchNorm statistics as they started."""
-    config = tiny_config(**{"train.feature_mode": "frozen", "train.num_steps": 1, "train.val_batches": 0})
+    config = tiny_config(
+        **{"train.feature_mode": "frozen", "train.num_steps": 1, "train.val_batches": 0}
+    )
     params, stats = training.initial_variables(config, training.build_networks(config))
     training.train(config, tmp_path)
-    final = checkpointing.Checkpointer(tmp_path / "checkpoints", async_save=False, read_only=True).restore_raw()
+    final = checkpointing.Checkpointer(
+        tmp_path / "checkpoints", async_save=False, read_only=True
+    ).restore_raw()
     assert int(final["step"]) == 1
     chex.assert_trees_all_equal(final["params"]["feature"], params["feature"])
     chex.assert_trees_all_equal(final["batch_stats"]["feature"], stats["feature"])
-    changed = jax.tree.leaves(jax.tree.map(lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
-                                           final["params"]["depth"], params["depth"]))
+    changed = jax.tree.leaves(
+        jax.tree.map(
+            lambda a, b: bool(np.any(np.asarray(a) != np.asarray(b))),
+            final["params"]["depth"],
+            params["depth"],
+        )
+    )
     assert any(changed)
 
 
@@ -164,7 +205,9 @@ def test_nan_batch_is_skipped_and_counted(setup):
     bad = dict(setup["data"][0])
     bad["images"] = bad["images"].copy()
     bad["images"][0, 1, 3, 4, 0] = np.nan
-    new_state, metrics = train_step(setup, state, bad)  # donates the copy; setup["state"] is its twin
+    new_state, metrics = train_step(
+        setup, state, bad
+    )  # donates the copy; setup["state"] is its twin
     assert float(metrics["skipped"]) == 1.0
     assert int(new_state["nonfinite"]) == 1
     assert int(new_state["step"]) == 1
@@ -211,11 +254,16 @@ def _train(config, workdir):
 
 @pytest.mark.slow
 def test_resume_is_bit_identical(tmp_path):
-    config = tiny_config(**{"train.num_steps": 8, "train.checkpoint_every": 4, "train.val_every": 4})
+    config = tiny_config(
+        **{"train.num_steps": 8, "train.checkpoint_every": 4, "train.val_every": 4}
+    )
     straight = tmp_path / "straight"
     _train(config, straight)
     resumed = tmp_path / "resumed"
-    _train(tiny_config(**{"train.num_steps": 4, "train.checkpoint_every": 4, "train.val_every": 4}), resumed)
+    _train(
+        tiny_config(**{"train.num_steps": 4, "train.checkpoint_every": 4, "train.val_every": 4}),
+        resumed,
+    )
     _train(config, resumed)  # picks up step 4 from the workdir and runs to 8
     a = checkpointing.Checkpointer(straight / "checkpoints", async_save=False).restore_raw()
     b = checkpointing.Checkpointer(resumed / "checkpoints", async_save=False).restore_raw()
@@ -251,12 +299,26 @@ def test_sigterm_saves_a_checkpoint_and_exits(tmp_path):
     import time
 
     repo = pathlib.Path(__file__).resolve().parents[1]
-    command = [sys.executable, str(repo / "train.py"), f"--config={CONFIG_FILE}:tiny",
-               f"--workdir={tmp_path}", "--config.num_devices=1", "--config.train.num_steps=100000",
-               "--config.train.log_every=2", "--config.train.val_every=100000",
-               "--config.train.checkpoint_every=100000", "--config.eval.at_end=False"]
-    proc = subprocess.Popen(command, cwd=repo, env=dict(os.environ), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    command = [
+        sys.executable,
+        str(repo / "train.py"),
+        f"--config={CONFIG_FILE}:tiny",
+        f"--workdir={tmp_path}",
+        "--config.num_devices=1",
+        "--config.train.num_steps=100000",
+        "--config.train.log_every=2",
+        "--config.train.val_every=100000",
+        "--config.train.checkpoint_every=100000",
+        "--config.eval.at_end=False",
+    ]
+    proc = subprocess.Popen(
+        command,
+        cwd=repo,
+        env=dict(os.environ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     lines, deadline = [], time.time() + 900
     while time.time() < deadline:
         line = proc.stdout.readline()

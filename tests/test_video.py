@@ -20,14 +20,16 @@ import numpy as np
 import pytest
 
 from fmdepth_jax import config_base
-from fmdepth_jax.runtime import errors
 from fmdepth_jax.data import make_source, video
-
+from fmdepth_jax.runtime import errors
 from suite_env import subprocess_env
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RAW_DRIVE = "kitti_raw_tiny/2011_09_26/2011_09_26_drive_0023_sync"
-HEIGHT, WIDTH = 64, 192  # the KITTI frames (1242x375, aspect 3.31) are wider: fit "crop" cuts columns
+HEIGHT, WIDTH = (
+    64,
+    192,
+)  # the KITTI frames (1242x375, aspect 3.31) are wider: fit "crop" cuts columns
 
 
 def _config(root, cache, **data):
@@ -63,25 +65,43 @@ def footage(shared_data, tmp_path_factory):
         shutil.copy(png, frames / f"{name}.png")
     first = cv2.imread(str(pngs[0]))
     mp4 = base / "kitti.mp4"
-    writer = cv2.VideoWriter(str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (first.shape[1], first.shape[0]))
+    writer = cv2.VideoWriter(
+        str(mp4), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (first.shape[1], first.shape[0])
+    )
     assert writer.isOpened()
     for png in pngs:
         writer.write(cv2.imread(str(png)))
     writer.release()
-    mp4_hw = cv2.VideoCapture(str(mp4)).read()[1].shape[:2]  # the MPEG-4 encoder rounds odd sizes down
+    mp4_hw = (
+        cv2.VideoCapture(str(mp4)).read()[1].shape[:2]
+    )  # the MPEG-4 encoder rounds odd sizes down
     odom = base / "odom"
     shutil.copytree(shared_data / "kitti_odom_sample" / "00" / "image_0", odom)
     shutil.copy(shared_data / "kitti_odom_sample" / "00" / "calib.txt", odom / "calib.txt")
     gt = base / "gt"
     gt.mkdir()
     for name, png in zip(names, pngs):
-        lidar = np.load(drive / "proj_depth" / "velodyne" / "image_02" / f"{png.stem}.npz")["velodyne_depth"]
+        lidar = np.load(drive / "proj_depth" / "velodyne" / "image_02" / f"{png.stem}.npz")[
+            "velodyne_depth"
+        ]
         assert cv2.imwrite(str(gt / f"{name}.png"), np.round(lidar * 256).astype(np.uint16))
     calib = kitti.load_raw_calibration(shared_data / "kitti_raw_tiny" / "2011_09_26")
     P2, P3 = calib.P_rect[2], calib.P_rect[3]
-    return dict(base=base, frames=frames, names=names, mp4=mp4, mp4_hw=mp4_hw, odom=odom, gt=gt, drive=drive,
-                pngs=pngs, K=P2[:3, :3], baseline=float((P2[0, 3] - P3[0, 3]) / P2[0, 0]),
-                cache=base / "cache", hw=first.shape[:2])
+    return dict(
+        base=base,
+        frames=frames,
+        names=names,
+        mp4=mp4,
+        mp4_hw=mp4_hw,
+        odom=odom,
+        gt=gt,
+        drive=drive,
+        pngs=pngs,
+        K=P2[:3, :3],
+        baseline=float((P2[0, 3] - P3[0, 3]) / P2[0, 0]),
+        cache=base / "cache",
+        hw=first.shape[:2],
+    )
 
 
 def _expected_k_norm(K: np.ndarray, source_hw, out_hw=(HEIGHT, WIDTH)) -> np.ndarray:
@@ -112,17 +132,23 @@ def test_intrinsics_each_way_agree_with_the_calibration(footage, tmp_path):
         assert source.sequences[0].intrinsics_from.startswith("data.intrinsics")
     # Files beside the frames: a plain 3x3 matrix, and KITTI's calib_cam_to_cam.txt as calib.txt
     # (its P_rect_02 line is the one read; it also holds K_00, P_rect_00 and others).
-    for name, text in (("intrinsics.txt", "\n".join(" ".join(f"{v:.9g}" for v in row) for row in K)),
-                       ("calib.txt", (footage["drive"].parent / "calib_cam_to_cam.txt").read_text())):
+    for name, text in (
+        ("intrinsics.txt", "\n".join(" ".join(f"{v:.9g}" for v in row) for row in K)),
+        ("calib.txt", (footage["drive"].parent / "calib_cam_to_cam.txt").read_text()),
+    ):
         folder = tmp_path / name.split(".")[0]
         shutil.copytree(footage["frames"], folder)
         (folder / name).write_text(text)
         source = _source(_config(folder, footage["cache"]))
-        np.testing.assert_allclose(source.load(source[0])["K_norm"], expected, rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(
+            source.load(source[0])["K_norm"], expected, rtol=1e-5, err_msg=name
+        )
         assert source.sequences[0].intrinsics_from == str(folder / name)
     # The video, whose frames have 374 rows (the encoder rounds 375 down): the calibration through its size.
     source = _source(_config(footage["mp4"], footage["cache"], intrinsics=f"{fx},{fy},{cx},{cy}"))
-    np.testing.assert_allclose(source.load(source[0])["K_norm"], _expected_k_norm(K, footage["mp4_hw"]), rtol=1e-5)
+    np.testing.assert_allclose(
+        source.load(source[0])["K_norm"], _expected_k_norm(K, footage["mp4_hw"]), rtol=1e-5
+    )
 
 
 def test_field_of_view_is_a_guess_with_a_warning(footage):
@@ -179,14 +205,25 @@ def test_geometry_moves_pixels_where_the_intrinsics_say(fit):
     # Depth mapped back onto the original frame: constant depth stays constant where the network
     # saw the frame and is 0 where it did not (the cut margins always).
     back = video.restore_geometry(np.full((64, 96), 5.0, np.float32), geometry)
-    assert back.shape == (h0, w0) and np.all(back[:crop[0]] == 0) and np.all(back[:, w0 - crop[3]:] == 0)
+    assert (
+        back.shape == (h0, w0)
+        and np.all(back[: crop[0]] == 0)
+        and np.all(back[:, w0 - crop[3] :] == 0)
+    )
     assert np.allclose(back[back > 0], 5.0, rtol=1e-5) and np.count_nonzero(back) > 0.3 * h0 * w0
 
 
 def test_any_multiple_of_32_and_aspect_kept(footage):
     for h, w in ((96, 160), (224, 416)):  # not multiples of 64
-        config = _config(footage["frames"], footage["cache"], intrinsics="721.5,721.5,609.6,172.9", height=h, width=w,
-                         pose_height=h, pose_width=w)
+        config = _config(
+            footage["frames"],
+            footage["cache"],
+            intrinsics="721.5,721.5,609.6,172.9",
+            height=h,
+            width=w,
+            pose_height=h,
+            pose_width=w,
+        )
         assert config_base.config_problems(config) == []
         sample = _source(config).load(_source(config)[0])
         assert sample["images"].shape == (3, h, w, 3)
@@ -228,7 +265,9 @@ def test_two_sequences_are_never_bridged_and_stride_picks_neighbours(footage, tm
     # A network frame equals the original frame put through the geometry by hand.
     original = cv2.cvtColor(cv2.imread(str(footage["odom"] / "000002.png")), cv2.COLOR_BGR2RGB)
     geometry = video.plan_geometry(original.shape[:2], (0, 0, 0, 0), (HEIGHT, WIDTH), "crop")
-    np.testing.assert_array_equal(source.load(source[3])["images"][0], video.apply_geometry(original, geometry))
+    np.testing.assert_array_equal(
+        source.load(source[3])["images"][0], video.apply_geometry(original, geometry)
+    )
 
 
 def test_validation_part_is_the_end_of_each_sequence(footage):
@@ -257,7 +296,9 @@ def _folder_of(footage, tmp_path, name, count=7):
     folder.mkdir()
     for png in footage["pngs"][:count]:
         shutil.copy(png, folder / png.name)
-    (folder / "calib.txt").write_text((footage["drive"].parent / "calib_cam_to_cam.txt").read_text())
+    (folder / "calib.txt").write_text(
+        (footage["drive"].parent / "calib_cam_to_cam.txt").read_text()
+    )
     return folder
 
 
@@ -279,12 +320,18 @@ def test_frame_of_another_size_is_dropped(footage, tmp_path):
     source = _source(_config(folder, footage["cache"], val_fraction=0.0))
     assert source.report["dropped_frames"]["other size"] == 1
     assert "192x640" in source.sequences[0].prepared.dropped["other size"][0]
-    assert [source[i]["name"] for i in range(len(source))] == ["0000000001", "0000000002", "0000000003"]
+    assert [source[i]["name"] for i in range(len(source))] == [
+        "0000000001",
+        "0000000002",
+        "0000000003",
+    ]
 
 
 def test_static_camera_targets_are_dropped(footage, tmp_path):
     folder = _folder_of(footage, tmp_path, "static", count=4)
-    for k in range(4, 8):  # the camera stops: frame 3 repeated (with a little noise, as a sensor gives)
+    for k in range(
+        4, 8
+    ):  # the camera stops: frame 3 repeated (with a little noise, as a sensor gives)
         image = cv2.imread(str(folder / "0000000003.png")).astype(np.int16)
         noise = np.random.default_rng(k).integers(-2, 3, image.shape)
         cv2.imwrite(str(folder / f"{k:010d}.png"), np.clip(image + noise, 0, 255).astype(np.uint8))
@@ -298,13 +345,17 @@ def test_static_camera_targets_are_dropped(footage, tmp_path):
 
 def test_all_static_or_too_short_is_an_error_saying_why(footage, tmp_path):
     short = _folder_of(footage, tmp_path, "short", count=2)
-    with pytest.raises(errors.DataError, match=r"shorter than the 3-frame window: short \(2 frames\)"):
+    with pytest.raises(
+        errors.DataError, match=r"shorter than the 3-frame window: short \(2 frames\)"
+    ):
         _source(_config(short, footage["cache"]))
     frozen = tmp_path / "frozen"
     frozen.mkdir()
     for k in range(5):
         shutil.copy(footage["pngs"][0], frozen / f"{k}.png")
-    (frozen / "calib.txt").write_text((footage["drive"].parent / "calib_cam_to_cam.txt").read_text())
+    (frozen / "calib.txt").write_text(
+        (footage["drive"].parent / "calib_cam_to_cam.txt").read_text()
+    )
     with pytest.raises(errors.DataError, match="3 static targets"):
         _source(_config(frozen, footage["cache"], val_fraction=0.0))
 
@@ -342,13 +393,20 @@ def test_cache_is_reused_and_an_interrupted_one_is_never_read(footage, tmp_path)
 # Ground truth and stereo
 # ----------------------------------------------------------------------------------------------
 def test_ground_truth_png_follows_the_frames_geometry(footage):
-    config = _config(footage["frames"], footage["cache"], val_fraction=0.3, intrinsics="721.5,721.5,609.6,172.9")
+    config = _config(
+        footage["frames"], footage["cache"], val_fraction=0.3, intrinsics="721.5,721.5,609.6,172.9"
+    )
     config.eval.gt_root = str(footage["gt"])
     source = _source(config, "test")
     record = source[0]
     depth = source.load(record)["depth_gt"]
-    lidar = np.load(footage["drive"] / "proj_depth" / "velodyne" / "image_02" /
-                    f"{footage['pngs'][footage['names'].index(record['name'])].stem}.npz")["velodyne_depth"]
+    lidar = np.load(
+        footage["drive"]
+        / "proj_depth"
+        / "velodyne"
+        / "image_02"
+        / f"{footage['pngs'][footage['names'].index(record['name'])].stem}.npz"
+    )["velodyne_depth"]
     expected = video.apply_geometry(lidar, source.geometry[0], nearest=True)
     assert depth.shape == (HEIGHT, WIDTH)
     np.testing.assert_allclose(depth, expected, atol=1 / 256)  # the png's resolution
@@ -358,15 +416,25 @@ def test_ground_truth_png_follows_the_frames_geometry(footage):
 def test_stereo_partner_and_metric_scale(footage, tmp_path):
     right = tmp_path / "right"
     right.mkdir()
-    for name, png in zip(footage["names"], sorted((footage["drive"] / "image_03" / "data").glob("*.png"))):
+    for name, png in zip(
+        footage["names"], sorted((footage["drive"] / "image_03" / "data").glob("*.png"))
+    ):
         shutil.copy(png, right / f"{name}.png")
-    config = _config(footage["frames"], footage["cache"], frame_ids=(0, -1, 1, "s"), stereo_root=str(right),
-                     stereo_baseline=footage["baseline"], intrinsics="721.5,721.5,609.6,172.9")
+    config = _config(
+        footage["frames"],
+        footage["cache"],
+        frame_ids=(0, -1, 1, "s"),
+        stereo_root=str(right),
+        stereo_baseline=footage["baseline"],
+        intrinsics="721.5,721.5,609.6,172.9",
+    )
     assert config_base.config_problems(config) == []
     source = _source(config)
     sample = source.load(source[0])
     partner = cv2.cvtColor(cv2.imread(str(right / f"{source[0]['name']}.png")), cv2.COLOR_BGR2RGB)
-    np.testing.assert_array_equal(sample["images"][3], video.apply_geometry(partner, source.geometry[0]))
+    np.testing.assert_array_equal(
+        sample["images"][3], video.apply_geometry(partner, source.geometry[0])
+    )
     # KITTI's 0.533 m baseline over the nominal 0.015: the 35.5 that the usual 36 rounds.
     assert abs(config_base.stereo_scale(config) - footage["baseline"] / 0.015) < 1e-9
     assert 35.0 < config_base.stereo_scale(config) < 36.0
@@ -384,46 +452,95 @@ def test_train_evaluate_predict_on_two_real_sequences(footage, tmp_path):
     root = tmp_path / "root"
     root.mkdir()
     shutil.copytree(footage["frames"], root / "kitti")
-    (root / "kitti" / "intrinsics.txt").write_text("721.5377 0 609.5593\n0 721.5377 172.854\n0 0 1\n")
+    (root / "kitti" / "intrinsics.txt").write_text(
+        "721.5377 0 609.5593\n0 721.5377 172.854\n0 0 1\n"
+    )
     shutil.copytree(footage["odom"], root / "odom")
     workdir = tmp_path / "run"
-    common = ["--config=configs/video.py:tiny", f"--config.data.root={root}",
-              f"--config.data.cache_dir={footage['cache']}", "--config.num_devices=1"]
-    proc = subprocess.run([sys.executable, "train.py", *common, "--config.data.val_fraction=0.3",
-                           f"--workdir={workdir}"], cwd=ROOT,
-                          capture_output=True, text=True, env=subprocess_env(), timeout=1200)
+    common = [
+        "--config=configs/video.py:tiny",
+        f"--config.data.root={root}",
+        f"--config.data.cache_dir={footage['cache']}",
+        "--config.num_devices=1",
+    ]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            *common,
+            "--config.data.val_fraction=0.3",
+            f"--workdir={workdir}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=1200,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "2 sequence(s), 18 frames" in proc.stdout and "kitti (frames, 375x1242)" in proc.stdout
-    assert "Self-supervised loss on the" in proc.stdout and (workdir / "depth_examples.png").is_file()
+    assert (
+        "Self-supervised loss on the" in proc.stdout and (workdir / "depth_examples.png").is_file()
+    )
     results = json.loads((workdir / "results.json").read_text())
     assert np.isfinite(results["self_supervised"]["total"]) and results["ground_truth"] == "none"
 
     gt = tmp_path / "gt"
     shutil.copytree(footage["gt"], gt / "kitti")
     # The odometry frames have no depth: the test split is the whole kitti sequence alone.
-    proc = subprocess.run([sys.executable, "evaluate.py", *common, f"--checkpoint={workdir}",
-                           f"--workdir={tmp_path / 'eval'}", f"--config.eval.gt_root={gt}",
-                           "--config.data.val_fraction=0.0", "--config.data.val_sequences=('kitti',)"],
-                          cwd=ROOT, capture_output=True,
-                          text=True, env=subprocess_env(), timeout=900)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "evaluate.py",
+            *common,
+            f"--checkpoint={workdir}",
+            f"--workdir={tmp_path / 'eval'}",
+            f"--config.eval.gt_root={gt}",
+            "--config.data.val_fraction=0.0",
+            "--config.data.val_sequences=('kitti',)",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     assert "| model (median scaling) |" in proc.stdout and "depth maps of" in proc.stdout
 
     out = tmp_path / "predicted"
-    proc = subprocess.run([sys.executable, "predict.py", f"--checkpoint={workdir}", str(footage["mp4"]),
-                           f"--out={out}"], cwd=ROOT, capture_output=True, text=True, env=subprocess_env(), timeout=900)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "predict.py",
+            f"--checkpoint={workdir}",
+            str(footage["mp4"]),
+            f"--out={out}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=subprocess_env(),
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     movie = cv2.VideoCapture(str(out / "kitti_disp.mp4"))
     assert int(movie.get(cv2.CAP_PROP_FRAME_COUNT)) == 7
     ok, frame = movie.read()
-    assert ok and frame.shape == (2 * 64, 96, 3)  # the tiny config's 64x96: input above, disparity below
+    assert ok and frame.shape == (
+        2 * 64,
+        96,
+        3,
+    )  # the tiny config's 64x96: input above, disparity below
     assert np.load(out / "kitti_000003.npy").shape == (64, 96)
 
 
 def test_held_out_part_without_a_window_turns_validation_off(footage, tmp_path):
     # 7 frames, the last one held out: no 3-frame window fits in it. Training keeps its targets;
     # the validation split is "absent" (training warns and goes on), not an error that stops it.
-    config = _config(footage["frames"], footage["cache"], intrinsics="721.5,721.5,609.6,172.9", val_fraction=0.1)
+    config = _config(
+        footage["frames"], footage["cache"], intrinsics="721.5,721.5,609.6,172.9", val_fraction=0.1
+    )
     assert len(_source(config, "train")) == 4
     with pytest.raises(video.NoHeldOutTargets, match="raise data.val_fraction"):
         _source(config, "val")
@@ -431,7 +548,10 @@ def test_held_out_part_without_a_window_turns_validation_off(footage, tmp_path):
 
 
 def test_intrinsics_no_camera_has_are_refused(footage):
-    for bad in ("721.5,721.5,2000,172.9", "4.5,4.5,0.5,0.5"):  # cx off the frame; normalised >= 4 read as pixels
+    for bad in (
+        "721.5,721.5,2000,172.9",
+        "4.5,4.5,0.5,0.5",
+    ):  # cx off the frame; normalised >= 4 read as pixels
         with pytest.raises(errors.ConfigError, match="cannot be a camera"):
             _source(_config(footage["frames"], footage["cache"], intrinsics=bad))
 

@@ -66,8 +66,15 @@ def test_feature_pca_figure_is_written_at_the_stated_size(tmp_path):
     yy, xx = np.mgrid[0:32, 0:96]
     image = np.stack([xx / 96.0, yy / 32.0, 0.5 + 0.0 * xx], axis=-1)
     phi = rng.normal(size=(16, 48, 8)) + (xx[::2, ::2] / 48.0)[..., None]
-    path = viz.feature_pca_figure(image, phi, [(4, 10, 12, 20), (10, 60, 16, 30)], tmp_path / "pca.png",
-                                  figsize=(8.0, 6.0), dpi=100, title="test")
+    path = viz.feature_pca_figure(
+        image,
+        phi,
+        [(4, 10, 12, 20), (10, 60, 16, 30)],
+        tmp_path / "pca.png",
+        figsize=(8.0, 6.0),
+        dpi=100,
+        title="test",
+    )
     png = _read_png(path)
     assert png.shape == (600, 800, 3)
     assert png.std() > 10  # something was drawn, not a blank canvas
@@ -80,13 +87,21 @@ def test_trajectory_and_landscape_plots(tmp_path):
     gt = np.stack([10 * np.sin(t), np.zeros_like(t), 10 * (1 - np.cos(t))], axis=1)
     poses = np.tile(np.eye(4), (50, 1, 1))
     poses[:, :3, 3] = gt * 1.05
-    path = viz.trajectory_plot(poses, gt, tmp_path / "traj.png", "synthetic", figsize=(5, 4), dpi=80)
+    path = viz.trajectory_plot(
+        poses, gt, tmp_path / "traj.png", "synthetic", figsize=(5, 4), dpi=80
+    )
     png = _read_png(path)
     assert png.shape == (320, 400, 3) and png.std() > 10
 
     xs = np.linspace(-1, 1, 21)
-    path = viz.landscape_plot(xs, {"photometric": xs ** 2, "feature-metric": np.abs(xs) + 3},
-                              tmp_path / "land.png", "depth offset", "landscape", normalise=True)
+    path = viz.landscape_plot(
+        xs,
+        {"photometric": xs**2, "feature-metric": np.abs(xs) + 3},
+        tmp_path / "land.png",
+        "depth offset",
+        "landscape",
+        normalise=True,
+    )
     png = _read_png(path)
     assert png.shape == (400, 600, 3) and png.std() > 10
     with pytest.raises(ValueError, match="curve 'bad'"):

@@ -15,11 +15,10 @@ import jax
 import numpy as np
 import pytest
 
-from fmdepth_jax.train import checkpointing, training
 from fmdepth_jax import config_base, system, weights
 from fmdepth_jax.models import ResNetEncoder
+from fmdepth_jax.train import checkpointing, training
 from fmdepth_jax.weights import convert as C
-
 
 H = W = 64
 
@@ -67,7 +66,10 @@ def assert_same(actual, expected, what):
 
 def _calibrate(R, model):
     g = R.torch.Generator().manual_seed(7)
-    outs = [model.depth(R.torch.rand(2, 3, H, W, generator=g)), model.pose(R.torch.rand(2, 6, H, W, generator=g))]
+    outs = [
+        model.depth(R.torch.rand(2, 3, H, W, generator=g)),
+        model.pose(R.torch.rand(2, 6, H, W, generator=g)),
+    ]
     if hasattr(model, "extractor"):
         outs.append(model.extractor(R.torch.rand(2, 3, H, W, generator=g)))
     return outs
@@ -80,7 +82,9 @@ def files(R, tmp_path_factory):
     base = tmp_path_factory.mktemp("weights")
     featdepth = R.FeatDepthModel(18, 18, with_extractor=True).eval()
     R.randomize_batchnorm_(featdepth, lambda m: _calibrate(R, m), seed=3)
-    torch.save({"state_dict": featdepth.state_dict(), "meta": {"epoch": 40}}, base / "featdepth.pth")
+    torch.save(
+        {"state_dict": featdepth.state_dict(), "meta": {"epoch": 40}}, base / "featdepth.pth"
+    )
     auto = R.AutoencoderModel(18).eval()
     R.randomize_batchnorm_(auto, lambda m: m(torch.rand(2, 3, H, W)), seed=4)
     torch.save({"state_dict": auto.state_dict()}, base / "autoencoder.pth")
@@ -92,14 +96,28 @@ def files(R, tmp_path_factory):
     md2 = R.FeatDepthModel(18, 18, decoder="monodepth2").eval()
     R.randomize_batchnorm_(md2, lambda m: _calibrate(R, m), seed=9)
     (base / "md2").mkdir()
-    torch.save({k[len("DepthEncoder."):]: v for k, v in md2.state_dict().items() if k.startswith("DepthEncoder.")},
-               base / "md2" / "encoder.pth")
-    torch.save({k[len("DepthDecoder."):]: v for k, v in md2.state_dict().items() if k.startswith("DepthDecoder.")},
-               base / "md2" / "depth.pth")
+    torch.save(
+        {
+            k[len("DepthEncoder.") :]: v
+            for k, v in md2.state_dict().items()
+            if k.startswith("DepthEncoder.")
+        },
+        base / "md2" / "encoder.pth",
+    )
+    torch.save(
+        {
+            k[len("DepthDecoder.") :]: v
+            for k, v in md2.state_dict().items()
+            if k.startswith("DepthDecoder.")
+        },
+        base / "md2" / "depth.pth",
+    )
     for name in ("featdepth", "autoencoder"):
         assert C.main([str(base / f"{name}.pth"), str(base / f"{name}.msgpack")]) == 0
     assert C.main([str(base / "resnet18.pth"), str(base / "resnet18.msgpack")]) == 0
-    return dict(base=base, featdepth=featdepth, auto=auto, resnet18=resnet18, resnet50=resnet50, md2=md2)
+    return dict(
+        base=base, featdepth=featdepth, auto=auto, resnet18=resnet18, resnet50=resnet50, md2=md2
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -111,16 +129,27 @@ def test_featdepth_checkpoint_fills_depth_pose_and_the_frozen_extractor(files, s
     expected = C.featdepth_checkpoint_to_flax(C.read_state_dict(files["base"] / "featdepth.pth"))
     params, stats = _template(_config())
     path = files["base"] / f"featdepth{suffix}"
-    new_params, new_stats, source = weights.load(params, stats, path, None, what="init_from",
-                                                 encoder_only_ok=("feature",))
+    new_params, new_stats, source = weights.load(
+        params, stats, path, None, what="init_from", encoder_only_ok=("feature",)
+    )
     for net in ("depth", "pose"):
         assert_same({"params": new_params[net], "batch_stats": new_stats[net]}, expected[net], net)
     # mono_fm keeps only FeatureNet's encoder: that lands there, the decoder stays as it was.
-    assert_same({"params": new_params["feature"]["encoder"], "batch_stats": new_stats["feature"]["encoder"]},
-                {c: v["encoder"] for c, v in expected["extractor"].items()}, "feature encoder")
+    assert_same(
+        {
+            "params": new_params["feature"]["encoder"],
+            "batch_stats": new_stats["feature"]["encoder"],
+        },
+        {c: v["encoder"] for c, v in expected["extractor"].items()},
+        "feature encoder",
+    )
     assert isinstance(jax.tree.leaves(new_params["feature"]["decoder"])[0], jax.ShapeDtypeStruct)
     line = capsys.readouterr().out.strip()
-    assert line.startswith("init_from: filled depth (") and "feature/encoder (" in line and str(path) in line
+    assert (
+        line.startswith("init_from: filled depth (")
+        and "feature/encoder (" in line
+        and str(path) in line
+    )
     # A run that needs the whole FeatureNet (joint training) refuses the encoder-only file.
     with pytest.raises(weights.WeightsError, match="holds only the feature encoder"):
         weights.fill(params, stats, source, [("feature",)], what="train.feature_init")
@@ -128,14 +157,27 @@ def test_featdepth_checkpoint_fills_depth_pose_and_the_frozen_extractor(files, s
 
 @pytest.mark.parametrize("suffix", [".pth", ".msgpack"])
 def test_autoencoder_checkpoint_fills_the_feature_net(files, suffix):
-    expected = C.autoencoder_checkpoint_to_flax(C.read_state_dict(files["base"] / "autoencoder.pth"))
+    expected = C.autoencoder_checkpoint_to_flax(
+        C.read_state_dict(files["base"] / "autoencoder.pth")
+    )
     params, stats = _template(_config())
-    new_params, new_stats, _ = weights.load(params, stats, files["base"] / f"autoencoder{suffix}",
-                                            [("feature",)], what="train.feature_init")
-    assert_same({"params": new_params["feature"], "batch_stats": new_stats["feature"]}, expected, "feature")
+    new_params, new_stats, _ = weights.load(
+        params,
+        stats,
+        files["base"] / f"autoencoder{suffix}",
+        [("feature",)],
+        what="train.feature_init",
+    )
+    assert_same(
+        {"params": new_params["feature"], "batch_stats": new_stats["feature"]}, expected, "feature"
+    )
     # Asked for a depth network, it says what it holds instead.
-    with pytest.raises(weights.WeightsError, match=r"autoencoder\S*: has no depth network \(it holds feature"):
-        weights.load(params, stats, files["base"] / f"autoencoder{suffix}", [("depth",)], what="--checkpoint")
+    with pytest.raises(
+        weights.WeightsError, match=r"autoencoder\S*: has no depth network \(it holds feature"
+    ):
+        weights.load(
+            params, stats, files["base"] / f"autoencoder{suffix}", [("depth",)], what="--checkpoint"
+        )
 
 
 def test_run_folder_orbax_folder_and_step_folder(tmp_path):
@@ -148,13 +190,27 @@ def test_run_folder_orbax_folder_and_step_folder(tmp_path):
     ckpt.save(7, {"step": np.int32(7), "params": values[0], "batch_stats": values[1]})
     ckpt.close()
     (run / "config.json").write_text(config.to_json_best_effort())
-    for path, form in ((run, "run folder"), (run / "checkpoints", "orbax checkpoint folder"),
-                       (run / "checkpoints" / "7", "checkpoint step 7")):
+    for path, form in (
+        (run, "run folder"),
+        (run / "checkpoints", "orbax checkpoint folder"),
+        (run / "checkpoints" / "7", "checkpoint step 7"),
+    ):
         loaded = weights.read(path)
         assert loaded.form == form and loaded.step == 7
-        assert loaded.config.model.depth_layers == 18 and tuple(loaded.config.data.frame_ids) == (0, -1, 1, "s")
-        new_params, new_stats, _ = weights.fill(params, stats, loaded, [("depth",), ("pose",), ("feature",)],
-                                                what="init_from", announce=False)
+        assert loaded.config.model.depth_layers == 18 and tuple(loaded.config.data.frame_ids) == (
+            0,
+            -1,
+            1,
+            "s",
+        )
+        new_params, new_stats, _ = weights.fill(
+            params,
+            stats,
+            loaded,
+            [("depth",), ("pose",), ("feature",)],
+            what="init_from",
+            announce=False,
+        )
         assert_same(new_params, values[0], f"{form} params")
         assert_same(new_stats, values[1], f"{form} batch_stats")
     # Reading never writes: no folder or file appears in the run.
@@ -164,13 +220,22 @@ def test_run_folder_orbax_folder_and_step_folder(tmp_path):
 
 
 def test_monodepth2_weights_folder_fills_depth(files):
-    expected = C.monodepth2_depth_to_flax(C.read_state_dict(files["base"] / "md2" / "encoder.pth"),
-                                          C.read_state_dict(files["base"] / "md2" / "depth.pth"))
+    expected = C.monodepth2_depth_to_flax(
+        C.read_state_dict(files["base"] / "md2" / "encoder.pth"),
+        C.read_state_dict(files["base"] / "md2" / "depth.pth"),
+    )
     params, stats = _template(_config(decoder="monodepth2"))
     loaded = weights.read(files["base"] / "md2")
-    assert weights.architecture(loaded) == {"model.depth_layers": 18, "model.depth_decoder": "monodepth2"}
-    new_params, new_stats, _ = weights.fill(params, stats, loaded, [("depth",)], what="--checkpoint")
-    assert_same({"params": new_params["depth"], "batch_stats": new_stats["depth"]}, expected, "depth")
+    assert weights.architecture(loaded) == {
+        "model.depth_layers": 18,
+        "model.depth_decoder": "monodepth2",
+    }
+    new_params, new_stats, _ = weights.fill(
+        params, stats, loaded, [("depth",)], what="--checkpoint"
+    )
+    assert_same(
+        {"params": new_params["depth"], "batch_stats": new_stats["depth"]}, expected, "depth"
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -201,20 +266,29 @@ def test_imagenet_resnets_land_in_the_encoders(R, files):
     config.init.feature_encoder = str(files["base"] / "resnet18.msgpack")
     params, stats = _template(config)
     # The feature encoder here is a ResNet-50: a ResNet-18 file must be refused, naming both.
-    with pytest.raises(weights.WeightsError, match=r"init.feature_encoder=.*resnet18.msgpack: its feature/encoder "
-                                                   r"does not fit.*holds ResNet-18.*builds ResNet-50"):
+    with pytest.raises(
+        weights.WeightsError,
+        match=r"init.feature_encoder=.*resnet18.msgpack: its feature/encoder "
+        r"does not fit.*holds ResNet-18.*builds ResNet-50",
+    ):
         for field, path, targets, _ in training.initial_weight_sources(config):
-            params, stats, _ = weights.fill(params, stats, weights.read(path), targets, what=field, announce=False)
+            params, stats, _ = weights.fill(
+                params, stats, weights.read(path), targets, what=field, announce=False
+            )
 
     params, stats = _template(config)
     sources = training.initial_weight_sources(config)[:2]
     assert [s[0] for s in sources] == ["init.depth_encoder", "init.pose_encoder"]
     for field, path, targets, _ in sources:
-        params, stats, _ = weights.fill(params, stats, weights.read(path), targets, what=field, announce=False)
+        params, stats, _ = weights.fill(
+            params, stats, weights.read(path), targets, what=field, announce=False
+        )
 
     x = np.random.RandomState(3).rand(1, 32, 32, 3).astype(np.float32)
     depth_enc = {"params": params["depth"]["encoder"], "batch_stats": stats["depth"]["encoder"]}
-    for got, want in zip(_encoder_features(50, depth_enc, x), _torch_features(R, files["resnet50"], x, True)):
+    for got, want in zip(
+        _encoder_features(50, depth_enc, x), _torch_features(R, files["resnet50"], x, True)
+    ):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
     # The pose encoder: ImageNet's conv1 tiled over the two frames and halved ...
     kernel = np.asarray(params["pose"]["encoder"]["conv1"]["kernel"])
@@ -225,10 +299,15 @@ def test_imagenet_resnets_land_in_the_encoders(R, files):
     # ... so that the same frame twice gives ImageNet's features.
     pose_enc = {"params": params["pose"]["encoder"], "batch_stats": stats["pose"]["encoder"]}
     pair = np.concatenate([x, x], axis=-1)
-    for got, want in zip(_encoder_features(18, pose_enc, pair, 2), _torch_features(R, files["resnet18"], x, True)):
+    for got, want in zip(
+        _encoder_features(18, pose_enc, pair, 2), _torch_features(R, files["resnet18"], x, True)
+    ):
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-4 * np.abs(want).max())
     # The decoders were not touched (they stay to be initialised at random).
-    assert all(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves(params["depth"]["decoder"]))
+    assert all(
+        isinstance(leaf, jax.ShapeDtypeStruct)
+        for leaf in jax.tree.leaves(params["depth"]["decoder"])
+    )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -237,21 +316,33 @@ def test_imagenet_resnets_land_in_the_encoders(R, files):
 
 def test_mismatches_name_the_file_and_the_subtree(files, tmp_path):
     params, stats = _template(_config(depth=50))
-    with pytest.raises(weights.WeightsError, match=r"init_from=.*featdepth.pth: its depth does not fit .*holds "
-                                                   r"ResNet-18.*builds ResNet-50.*model.depth_layers"):
+    with pytest.raises(
+        weights.WeightsError,
+        match=r"init_from=.*featdepth.pth: its depth does not fit .*holds "
+        r"ResNet-18.*builds ResNet-50.*model.depth_layers",
+    ):
         weights.load(params, stats, files["base"] / "featdepth.pth", None, what="init_from")
     params, stats = _template(_config(decoder="monodepth2"))
-    with pytest.raises(weights.WeightsError, match=r"featdepth decoder.*monodepth2 decoder.*model.depth_decoder"):
-        weights.load(params, stats, files["base"] / "featdepth.pth", [("depth",)], what="--checkpoint")
+    with pytest.raises(
+        weights.WeightsError, match=r"featdepth decoder.*monodepth2 decoder.*model.depth_decoder"
+    ):
+        weights.load(
+            params, stats, files["base"] / "featdepth.pth", [("depth",)], what="--checkpoint"
+        )
     # A bare ResNet as init_from: which encoder is meant is not guessed.
-    with pytest.raises(weights.WeightsError, match="bare ResNet encoder .*pass it as init.depth_encoder"):
+    with pytest.raises(
+        weights.WeightsError, match="bare ResNet encoder .*pass it as init.depth_encoder"
+    ):
         weights.load(params, stats, files["base"] / "resnet18.pth", None, what="init_from")
     # A test-sized network (width 8) does not take an ImageNet ResNet: the shapes are named.
     tiny = config_base.load_config("configs/synthetic.py:tiny")
     tiny.init.depth_encoder = str(files["base"] / "resnet18.pth")
-    with pytest.raises(weights.WeightsError, match=r"depth/encoder does not fit.*builds \(8,\), the file has \(64,\).*"
-                                                   r"holds ResNet-18.*builds a non-standard ResNet \(basic blocks "
-                                                   r"1-1-1-1, width 8"):
+    with pytest.raises(
+        weights.WeightsError,
+        match=r"depth/encoder does not fit.*builds \(8,\), the file has \(64,\).*"
+        r"holds ResNet-18.*builds a non-standard ResNet \(basic blocks "
+        r"1-1-1-1, width 8",
+    ):
         training.initial_variables(tiny, system.build_networks(tiny))
     # Files with unrelated keys, of an unknown type, or missing.
     np.savez(tmp_path / "other.npz", **{"head.weight": np.zeros((3, 3), np.float32)})
@@ -268,10 +359,12 @@ def test_mismatches_name_the_file_and_the_subtree(files, tmp_path):
 
 
 def test_kitti_configs_name_the_imagenet_files():
-    for spec, fields in {"configs/featdepth_kitti.py:ms": ("depth", "pose"),
-                         "configs/featdepth_kitti.py:ms_joint": ("depth", "pose", "feature"),
-                         "configs/autoencoder_kitti.py": ("feature",),
-                         "configs/monodepth2_kitti.py": ("depth", "pose")}.items():
+    for spec, fields in {
+        "configs/featdepth_kitti.py:ms": ("depth", "pose"),
+        "configs/featdepth_kitti.py:ms_joint": ("depth", "pose", "feature"),
+        "configs/autoencoder_kitti.py": ("feature",),
+        "configs/monodepth2_kitti.py": ("depth", "pose"),
+    }.items():
         c = config_base.load_config(spec)
         for net in ("depth", "pose", "feature"):
             value = c.init[f"{net}_encoder"]
@@ -292,16 +385,28 @@ def test_predict_on_the_authors_checkpoint_gives_torchs_depth(R, files, tmp_path
     import cv2
 
     from fmdepth_jax.deploy import predict
+
     h, w = 64, 128
     rs = np.random.RandomState(11)
     frames = (rs.rand(3, h // 8, w // 8, 3) * 255).astype(np.uint8)
     frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_CUBIC) for f in frames])
     (tmp_path / "folder").mkdir()
-    paths = [tmp_path / "single.png", tmp_path / "folder" / "f0.png", tmp_path / "folder" / "f1.png"]
+    paths = [
+        tmp_path / "single.png",
+        tmp_path / "folder" / "f0.png",
+        tmp_path / "folder" / "f1.png",
+    ]
     for path, frame in zip(paths, frames):
         assert cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-    summary = predict.predict_files(files["base"] / "featdepth.pth", [str(paths[0]), str(tmp_path / "folder")],
-                                    tmp_path / "out", batch_size=2, progress=False, height=h, width=w)
+    summary = predict.predict_files(
+        files["base"] / "featdepth.pth",
+        [str(paths[0]), str(tmp_path / "folder")],
+        tmp_path / "out",
+        batch_size=2,
+        progress=False,
+        height=h,
+        width=w,
+    )
     assert summary["stereo"] is False and sorted(summary["files"]) == ["f0", "f1", "single"]
 
     torch = R.torch
@@ -309,7 +414,9 @@ def test_predict_on_the_authors_checkpoint_gives_torchs_depth(R, files, tmp_path
     with torch.no_grad():
         x = torch.from_numpy(frames.astype(np.float32) / 255.0).permute(0, 3, 1, 2)
         disp = model.depth(x)[0]  # finest sigmoid, [N,1,H/2,W/2]
-        disp = torch.nn.functional.interpolate(disp, size=(h, w), mode="bilinear", align_corners=False)
+        disp = torch.nn.functional.interpolate(
+            disp, size=(h, w), mode="bilinear", align_corners=False
+        )
     sigmoid = disp[:, 0].numpy().astype(np.float64)
     expected = 1.0 / (1.0 / 100.0 + (1.0 / 0.1 - 1.0 / 100.0) * sigmoid)  # SPEC §1, by hand
     for name, want in zip(["single", "f0", "f1"], expected):
@@ -317,6 +424,10 @@ def test_predict_on_the_authors_checkpoint_gives_torchs_depth(R, files, tmp_path
         assert got.shape == (h, w)
         got, want = got / np.median(got), want / np.median(want)
         relative = np.abs(got - want) / want
-        assert np.median(relative) <= 1e-4 and relative.max() <= 1e-3, (name, np.median(relative), relative.max())
+        assert np.median(relative) <= 1e-4 and relative.max() <= 1e-3, (
+            name,
+            np.median(relative),
+            relative.max(),
+        )
     meta = json.loads((tmp_path / "out" / "predictions.json").read_text())
     assert "relative depth" in meta["units"]

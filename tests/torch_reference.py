@@ -34,7 +34,9 @@ from torch import nn
 class BasicBlock(nn.Module):
     expansion = 1
 
-    def __init__(self, in_planes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None):
+    def __init__(
+        self, in_planes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None
+    ):
         super().__init__()
         self.conv1 = nn.Conv2d(in_planes, planes, 3, stride=stride, padding=1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
@@ -55,7 +57,9 @@ class Bottleneck(nn.Module):
 
     expansion = 4
 
-    def __init__(self, in_planes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None):
+    def __init__(
+        self, in_planes: int, planes: int, stride: int = 1, downsample: nn.Module | None = None
+    ):
         super().__init__()
         self.conv1 = nn.Conv2d(in_planes, planes, 1, bias=False)
         self.bn1 = nn.BatchNorm2d(planes)
@@ -101,7 +105,9 @@ class ResNet(nn.Module):
                 downsample = None
                 if j == 0 and (stride != 1 or in_planes != planes * block.expansion):
                     downsample = nn.Sequential(
-                        nn.Conv2d(in_planes, planes * block.expansion, 1, stride=stride, bias=False),
+                        nn.Conv2d(
+                            in_planes, planes * block.expansion, 1, stride=stride, bias=False
+                        ),
                         nn.BatchNorm2d(planes * block.expansion),
                     )
                 blocks.append(block(in_planes, planes, stride if j == 0 else 1, downsample))
@@ -187,7 +193,9 @@ class CRPBlock(nn.Module):
         super().__init__()
         self.n_stages = n_stages
         for i in range(n_stages):
-            setattr(self, f"{i + 1}_pointwise", Conv1x1(in_planes if i == 0 else out_planes, out_planes))
+            setattr(
+                self, f"{i + 1}_pointwise", Conv1x1(in_planes if i == 0 else out_planes, out_planes)
+            )
         self.maxpool = nn.MaxPool2d(5, stride=1, padding=2)
 
     def forward(self, x):
@@ -326,8 +334,14 @@ class Monodepth2Decoder(nn.Module):
 class FeatDepthModel(nn.Module):
     """mono_fm layout: DepthEncoder, DepthDecoder, PoseEncoder, PoseDecoder (+ frozen extractor)."""
 
-    def __init__(self, depth_num_layers=50, pose_num_layers=18, with_extractor=False,
-                 decoder="featdepth", dropout=0.5):
+    def __init__(
+        self,
+        depth_num_layers=50,
+        pose_num_layers=18,
+        with_extractor=False,
+        decoder="featdepth",
+        dropout=0.5,
+    ):
         super().__init__()
         self.DepthEncoder = ResnetEncoder(depth_num_layers)
         if decoder == "featdepth":
@@ -387,7 +401,9 @@ def randomize_batchnorm_(model: nn.Module, calibration_input, *, seed: int = 0) 
         c = m.num_features
         m.weight.copy_(0.5 + torch.rand(c, generator=gen))
         m.bias.copy_(0.1 * torch.randn(c, generator=gen))
-        m.running_mean.mul_(0.8 + 0.45 * torch.rand(c, generator=gen)).add_(0.05 * torch.randn(c, generator=gen))
+        m.running_mean.mul_(0.8 + 0.45 * torch.rand(c, generator=gen)).add_(
+            0.05 * torch.randn(c, generator=gen)
+        )
         m.running_var.mul_(0.8 + 0.45 * torch.rand(c, generator=gen)).add_(1e-3)
         m.num_batches_tracked.fill_(int(torch.randint(1, 1000, (1,), generator=gen)))
 
@@ -402,9 +418,11 @@ def batchnorm_sample_counts(model: nn.Module, run) -> dict[str, int]:
     hooks = []
     for name, m in model.named_modules():
         if isinstance(m, nn.BatchNorm2d):
+
             def hook(mod, inputs, output, name=name):
                 x = inputs[0]
                 counts[name] = x.numel() // x.shape[1]
+
             hooks.append(m.register_forward_hook(hook))
     try:
         run(model)

@@ -40,9 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fmdepth_jax import geometry, losses
 from fmdepth_jax.runtime import compiler
-from fmdepth_jax import geometry
-from fmdepth_jax import losses
 
 __all__ = [
     "PARAM_NAMES",
@@ -84,7 +83,9 @@ def offset_grid(low: float, high: float, num: int) -> np.ndarray:
     and its basin are evaluated at the true value itself (linspace leaves ~1e-17 there otherwise).
     """
     if num < 2 or not high > low:
-        raise ValueError(f"offset_grid: need num >= 2 and high > low, got num={num}, low={low}, high={high}")
+        raise ValueError(
+            f"offset_grid: need num >= 2 and high > low, got num={num}, low={low}, high={high}"
+        )
     xs = np.linspace(low, high, int(num))
     xs[np.abs(xs) < 1e-9 * (high - low)] = 0.0
     return xs
@@ -93,7 +94,9 @@ def offset_grid(low: float, high: float, num: int) -> np.ndarray:
 def log_scale_grid(low: float = 0.5, high: float = 2.0, num: int = 41) -> np.ndarray:
     """Log depth scales ``x = log s`` [num] for ``s`` log-spaced in [low, high] (s = 1 is x = 0)."""
     if not 0.0 < low < 1.0 < high:
-        raise ValueError(f"log_scale_grid: need 0 < low < 1 < high so that s = 1 is inside, got {low}, {high}")
+        raise ValueError(
+            f"log_scale_grid: need 0 < low < 1 < high so that s = 1 is inside, got {low}, {high}"
+        )
     return offset_grid(float(np.log(low)), float(np.log(high)), num)
 
 
@@ -140,13 +143,23 @@ def masked_mean(error_map: jax.Array, weights: jax.Array) -> jax.Array:
 
 
 def _check_views(target, source, depth, K, T, weights, who):
-    shapes = dict(target=np.shape(target), source=np.shape(source), depth=np.shape(depth),
-                  K=np.shape(K), T=np.shape(T), weights=np.shape(weights))
+    shapes = dict(
+        target=np.shape(target),
+        source=np.shape(source),
+        depth=np.shape(depth),
+        K=np.shape(K),
+        T=np.shape(T),
+        weights=np.shape(weights),
+    )
     b = shapes["depth"][0] if len(shapes["depth"]) == 3 else None
     ok = (
-        len(shapes["target"]) == 4 and shapes["target"] == shapes["source"]
-        and shapes["target"][:3] == shapes["depth"] and shapes["weights"][-3:] == shapes["depth"]
-        and len(shapes["weights"]) in (3, 4) and shapes["K"] == (b, 3, 3) and shapes["T"] == (b, 4, 4)
+        len(shapes["target"]) == 4
+        and shapes["target"] == shapes["source"]
+        and shapes["target"][:3] == shapes["depth"]
+        and shapes["weights"][-3:] == shapes["depth"]
+        and len(shapes["weights"]) in (3, 4)
+        and shapes["K"] == (b, 3, 3)
+        and shapes["T"] == (b, 4, 4)
     )
     if not ok:
         raise ValueError(
@@ -174,11 +187,18 @@ def pixel_weights(mask, depth, K, T, *, margin: float = 0.0) -> jax.Array:
     """
     depth = jnp.asarray(depth, jnp.float32)
     if np.shape(mask) != depth.shape:
-        raise ValueError(f"landscape.pixel_weights: `mask` shape {np.shape(mask)} differs from depth {depth.shape}")
+        raise ValueError(
+            f"landscape.pixel_weights: `mask` shape {np.shape(mask)} differs from depth {depth.shape}"
+        )
     if margin < 0:
         raise ValueError(f"landscape.pixel_weights: margin must be >= 0 pixels, got {margin}")
-    return _pixel_weights(jnp.asarray(mask, bool), depth, jnp.asarray(K, jnp.float32), jnp.asarray(T, jnp.float32),
-                          jnp.float32(margin))
+    return _pixel_weights(
+        jnp.asarray(mask, bool),
+        depth,
+        jnp.asarray(K, jnp.float32),
+        jnp.asarray(T, jnp.float32),
+        jnp.float32(margin),
+    )
 
 
 @compiler.jit  # one compilation instead of a few dozen eagerly dispatched primitives
@@ -187,7 +207,9 @@ def _pixel_weights(mask, depth, K, T, margin):
     pix, z = geometry.project(geometry.backproject(depth, geometry.invert_intrinsics(K)), K, T)
 
     def inside(u, v):
-        return (u >= margin) & (u <= width - 1 - margin) & (v >= margin) & (v <= height - 1 - margin)
+        return (
+            (u >= margin) & (u <= width - 1 - margin) & (v >= margin) & (v <= height - 1 - margin)
+        )
 
     grid = geometry.pixel_grid(height, width)
     valid = inside(pix[..., 0], pix[..., 1]) & (z > 0) & inside(grid[..., 0], grid[..., 1])[None]
@@ -209,18 +231,24 @@ def half_resolution_inputs(depth, K, weights=None):
       ``(depth [B,H/2,W/2], K [B,3,3], weights [..., B,H/2,W/2] or None)``.
     """
     if np.ndim(depth) != 3 or np.shape(depth)[1] % 2 or np.shape(depth)[2] % 2:
-        raise ValueError(f"landscape.half_resolution_inputs: `depth` must be [B,H,W] with H, W even, got {np.shape(depth)}")
+        raise ValueError(
+            f"landscape.half_resolution_inputs: `depth` must be [B,H,W] with H, W even, got {np.shape(depth)}"
+        )
     depth = jnp.asarray(depth, jnp.float32)
     K_half = geometry.half_resolution_intrinsics(jnp.asarray(K, jnp.float32))
     if weights is None:
         return depth[:, ::2, ::2], K_half, None
     if np.shape(weights)[-3:] != np.shape(depth):
-        raise ValueError(f"landscape.half_resolution_inputs: `weights` shape {np.shape(weights)} does not end with depth's {np.shape(depth)}")
+        raise ValueError(
+            f"landscape.half_resolution_inputs: `weights` shape {np.shape(weights)} does not end with depth's {np.shape(depth)}"
+        )
     weights = jnp.asarray(weights, jnp.float32)
     return depth[:, ::2, ::2], K_half, weights[..., ::2, ::2]
 
 
-def warp_loss(target, source, depth, K, T, weights, error_fn: ErrorFn = losses.photometric_error) -> jax.Array:
+def warp_loss(
+    target, source, depth, K, T, weights, error_fn: ErrorFn = losses.photometric_error
+) -> jax.Array:
     """Loss of pixel sets for one depth and pose: ``masked_mean(error_fn(target, warp(source)), w)``.
 
     Args:
@@ -246,18 +274,24 @@ def _curve(loss, xs, derivative):
     bilinear gathers.
     """
     if derivative == "forward":
+
         def value_and_derivative(x):
             return jax.jvp(loss, (x,), (jnp.ones_like(x),))
     elif derivative == "reverse":
+
         def value_and_derivative(x):
             return loss(x), jax.jacrev(loss)(x)
     else:
-        raise ValueError(f"landscape: derivative must be 'forward' or 'reverse', got {derivative!r}")
+        raise ValueError(
+            f"landscape: derivative must be 'forward' or 'reverse', got {derivative!r}"
+        )
     return jax.vmap(value_and_derivative)(xs)
 
 
 @functools.partial(compiler.jit, static_argnames=("error_fn", "derivative"))
-def _line_curve(target, source, depth, K, T, weights, ts, depth_rate, pose_rate, param, error_fn, derivative):
+def _line_curve(
+    target, source, depth, K, T, weights, ts, depth_rate, pose_rate, param, error_fn, derivative
+):
     """The loss along a line in (log depth scale, pose parameter ``param``) space, sampled at ``ts``.
 
     ``L(t) = loss(depth * exp(depth_rate * t), p0 + pose_rate * t * e_param)`` with p0 the true pose
@@ -276,9 +310,18 @@ def _line_curve(target, source, depth, K, T, weights, ts, depth_rate, pose_rate,
     return _curve(loss, ts, derivative)
 
 
-def depth_landscape(target, source, depth, K, T, weights, log_scales,
-                    error_fn: ErrorFn = losses.photometric_error, *,
-                    derivative: str = "forward") -> tuple[np.ndarray, np.ndarray]:
+def depth_landscape(
+    target,
+    source,
+    depth,
+    K,
+    T,
+    weights,
+    log_scales,
+    error_fn: ErrorFn = losses.photometric_error,
+    *,
+    derivative: str = "forward",
+) -> tuple[np.ndarray, np.ndarray]:
     """Loss and its derivative as the true depth is scaled: ``L(x) = loss(depth * exp(x))``.
 
     Args:
@@ -293,14 +336,25 @@ def depth_landscape(target, source, depth, K, T, weights, log_scales,
     """
     _check_views(target, source, depth, K, T, weights, "depth_landscape")
     xs = jnp.asarray(np.asarray(log_scales, np.float32).reshape(-1))
-    values, grads = _line_curve(*_as_f32(target, source, depth, K, T, weights), xs, 1.0, 0.0, 0,
-                                error_fn, derivative)
+    values, grads = _line_curve(
+        *_as_f32(target, source, depth, K, T, weights), xs, 1.0, 0.0, 0, error_fn, derivative
+    )
     return np.asarray(values, np.float64), np.asarray(grads, np.float64)
 
 
-def pose_landscape(target, source, depth, K, T, weights, offsets, param: int | str,
-                   error_fn: ErrorFn = losses.photometric_error, *,
-                   derivative: str = "forward") -> tuple[np.ndarray, np.ndarray]:
+def pose_landscape(
+    target,
+    source,
+    depth,
+    K,
+    T,
+    weights,
+    offsets,
+    param: int | str,
+    error_fn: ErrorFn = losses.photometric_error,
+    *,
+    derivative: str = "forward",
+) -> tuple[np.ndarray, np.ndarray]:
     """Loss and its derivative as one pose parameter of the true ``T`` is offset by ``delta``.
 
     Args:
@@ -315,8 +369,9 @@ def pose_landscape(target, source, depth, K, T, weights, offsets, param: int | s
     _check_views(target, source, depth, K, T, weights, "pose_landscape")
     index = _param_index(param)
     xs = jnp.asarray(np.asarray(offsets, np.float32).reshape(-1))
-    values, grads = _line_curve(*_as_f32(target, source, depth, K, T, weights), xs, 0.0, 1.0, index,
-                                error_fn, derivative)
+    values, grads = _line_curve(
+        *_as_f32(target, source, depth, K, T, weights), xs, 0.0, 1.0, index, error_fn, derivative
+    )
     return np.asarray(values, np.float64), np.asarray(grads, np.float64)
 
 
@@ -327,7 +382,9 @@ def _as_f32(*arrays):
 def _param_index(param: int | str) -> int:
     if isinstance(param, str):
         if param not in PARAM_NAMES:
-            raise ValueError(f"landscape: unknown pose parameter {param!r}; use one of {PARAM_NAMES} or 0..5")
+            raise ValueError(
+                f"landscape: unknown pose parameter {param!r}; use one of {PARAM_NAMES} or 0..5"
+            )
         return PARAM_NAMES.index(param)
     if not 0 <= int(param) < 6:
         raise ValueError(f"landscape: pose parameter index must be 0..5, got {param}")
@@ -410,13 +467,19 @@ def basin_width(xs, grads, optimum: float = 0.0, *, rel_tol: float = 0.0) -> Bas
     xs = np.asarray(xs, np.float64).reshape(-1)
     grads = np.asarray(grads, np.float64).reshape(-1)
     if xs.shape != grads.shape or xs.size < 2:
-        raise ValueError(f"basin_width: xs {xs.shape} and grads {grads.shape} must be one [N] shape with N >= 2")
+        raise ValueError(
+            f"basin_width: xs {xs.shape} and grads {grads.shape} must be one [N] shape with N >= 2"
+        )
     if np.any(np.diff(xs) <= 0):
         raise ValueError("basin_width: xs must be strictly increasing")
     if not xs[0] <= optimum <= xs[-1]:
-        raise ValueError(f"basin_width: optimum {optimum} lies outside the sampled range [{xs[0]}, {xs[-1]}]")
+        raise ValueError(
+            f"basin_width: optimum {optimum} lies outside the sampled range [{xs[0]}, {xs[-1]}]"
+        )
     if not np.all(np.isfinite(grads)):
-        raise ValueError("basin_width: grads contain NaN or inf; fix the loss before measuring its basin")
+        raise ValueError(
+            "basin_width: grads contain NaN or inf; fix the loss before measuring its basin"
+        )
     if rel_tol < 0:
         raise ValueError(f"basin_width: rel_tol must be >= 0, got {rel_tol}")
     tol = rel_tol * float(np.max(np.abs(grads)))
@@ -425,7 +488,13 @@ def basin_width(xs, grads, optimum: float = 0.0, *, rel_tol: float = 0.0) -> Bas
     left = xs < optimum
     r_edge, r_cens = _side_edge(xs[right], margins[right], float(optimum))
     l_edge, l_cens = _side_edge(xs[left][::-1], margins[left][::-1], float(optimum))
-    return Basin(width=r_edge - l_edge, left=l_edge, right=r_edge, censored_left=l_cens, censored_right=r_cens)
+    return Basin(
+        width=r_edge - l_edge,
+        left=l_edge,
+        right=r_edge,
+        censored_left=l_cens,
+        censored_right=r_cens,
+    )
 
 
 def nearest_local_minimum(xs, grads, optimum: float = 0.0) -> float:
@@ -446,7 +515,9 @@ def nearest_local_minimum(xs, grads, optimum: float = 0.0) -> float:
     xs = np.asarray(xs, np.float64).reshape(-1)
     grads = np.asarray(grads, np.float64).reshape(-1)
     if xs.shape != grads.shape or np.any(np.diff(xs) <= 0):
-        raise ValueError(f"nearest_local_minimum: xs {xs.shape} must be strictly increasing and match grads {grads.shape}")
+        raise ValueError(
+            f"nearest_local_minimum: xs {xs.shape} must be strictly increasing and match grads {grads.shape}"
+        )
     nonzero = np.nonzero(grads)[0]
     minima = []
     for j, k in zip(nonzero[:-1], nonzero[1:]):
@@ -485,12 +556,16 @@ class Curve:
     minimum_basin: Basin | None = None
 
     @classmethod
-    def measure(cls, x, loss, grad, *, rel_tol: float = 0.0) -> "Curve":
+    def measure(cls, x, loss, grad, *, rel_tol: float = 0.0) -> Curve:
         """A Curve with its basin around 0, nearest local minimum and the basin around that."""
         x, loss, grad = (np.asarray(a, np.float64) for a in (x, loss, grad))
         minimum = nearest_local_minimum(x, grad, 0.0)
-        minimum_basin = None if np.isnan(minimum) else basin_width(x, grad, minimum, rel_tol=rel_tol)
-        return cls(x, loss, grad, basin_width(x, grad, 0.0, rel_tol=rel_tol), minimum, minimum_basin)
+        minimum_basin = (
+            None if np.isnan(minimum) else basin_width(x, grad, minimum, rel_tol=rel_tol)
+        )
+        return cls(
+            x, loss, grad, basin_width(x, grad, 0.0, rel_tol=rel_tol), minimum, minimum_basin
+        )
 
     @property
     def argmin(self) -> float:
@@ -498,7 +573,9 @@ class Curve:
         return float(self.x[int(np.argmin(self.loss))])
 
 
-def feature_extractor(model, variables, *, method_name: str = "features") -> Callable[[jax.Array], jax.Array]:
+def feature_extractor(
+    model, variables, *, method_name: str = "features"
+) -> Callable[[jax.Array], jax.Array]:
     """A jitted ``phi(images [B,H,W,3]) -> [B,H/2,W/2,C]`` from a Flax module (e.g. a FeatureNet).
 
     Calls ``model.apply(variables, images, method=<method_name>)`` with its default ``train=False``
@@ -506,15 +583,27 @@ def feature_extractor(model, variables, *, method_name: str = "features") -> Cal
     """
     method = getattr(type(model), method_name, None)
     if method is None:
-        raise ValueError(f"landscape.feature_extractor: {type(model).__name__} has no method {method_name!r}")
+        raise ValueError(
+            f"landscape.feature_extractor: {type(model).__name__} has no method {method_name!r}"
+        )
     return compiler.jit(lambda images: model.apply(variables, images, method=method))
 
 
 def compare_landscapes(
-    target, source, depth, K, T, masks: Mapping[str, np.ndarray],
-    feature_fns: Mapping[str, Callable[[jax.Array], jax.Array]] | None = None, *,
-    log_scales=None, rotation_offsets=None, translation_offsets=None,
-    params: Sequence[str] = PARAM_NAMES, margin: float = 0.0, rel_tol: float = 0.0,
+    target,
+    source,
+    depth,
+    K,
+    T,
+    masks: Mapping[str, np.ndarray],
+    feature_fns: Mapping[str, Callable[[jax.Array], jax.Array]] | None = None,
+    *,
+    log_scales=None,
+    rotation_offsets=None,
+    translation_offsets=None,
+    params: Sequence[str] = PARAM_NAMES,
+    margin: float = 0.0,
+    rel_tol: float = 0.0,
     derivative: str = "forward",
 ) -> dict[str, dict]:
     """Curves and basin widths of the photometric error and of each feature-metric error.
@@ -537,11 +626,21 @@ def compare_landscapes(
       (x = log s) and the chosen ``params``; loss names ``"photometric"`` then the feature names.
     """
     log_scales = log_scale_grid() if log_scales is None else np.asarray(log_scales, np.float64)
-    rotation_offsets = offset_grid(-0.1, 0.1, 41) if rotation_offsets is None else np.asarray(rotation_offsets, np.float64)
-    translation_offsets = offset_grid(-1.0, 1.0, 41) if translation_offsets is None else np.asarray(translation_offsets, np.float64)
+    rotation_offsets = (
+        offset_grid(-0.1, 0.1, 41)
+        if rotation_offsets is None
+        else np.asarray(rotation_offsets, np.float64)
+    )
+    translation_offsets = (
+        offset_grid(-1.0, 1.0, 41)
+        if translation_offsets is None
+        else np.asarray(translation_offsets, np.float64)
+    )
     feature_fns = dict(feature_fns or {})
     if "photometric" in feature_fns:
-        raise ValueError("landscape.compare_landscapes: 'photometric' is reserved for the image loss; rename that feature")
+        raise ValueError(
+            "landscape.compare_landscapes: 'photometric' is reserved for the image loss; rename that feature"
+        )
     target, source, depth, K, T = _as_f32(target, source, depth, K, T)
 
     # Loss name -> (target, source, depth, K, error_fn, half resolution?)
@@ -550,7 +649,9 @@ def compare_landscapes(
         phi_t, phi_s = phi_fn(target), phi_fn(source)
         expected = (target.shape[0], target.shape[1] // 2, target.shape[2] // 2)
         if phi_t.shape[:3] != expected:
-            raise ValueError(f"landscape.compare_landscapes: feature {name!r} gives shape {phi_t.shape}, expected {expected} + (C,)")
+            raise ValueError(
+                f"landscape.compare_landscapes: feature {name!r} gives shape {phi_t.shape}, expected {expected} + (C,)"
+            )
         d_h, K_h, _ = half_resolution_inputs(depth, K)
         inputs[name] = (phi_t, phi_s, d_h, K_h, losses.feature_metric_error, True)
 
@@ -561,18 +662,26 @@ def compare_landscapes(
     # All pixel sets share each warp: weights [M,B,H,W], curves [N,M].
     mask_names = list(masks)
     if not mask_names:
-        raise ValueError("landscape.compare_landscapes: `masks` is empty; pass e.g. {'textureless': mask}")
+        raise ValueError(
+            "landscape.compare_landscapes: `masks` is empty; pass e.g. {'textureless': mask}"
+        )
     weights = jnp.stack([pixel_weights(masks[m], depth, K, T, margin=margin) for m in mask_names])
     results: dict[str, dict] = {key: {m: {} for m in mask_names} for key in sweeps}
     for loss_name, (tgt, src, d, k, error_fn, half) in inputs.items():
         w = half_resolution_inputs(depth, K, weights)[2] if half else weights
         for key, xs in sweeps.items():
             if key == "depth_scale":
-                values, grads = depth_landscape(tgt, src, d, k, T, w, xs, error_fn, derivative=derivative)
+                values, grads = depth_landscape(
+                    tgt, src, d, k, T, w, xs, error_fn, derivative=derivative
+                )
             else:
-                values, grads = pose_landscape(tgt, src, d, k, T, w, xs, key, error_fn, derivative=derivative)
+                values, grads = pose_landscape(
+                    tgt, src, d, k, T, w, xs, key, error_fn, derivative=derivative
+                )
             for j, m in enumerate(mask_names):
-                results[key][m][loss_name] = Curve.measure(xs, values[:, j], grads[:, j], rel_tol=rel_tol)
+                results[key][m][loss_name] = Curve.measure(
+                    xs, values[:, j], grads[:, j], rel_tol=rel_tol
+                )
     return results
 
 
@@ -585,19 +694,35 @@ def basin_table(results: Mapping[str, Mapping[str, Mapping[str, Curve]]]) -> lis
         for mask_name, by_loss in by_mask.items():
             for loss_name, curve in by_loss.items():
                 b, mb = curve.basin, curve.minimum_basin
-                rows.append(dict(
-                    perturbation=key, pixels=mask_name, loss=loss_name, width=b.width, left=b.left,
-                    right=b.right, censored=b.censored_left or b.censored_right, argmin=curve.argmin,
-                    minimum=curve.minimum, minimum_width=float("nan") if mb is None else mb.width,
-                    minimum_censored=mb is not None and (mb.censored_left or mb.censored_right),
-                ))
+                rows.append(
+                    dict(
+                        perturbation=key,
+                        pixels=mask_name,
+                        loss=loss_name,
+                        width=b.width,
+                        left=b.left,
+                        right=b.right,
+                        censored=b.censored_left or b.censored_right,
+                        argmin=curve.argmin,
+                        minimum=curve.minimum,
+                        minimum_width=float("nan") if mb is None else mb.width,
+                        minimum_censored=mb is not None and (mb.censored_left or mb.censored_right),
+                    )
+                )
     return rows
 
 
-_TABLE_VALUES = {"width": "censored", "minimum_width": "minimum_censored", "minimum": None, "argmin": None}
+_TABLE_VALUES = {
+    "width": "censored",
+    "minimum_width": "minimum_censored",
+    "minimum": None,
+    "argmin": None,
+}
 
 
-def format_basin_table(results: Mapping[str, Mapping[str, Mapping[str, Curve]]], value: str = "width") -> str:
+def format_basin_table(
+    results: Mapping[str, Mapping[str, Mapping[str, Curve]]], value: str = "width"
+) -> str:
     """A plain-text table: one row per (perturbation, pixel set), one column per loss.
 
     ``value``: "width" (basin width around the truth), "minimum" (nearest local minimum, the bias
@@ -606,7 +731,9 @@ def format_basin_table(results: Mapping[str, Mapping[str, Mapping[str, Curve]]],
     marks a censored basin (it reaches the end of the sampled range: a lower bound).
     """
     if value not in _TABLE_VALUES:
-        raise ValueError(f"format_basin_table: value must be one of {tuple(_TABLE_VALUES)}, got {value!r}")
+        raise ValueError(
+            f"format_basin_table: value must be one of {tuple(_TABLE_VALUES)}, got {value!r}"
+        )
     rows = basin_table(results)
     loss_names = list(dict.fromkeys(r["loss"] for r in rows))
     keys = list(dict.fromkeys((r["perturbation"], r["pixels"]) for r in rows))

@@ -14,8 +14,9 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 
-def colorize_disparity(disp: np.ndarray, *, vmax_percentile: float = 95.0,
-                       cmap: str = "magma") -> np.ndarray:
+def colorize_disparity(
+    disp: np.ndarray, *, vmax_percentile: float = 95.0, cmap: str = "magma"
+) -> np.ndarray:
     """Colour-maps a disparity map [H,W] to RGB float [H,W,3] in [0,1] (magma, as the field does).
 
     Normalised to the ``vmax_percentile`` percentile of the map so that a few near pixels do not
@@ -48,8 +49,10 @@ def feature_pca_map(phi: np.ndarray) -> np.ndarray:
     """
     phi = np.asarray(phi, np.float64)
     if phi.ndim != 3 or phi.shape[-1] < 1:
-        raise ValueError(f"feature_pca_map expects features [H,W,C], got shape {phi.shape}; pass one "
-                         "image's map (e.g. phi[0] of FeatureNet.features) with channels last.")
+        raise ValueError(
+            f"feature_pca_map expects features [H,W,C], got shape {phi.shape}; pass one "
+            "image's map (e.g. phi[0] of FeatureNet.features) with channels last."
+        )
     h, w, c = phi.shape
     x = phi.reshape(h * w, c)
     x = x - x.mean(axis=0, keepdims=True)
@@ -73,18 +76,24 @@ def _resize(array: np.ndarray, height: int, width: int) -> np.ndarray:
 
     if array.shape[:2] == (height, width):
         return array
-    return cv2.resize(np.asarray(array, np.float32), (width, height), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(
+        np.asarray(array, np.float32), (width, height), interpolation=cv2.INTER_LINEAR
+    )
 
 
-def _check_crops(crops: Sequence[Sequence[int]], height: int, width: int) -> list[tuple[int, int, int, int]]:
+def _check_crops(
+    crops: Sequence[Sequence[int]], height: int, width: int
+) -> list[tuple[int, int, int, int]]:
     out = []
     for i, crop in enumerate(crops):
         if len(crop) != 4:
             raise ValueError(f"crops[{i}] = {crop!r}: expected (y0, x0, h, w) in image pixels")
         y0, x0, ch, cw = (int(v) for v in crop)
         if ch < 1 or cw < 1 or y0 < 0 or x0 < 0 or y0 + ch > height or x0 + cw > width:
-            raise ValueError(f"crops[{i}] = {crop!r} does not lie inside the {height}x{width} image; "
-                             "crops are (y0, x0, h, w) with y0 + h <= H and x0 + w <= W")
+            raise ValueError(
+                f"crops[{i}] = {crop!r} does not lie inside the {height}x{width} image; "
+                "crops are (y0, x0, h, w) with y0 + h <= H and x0 + w <= W"
+            )
         out.append((y0, x0, ch, cw))
     return out
 
@@ -99,9 +108,17 @@ def _save(fig, path: str | pathlib.Path, dpi: int) -> pathlib.Path:
     return path
 
 
-def feature_pca_figure(image: np.ndarray, phi: np.ndarray, crops: Sequence[Sequence[int]],
-                       path: str | pathlib.Path, *, cmap: str = "jet", figsize: tuple[float, float] = (8.0, 6.0),
-                       dpi: int = 100, title: str | None = None) -> pathlib.Path:
+def feature_pca_figure(
+    image: np.ndarray,
+    phi: np.ndarray,
+    crops: Sequence[Sequence[int]],
+    path: str | pathlib.Path,
+    *,
+    cmap: str = "jet",
+    figsize: tuple[float, float] = (8.0, 6.0),
+    dpi: int = 100,
+    title: str | None = None,
+) -> pathlib.Path:
     """The paper's feature visualisation: image, PCA heat map of phi, and zoomed crops of both.
 
     Args:
@@ -120,7 +137,9 @@ def feature_pca_figure(image: np.ndarray, phi: np.ndarray, crops: Sequence[Seque
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"feature_pca_figure: image must be [H,W,3], got shape {image.shape}")
-    image = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    image = (
+        image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
+    )
     height, width = image.shape[:2]
     boxes = _check_crops(crops, height, width)
     heat = _normalise(_resize(feature_pca_map(phi), height, width))
@@ -131,18 +150,33 @@ def feature_pca_figure(image: np.ndarray, phi: np.ndarray, crops: Sequence[Seque
     colours = ["#00e5ff", "#ffea00", "#ff1744", "#76ff03", "#ffffff", "#d500f9"]
     views = [(image, None, "image"), (heat, cmap, "feature PCA (1st component)")]
     for col, (data, colormap, label) in enumerate(views):
-        ax = fig.add_subplot(grid[0, col * columns:(col + 1) * columns])
-        ax.imshow(np.clip(data, 0.0, 1.0), cmap=colormap, vmin=0.0, vmax=1.0, interpolation="nearest")
+        ax = fig.add_subplot(grid[0, col * columns : (col + 1) * columns])
+        ax.imshow(
+            np.clip(data, 0.0, 1.0), cmap=colormap, vmin=0.0, vmax=1.0, interpolation="nearest"
+        )
         for k, (y0, x0, ch, cw) in enumerate(boxes):
-            ax.add_patch(Rectangle((x0 - 0.5, y0 - 0.5), cw, ch, fill=False, linewidth=1.5,
-                                   edgecolor=colours[k % len(colours)]))
+            ax.add_patch(
+                Rectangle(
+                    (x0 - 0.5, y0 - 0.5),
+                    cw,
+                    ch,
+                    fill=False,
+                    linewidth=1.5,
+                    edgecolor=colours[k % len(colours)],
+                )
+            )
         ax.set_title(label, fontsize=9)
         ax.set_axis_off()
     for k, (y0, x0, ch, cw) in enumerate(boxes):
         for row, (data, colormap) in enumerate([(image, None), (heat, cmap)], start=1):
-            ax = fig.add_subplot(grid[row, 2 * k:2 * k + 2])
-            ax.imshow(np.clip(data[y0:y0 + ch, x0:x0 + cw], 0.0, 1.0), cmap=colormap, vmin=0.0,
-                      vmax=1.0, interpolation="nearest")
+            ax = fig.add_subplot(grid[row, 2 * k : 2 * k + 2])
+            ax.imshow(
+                np.clip(data[y0 : y0 + ch, x0 : x0 + cw], 0.0, 1.0),
+                cmap=colormap,
+                vmin=0.0,
+                vmax=1.0,
+                interpolation="nearest",
+            )
             for spine in ax.spines.values():
                 spine.set_edgecolor(colours[k % len(colours)])
                 spine.set_linewidth(2.0)
@@ -165,10 +199,14 @@ def _positions(poses_or_xyz: np.ndarray, name: str) -> np.ndarray:
         return a[:, :3, 3]
     if a.ndim == 2 and a.shape[1] == 3:
         return a
-    raise ValueError(f"{name} must be positions [N,3] or poses [N,4,4]/[N,3,4], got shape {a.shape}")
+    raise ValueError(
+        f"{name} must be positions [N,3] or poses [N,4,4]/[N,3,4], got shape {a.shape}"
+    )
 
 
-def _finish_line_plot(fig, ax, title: str, path, dpi: int, *, bottom: float, top: float) -> pathlib.Path:
+def _finish_line_plot(
+    fig, ax, title: str, path, dpi: int, *, bottom: float, top: float
+) -> pathlib.Path:
     """Grid, legend, optional title and margins of a single-axes line plot, then the PNG."""
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
@@ -178,9 +216,15 @@ def _finish_line_plot(fig, ax, title: str, path, dpi: int, *, bottom: float, top
     return _save(fig, path, dpi)
 
 
-def trajectory_plot(pred_xyz: np.ndarray, gt_xyz: np.ndarray, path: str | pathlib.Path,
-                    title: str = "", *, figsize: tuple[float, float] = (6.0, 6.0), dpi: int = 100
-                    ) -> pathlib.Path:
+def trajectory_plot(
+    pred_xyz: np.ndarray,
+    gt_xyz: np.ndarray,
+    path: str | pathlib.Path,
+    title: str = "",
+    *,
+    figsize: tuple[float, float] = (6.0, 6.0),
+    dpi: int = 100,
+) -> pathlib.Path:
     """Bird's-eye x-z plot (camera x right, z forward) of predicted against ground-truth positions.
 
     Args:
@@ -195,7 +239,9 @@ def trajectory_plot(pred_xyz: np.ndarray, gt_xyz: np.ndarray, path: str | pathli
     fig = Figure(figsize=figsize)
     ax = fig.add_subplot(1, 1, 1)
     ax.plot(gt[:, 0], gt[:, 2], color="black", linewidth=1.5, label="ground truth")
-    ax.plot(pred[:, 0], pred[:, 2], color="tab:red", linewidth=1.2, linestyle="--", label="prediction")
+    ax.plot(
+        pred[:, 0], pred[:, 2], color="tab:red", linewidth=1.2, linestyle="--", label="prediction"
+    )
     ax.plot([gt[0, 0]], [gt[0, 2]], marker="o", color="tab:blue", linestyle="none", label="start")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("z [m]")
@@ -203,10 +249,18 @@ def trajectory_plot(pred_xyz: np.ndarray, gt_xyz: np.ndarray, path: str | pathli
     return _finish_line_plot(fig, ax, title, path, dpi, bottom=0.1, top=0.92)
 
 
-def landscape_plot(xs: np.ndarray, curves: Mapping[str, np.ndarray], path: str | pathlib.Path,
-                   xlabel: str = "", title: str = "", *, ylabel: str = "loss",
-                   normalise: bool = False, figsize: tuple[float, float] = (6.0, 4.0), dpi: int = 100
-                   ) -> pathlib.Path:
+def landscape_plot(
+    xs: np.ndarray,
+    curves: Mapping[str, np.ndarray],
+    path: str | pathlib.Path,
+    xlabel: str = "",
+    title: str = "",
+    *,
+    ylabel: str = "loss",
+    normalise: bool = False,
+    figsize: tuple[float, float] = (6.0, 4.0),
+    dpi: int = 100,
+) -> pathlib.Path:
     """Loss landscapes: one line per named curve over the same abscissa (e.g. a depth offset).
 
     Args:
@@ -228,7 +282,9 @@ def landscape_plot(xs: np.ndarray, curves: Mapping[str, np.ndarray], path: str |
     for name, ys in curves.items():
         ys = np.asarray(ys, np.float64)
         if ys.shape != xs.shape:
-            raise ValueError(f"landscape_plot: curve {name!r} has shape {ys.shape}, xs has {xs.shape}")
+            raise ValueError(
+                f"landscape_plot: curve {name!r} has shape {ys.shape}, xs has {xs.shape}"
+            )
         if normalise:
             ys = _normalise(ys)
         (line,) = ax.plot(xs, ys, linewidth=1.5, label=name)

@@ -23,7 +23,7 @@ import os
 import pathlib
 import sys
 import zipfile
-from typing import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -51,17 +51,20 @@ _OTHER_SIDE = {"l": "r", "r": "l"}
 GROUND_TRUTHS = {
     "eigen": {
         "name": "Velodyne ground truth (Eigen protocol)",
-        "files": (("velodyne_points/data", "bin"), ("proj_depth/velodyne/image_0{cam}", "npz"),
-                  ("proj_depth/velodyne/image_0{cam}", "png")),
+        "files": (
+            ("velodyne_points/data", "bin"),
+            ("proj_depth/velodyne/image_0{cam}", "npz"),
+            ("proj_depth/velodyne/image_0{cam}", "png"),
+        ),
         "otherwise": "Keep the Velodyne scans of the test drives (docs/data.md); the depth benchmark's "
-                     "improved maps are eval.ground_truth='improved' with the eigen_benchmark split.",
+        "improved maps are eval.ground_truth='improved' with the eigen_benchmark split.",
     },
     "improved": {
         "name": "improved ground truth (KITTI depth benchmark)",
         "files": (("proj_depth/groundtruth/image_0{cam}", "png"),),
         "otherwise": "Copy the depth benchmark's groundtruth maps into the drive folders (docs/data.md) "
-                     "and use the eigen_benchmark split (652 frames that have them), or evaluate against "
-                     "the Velodyne scans with eval.ground_truth='velodyne'.",
+        "and use the eigen_benchmark split (652 frames that have them), or evaluate against "
+        "the Velodyne scans with eval.ground_truth='velodyne'.",
     },
 }
 
@@ -136,7 +139,9 @@ def read_split(split: PathLike | Iterable[str], kind: str = "raw") -> list[Split
     if isinstance(split, (str, os.PathLike)):
         path = pathlib.Path(split)
         if not path.is_file():
-            raise FileNotFoundError(f"split file {path} does not exist (see docs/data.md for the split files)")
+            raise FileNotFoundError(
+                f"split file {path} does not exist (see docs/data.md for the split files)"
+            )
         source, lines = str(path), path.read_text().splitlines()
     else:
         source, lines = "<lines>", list(split)
@@ -180,7 +185,9 @@ def _require(calib: Mapping[str, np.ndarray], key: str, path: PathLike, size: in
         )
     value = calib[key]
     if value.size != size:
-        raise KittiDataError(f"calibration file {path}: key {key!r} has {value.size} numbers, expected {size}")
+        raise KittiDataError(
+            f"calibration file {path}: key {key!r} has {value.size} numbers, expected {size}"
+        )
     return value
 
 
@@ -241,10 +248,14 @@ def load_object_calibration(path: PathLike) -> KittiCalibration:
     calib = read_calib_file(path)
     P_rect = {cam: _require(calib, f"P{cam}", path, 12).reshape(3, 4) for cam in range(4)}
     R_rect = _require(calib, "R0_rect", path, 9).reshape(3, 3)
-    T_cam0_velo = np.vstack([_require(calib, "Tr_velo_to_cam", path, 12).reshape(3, 4), [0, 0, 0, 1]])
+    T_cam0_velo = np.vstack(
+        [_require(calib, "Tr_velo_to_cam", path, 12).reshape(3, 4), [0, 0, 0, 1]]
+    )
     T_velo_imu = None
     if "Tr_imu_to_velo" in calib:
-        T_velo_imu = np.vstack([_require(calib, "Tr_imu_to_velo", path, 12).reshape(3, 4), [0, 0, 0, 1]])
+        T_velo_imu = np.vstack(
+            [_require(calib, "Tr_imu_to_velo", path, 12).reshape(3, 4), [0, 0, 0, 1]]
+        )
     return KittiCalibration(P_rect, R_rect, T_cam0_velo, T_velo_imu, {}, str(path))
 
 
@@ -307,8 +318,9 @@ def true_stereo_transform(P_target: np.ndarray, P_partner: np.ndarray) -> np.nda
     return _rigid(np.eye(3), camera_offset(P_partner) - camera_offset(P_target))
 
 
-def nominal_stereo_transform(side_sign: float, flip_sign: float = 1.0,
-                             baseline: float = NOMINAL_STEREO_BASELINE) -> np.ndarray:
+def nominal_stereo_transform(
+    side_sign: float, flip_sign: float = 1.0, baseline: float = NOMINAL_STEREO_BASELINE
+) -> np.ndarray:
     """[4,4] the training stereo transform of SPEC §1: identity with T[0,3] = side * flip * baseline."""
     T = np.eye(4)
     T[0, 3] = side_sign * flip_sign * baseline
@@ -330,7 +342,9 @@ def read_oxts_packet(path: PathLike) -> np.ndarray:
     except ValueError as err:
         raise KittiDataError(f"OXTS packet {path} does not parse as numbers: {err}") from None
     if values.size < 6:
-        raise KittiDataError(f"OXTS packet {path} has {values.size} numbers, expected at least 6 (lat lon alt roll pitch yaw)")
+        raise KittiDataError(
+            f"OXTS packet {path} has {values.size} numbers, expected at least 6 (lat lon alt roll pitch yaw)"
+        )
     return values
 
 
@@ -349,9 +363,15 @@ def oxts_to_poses(packets: np.ndarray, lat0: float | None = None) -> np.ndarray:
     t = np.stack([tx, ty, alt], axis=-1)
     c, s = np.cos, np.sin
     one, zero = np.ones_like(roll), np.zeros_like(roll)
-    Rx = np.stack([one, zero, zero, zero, c(roll), -s(roll), zero, s(roll), c(roll)], -1).reshape(-1, 3, 3)
-    Ry = np.stack([c(pitch), zero, s(pitch), zero, one, zero, -s(pitch), zero, c(pitch)], -1).reshape(-1, 3, 3)
-    Rz = np.stack([c(yaw), -s(yaw), zero, s(yaw), c(yaw), zero, zero, zero, one], -1).reshape(-1, 3, 3)
+    Rx = np.stack([one, zero, zero, zero, c(roll), -s(roll), zero, s(roll), c(roll)], -1).reshape(
+        -1, 3, 3
+    )
+    Ry = np.stack(
+        [c(pitch), zero, s(pitch), zero, one, zero, -s(pitch), zero, c(pitch)], -1
+    ).reshape(-1, 3, 3)
+    Rz = np.stack([c(yaw), -s(yaw), zero, s(yaw), c(yaw), zero, zero, zero, one], -1).reshape(
+        -1, 3, 3
+    )
     poses = np.tile(np.eye(4), (len(packets), 1, 1))
     poses[:, :3, :3] = Rz @ Ry @ Rx
     poses[:, :3, 3] = t
@@ -374,7 +394,9 @@ def relative_transforms(T_world_target: np.ndarray, T_world_sources: np.ndarray)
     return np.linalg.inv(T_world_sources) @ T_world_target
 
 
-def oxts_relative_transforms(packets: np.ndarray, T_cam_imu_: np.ndarray, lat0: float | None = None) -> np.ndarray:
+def oxts_relative_transforms(
+    packets: np.ndarray, T_cam_imu_: np.ndarray, lat0: float | None = None
+) -> np.ndarray:
     """packets [1+S,>=6] (target first, then sources) -> target->source transforms [S,4,4] in the
     camera frame given by T_cam_imu_ (IMU -> camera)."""
     T_world_imu = oxts_to_poses(packets, lat0)
@@ -402,7 +424,9 @@ def read_odometry_poses(path: PathLike) -> np.ndarray:
         except ValueError:
             values = []
         if len(values) != 12:
-            raise KittiDataError(f"{path}, line {lineno}: expected 12 numbers (a 3x4 pose), got {line.strip()!r}")
+            raise KittiDataError(
+                f"{path}, line {lineno}: expected 12 numbers (a 3x4 pose), got {line.strip()!r}"
+            )
         rows.append(values)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = np.asarray(rows, np.float64).reshape(-1, 3, 4)
@@ -427,8 +451,13 @@ def read_velodyne(path: PathLike) -> np.ndarray:
     return points.reshape(-1, 4)
 
 
-def generate_depth_map(calib_dir: PathLike | KittiCalibration, velo_path: PathLike, cam: int = 2,
-                       *, image_shape: tuple[int, int] | None = None) -> np.ndarray:
+def generate_depth_map(
+    calib_dir: PathLike | KittiCalibration,
+    velo_path: PathLike,
+    cam: int = 2,
+    *,
+    image_shape: tuple[int, int] | None = None,
+) -> np.ndarray:
     """Sparse ground-truth depth [H,W] float32 (metres, 0 = no point) from one Velodyne scan.
 
     The Eigen-benchmark recipe (SPEC §6, as Monodepth2 computes it): keep points with x >= 0,
@@ -475,11 +504,22 @@ def generate_depth_map(calib_dir: PathLike | KittiCalibration, velo_path: PathLi
 
 
 def raw_velodyne_path(data_root: PathLike, entry: SplitEntry) -> pathlib.Path:
-    return pathlib.Path(data_root) / entry.folder / "velodyne_points" / "data" / f"{entry.frame:010d}.bin"
+    return (
+        pathlib.Path(data_root)
+        / entry.folder
+        / "velodyne_points"
+        / "data"
+        / f"{entry.frame:010d}.bin"
+    )
 
 
-def export_eigen_gt(data_root: PathLike, split_file: PathLike | Iterable[str], out_path: PathLike,
-                    *, progress: bool = True) -> pathlib.Path:
+def export_eigen_gt(
+    data_root: PathLike,
+    split_file: PathLike | Iterable[str],
+    out_path: PathLike,
+    *,
+    progress: bool = True,
+) -> pathlib.Path:
     """Write the Velodyne ground truth of a raw split to a plain float32 ``.npz``.
 
     Keys: ``depths`` [N,H,W] when all maps share one size, else ``gt_0000`` .. ``gt_{N-1:04d}``
@@ -496,13 +536,23 @@ def export_eigen_gt(data_root: PathLike, split_file: PathLike | Iterable[str], o
         date = entry.folder.split("/")[0]
         if date not in calibs:
             calibs[date] = load_raw_calibration(data_root / date)
-        depths.append(generate_depth_map(calibs[date], raw_velodyne_path(data_root, entry),
-                                         RAW_SIDE_TO_CAMERA[entry.side]))
+        depths.append(
+            generate_depth_map(
+                calibs[date], raw_velodyne_path(data_root, entry), RAW_SIDE_TO_CAMERA[entry.side]
+            )
+        )
         if progress:
-            print(f"\rexport_eigen_gt: {i + 1}/{len(entries)} {entry.text()}", end="", file=sys.stderr, flush=True)
+            print(
+                f"\rexport_eigen_gt: {i + 1}/{len(entries)} {entry.text()}",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
     if progress:
         print(file=sys.stderr)
-    arrays: dict[str, np.ndarray] = {"split_lines": np.array([e.text() for e in entries], dtype=np.str_)}
+    arrays: dict[str, np.ndarray] = {
+        "split_lines": np.array([e.text() for e in entries], dtype=np.str_)
+    }
     if depths and len({d.shape for d in depths}) == 1:
         arrays["depths"] = np.stack(depths)
     else:
@@ -515,7 +565,9 @@ def export_eigen_gt(data_root: PathLike, split_file: PathLike | Iterable[str], o
     return out_path
 
 
-def load_gt_depths(path: PathLike, num_expected: int | None = None, allow_pickle: bool = False) -> list[np.ndarray]:
+def load_gt_depths(
+    path: PathLike, num_expected: int | None = None, allow_pickle: bool = False
+) -> list[np.ndarray]:
     """Read ground-truth depth maps -> list of float32 [H_i,W_i].
 
     Formats: ours (``depths`` or ``gt_NNNN`` keys, from export_eigen_gt) and Monodepth2's
@@ -524,7 +576,9 @@ def load_gt_depths(path: PathLike, num_expected: int | None = None, allow_pickle
     """
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"ground-truth file {path} does not exist (write it with export_eigen_gt)")
+        raise FileNotFoundError(
+            f"ground-truth file {path} does not exist (write it with export_eigen_gt)"
+        )
     try:
         archive = np.load(path, allow_pickle=allow_pickle)
     except (ValueError, OSError, zipfile.BadZipFile) as err:
@@ -535,11 +589,18 @@ def load_gt_depths(path: PathLike, num_expected: int | None = None, allow_pickle
             if "depths" in keys:
                 depths = list(archive["depths"])
             elif any(k.startswith("gt_") for k in keys):
-                depths = [archive[k] for k in sorted((k for k in keys if k.startswith("gt_")), key=lambda k: int(k[3:]))]
+                depths = [
+                    archive[k]
+                    for k in sorted(
+                        (k for k in keys if k.startswith("gt_")), key=lambda k: int(k[3:])
+                    )
+                ]
             elif "data" in keys:
                 depths = list(archive["data"])
             else:
-                raise KittiDataError(f"ground-truth file {path} has keys {keys}, expected 'depths', 'gt_NNNN' or 'data'")
+                raise KittiDataError(
+                    f"ground-truth file {path} has keys {keys}, expected 'depths', 'gt_NNNN' or 'data'"
+                )
         except ValueError as err:
             if "allow_pickle" not in str(err):
                 raise
@@ -574,10 +635,14 @@ def read_rgb(path: PathLike) -> np.ndarray:
     (cv2.imread returns None for truncated or corrupt files)."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"image {path} does not exist (check data_root, the split and image_ext; see docs/data.md)")
+        raise FileNotFoundError(
+            f"image {path} does not exist (check data_root, the split and image_ext; see docs/data.md)"
+        )
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
-        raise KittiDataError(f"image {path} cannot be decoded (truncated or corrupt file); re-download or re-extract it")
+        raise KittiDataError(
+            f"image {path} cannot be decoded (truncated or corrupt file); re-download or re-extract it"
+        )
     if image.dtype != np.uint8:
         raise KittiDataError(f"image {path} has dtype {image.dtype}, expected an 8-bit image")
     if image.ndim == 2:
@@ -597,16 +662,23 @@ def read_projected_depth(path: PathLike) -> np.ndarray:
         try:
             with np.load(path, allow_pickle=False) as archive:
                 keys = list(archive.keys())
-                key = next((k for k in ("velodyne_depth", "depth") if k in keys), keys[0] if len(keys) == 1 else None)
+                key = next(
+                    (k for k in ("velodyne_depth", "depth") if k in keys),
+                    keys[0] if len(keys) == 1 else None,
+                )
                 if key is None:
-                    raise KittiDataError(f"depth file {path} has keys {keys}, expected 'velodyne_depth' or 'depth'")
+                    raise KittiDataError(
+                        f"depth file {path} has keys {keys}, expected 'velodyne_depth' or 'depth'"
+                    )
                 depth = archive[key]
         except (ValueError, OSError, zipfile.BadZipFile) as err:
             raise KittiDataError(f"depth file {path} cannot be read: {err}") from None
     else:
         raw = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)
         if raw is None:
-            raise KittiDataError(f"depth image {path} cannot be decoded (truncated or corrupt file)")
+            raise KittiDataError(
+                f"depth image {path} cannot be decoded (truncated or corrupt file)"
+            )
         depth = raw.astype(np.float32) / 256.0
     if depth.ndim != 2:
         raise KittiDataError(f"depth file {path} holds shape {depth.shape}, expected [H,W]")
@@ -628,8 +700,12 @@ def _check_frame_ids(frame_ids: Sequence) -> tuple:
     if not frame_ids or frame_ids[0] != 0:
         raise ValueError(f"frame_ids must start with 0 (the target), got {frame_ids}")
     for f in frame_ids[1:]:
-        if not (f == "s" or (isinstance(f, (int, np.integer)) and not isinstance(f, bool) and f != 0)):
-            raise ValueError(f"frame_ids entries after 0 must be non-zero ints or 's', got {f!r} in {frame_ids}")
+        if not (
+            f == "s" or (isinstance(f, (int, np.integer)) and not isinstance(f, bool) and f != 0)
+        ):
+            raise ValueError(
+                f"frame_ids entries after 0 must be non-zero ints or 's', got {f!r} in {frame_ids}"
+            )
     if len(set(frame_ids)) != len(frame_ids):
         raise ValueError(f"frame_ids has repeats: {frame_ids}")
     return frame_ids
@@ -639,7 +715,9 @@ def _stack_images(paths: Sequence[str]) -> np.ndarray:
     images = [read_rgb(p) for p in paths]
     shapes = {im.shape for im in images}
     if len(shapes) != 1:
-        raise KittiDataError(f"images of one sample differ in size: {[(p, im.shape) for p, im in zip(paths, images)]}")
+        raise KittiDataError(
+            f"images of one sample differ in size: {[(p, im.shape) for p, im in zip(paths, images)]}"
+        )
     return np.stack(images)
 
 
@@ -664,7 +742,11 @@ class _SkippingSource:
                 raise
             self.num_skipped += 1
             self.last_skip_message = f"sample {record['index']} ({record['line']}): {err}"
-            _log.warning("skipping unreadable %s [%d skipped so far]", self.last_skip_message, self.num_skipped)
+            _log.warning(
+                "skipping unreadable %s [%d skipped so far]",
+                self.last_skip_message,
+                self.num_skipped,
+            )
             return None
 
 
@@ -703,22 +785,42 @@ class KittiRawSource(_SkippingSource):
       in ``num_skipped`` (per process) instead of raising.
     """
 
-    def __init__(self, data_root: PathLike, split: PathLike | Iterable[str], frame_ids=(0, -1, 1, "s"),
-                 image_ext: str = "auto", *, intrinsics: str = "calibration", depth: str = "auto",
-                 poses: bool = True, skip_unreadable: bool = False):
+    def __init__(
+        self,
+        data_root: PathLike,
+        split: PathLike | Iterable[str],
+        frame_ids=(0, -1, 1, "s"),
+        image_ext: str = "auto",
+        *,
+        intrinsics: str = "calibration",
+        depth: str = "auto",
+        poses: bool = True,
+        skip_unreadable: bool = False,
+    ):
         if image_ext not in ("auto", "png", "jpg"):
             raise ValueError(f"image_ext must be 'auto', 'png' or 'jpg', got {image_ext!r}")
         if intrinsics not in ("calibration", "monodepth2"):
-            raise ValueError(f"intrinsics must be 'calibration' or 'monodepth2', got {intrinsics!r}")
+            raise ValueError(
+                f"intrinsics must be 'calibration' or 'monodepth2', got {intrinsics!r}"
+            )
         if depth not in ("auto", "projected", "velodyne", "none", *GROUND_TRUTHS):
-            raise ValueError(f"depth must be 'auto', 'projected', 'velodyne', 'none', 'eigen' or 'improved', "
-                             f"got {depth!r}")
+            raise ValueError(
+                f"depth must be 'auto', 'projected', 'velodyne', 'none', 'eigen' or 'improved', "
+                f"got {depth!r}"
+            )
         self.data_root = pathlib.Path(data_root)
         if not self.data_root.is_dir():
-            raise FileNotFoundError(f"KITTI raw root {self.data_root} does not exist (see docs/data.md)")
+            raise FileNotFoundError(
+                f"KITTI raw root {self.data_root} does not exist (see docs/data.md)"
+            )
         self.entries = read_split(split, "raw")
         self.frame_ids = _check_frame_ids(frame_ids)
-        self.image_ext, self.intrinsics, self.depth, self.poses = image_ext, intrinsics, depth, poses
+        self.image_ext, self.intrinsics, self.depth, self.poses = (
+            image_ext,
+            intrinsics,
+            depth,
+            poses,
+        )
         self._calibs: dict[str, KittiCalibration] = {}
         self._lat0: dict[str, float] = {}
         self._init_skipping(skip_unreadable)
@@ -736,18 +838,23 @@ class KittiRawSource(_SkippingSource):
         cam = RAW_SIDE_TO_CAMERA[side]
         return self.data_root / entry.folder / f"image_0{cam}" / "data" / f"{frame:010d}"
 
-    def _depth_source(self, drive: pathlib.Path, entry: SplitEntry, cam: int) -> tuple[str | None, str | None]:
+    def _depth_source(
+        self, drive: pathlib.Path, entry: SplitEntry, cam: int
+    ) -> tuple[str | None, str | None]:
         if self.depth == "none":
             return None, None
         if self.depth in GROUND_TRUTHS:
-            candidates = [drive / sub.format(cam=cam) / f"{entry.frame:010d}.{ext}"
-                          for sub, ext in GROUND_TRUTHS[self.depth]["files"]]
+            candidates = [
+                drive / sub.format(cam=cam) / f"{entry.frame:010d}.{ext}"
+                for sub, ext in GROUND_TRUTHS[self.depth]["files"]
+            ]
             for path in candidates:
                 if path.is_file():
                     return ("velodyne" if path.suffix == ".bin" else "projected"), str(path)
             raise KittiDataError(
                 f"no {GROUND_TRUTHS[self.depth]['name']} for {entry.text()}: looked for "
-                f"{' and '.join(str(p) for p in candidates)}. {GROUND_TRUTHS[self.depth]['otherwise']}")
+                f"{' and '.join(str(p) for p in candidates)}. {GROUND_TRUTHS[self.depth]['otherwise']}"
+            )
         if self.depth in ("auto", "projected"):
             for sub, ext in (("velodyne", "npz"), ("groundtruth", "png"), ("velodyne", "png")):
                 path = drive / "proj_depth" / sub / f"image_0{cam}" / f"{entry.frame:010d}.{ext}"
@@ -773,12 +880,16 @@ class KittiRawSource(_SkippingSource):
         paths, frames = [], []
         for f in self.frame_ids:
             if f == "s":
-                path, _ = _find_image(self._image_stem(entry, entry.frame, _OTHER_SIDE[entry.side]), self.image_ext)
+                path, _ = _find_image(
+                    self._image_stem(entry, entry.frame, _OTHER_SIDE[entry.side]), self.image_ext
+                )
                 frame = entry.frame
             elif f == 0:
                 path, frame = target, entry.frame
             else:
-                path, exists = _find_image(self._image_stem(entry, entry.frame + f, entry.side), self.image_ext)
+                path, exists = _find_image(
+                    self._image_stem(entry, entry.frame + f, entry.side), self.image_ext
+                )
                 frame = entry.frame + f
                 if not exists:  # SPEC §4: a missing neighbour falls back to the centre frame
                     path, frame = target, entry.frame
@@ -813,14 +924,20 @@ class KittiRawSource(_SkippingSource):
         rel = {}
         if temporal:
             needed = [record["frames"][0], *temporal]
-            if calib.T_velo_imu is None or not all(self._oxts_path(drive, fr).is_file() for fr in needed):
+            if calib.T_velo_imu is None or not all(
+                self._oxts_path(drive, fr).is_file() for fr in needed
+            ):
                 return None
             packets = np.stack([read_oxts_packet(self._oxts_path(drive, fr))[:6] for fr in needed])
             key = record["drive_dir"]
-            if key not in self._lat0:  # the devkit's Mercator scale comes from the drive's first packet
+            if (
+                key not in self._lat0
+            ):  # the devkit's Mercator scale comes from the drive's first packet
                 first = self._oxts_path(drive, 0)
                 self._lat0[key] = read_oxts_packet(first)[0] if first.is_file() else packets[0, 0]
-            T = oxts_relative_transforms(packets, T_cam_imu(calib, record["camera"]), self._lat0[key])
+            T = oxts_relative_transforms(
+                packets, T_cam_imu(calib, record["camera"]), self._lat0[key]
+            )
             rel = dict(zip(temporal, T))
         out = []
         for f, fr in zip(self.frame_ids[1:], record["frames"][1:]):
@@ -839,8 +956,12 @@ class KittiRawSource(_SkippingSource):
         if record["depth_kind"] == "projected":
             sample["depth_gt"] = read_projected_depth(record["depth_path"])
         elif record["depth_kind"] == "velodyne":
-            sample["depth_gt"] = generate_depth_map(self.calibration(record["date"]), record["depth_path"],
-                                                    record["camera"], image_shape=(height, width))
+            sample["depth_gt"] = generate_depth_map(
+                self.calibration(record["date"]),
+                record["depth_path"],
+                record["camera"],
+                image_shape=(height, width),
+            )
         if "depth_gt" in sample and sample["depth_gt"].shape != (height, width):
             raise KittiDataError(
                 f"depth {record['depth_path']} has shape {sample['depth_gt'].shape}, image is {(height, width)}"
@@ -870,27 +991,44 @@ class KittiOdometrySource(_SkippingSource):
     The other options are as for KittiRawSource (no depth for odometry).
     """
 
-    def __init__(self, data_root: PathLike, split: PathLike | Iterable[str] | Sequence[int], frame_ids=(0, -1, 1),
-                 image_ext: str = "auto", *, cameras: str = "auto", poses_dir: PathLike | None = None,
-                 intrinsics: str = "calibration", skip_unreadable: bool = False):
+    def __init__(
+        self,
+        data_root: PathLike,
+        split: PathLike | Iterable[str] | Sequence[int],
+        frame_ids=(0, -1, 1),
+        image_ext: str = "auto",
+        *,
+        cameras: str = "auto",
+        poses_dir: PathLike | None = None,
+        intrinsics: str = "calibration",
+        skip_unreadable: bool = False,
+    ):
         if cameras not in ("auto", "color", "gray"):
             raise ValueError(f"cameras must be 'auto', 'color' or 'gray', got {cameras!r}")
         if intrinsics not in ("calibration", "monodepth2"):
-            raise ValueError(f"intrinsics must be 'calibration' or 'monodepth2', got {intrinsics!r}")
+            raise ValueError(
+                f"intrinsics must be 'calibration' or 'monodepth2', got {intrinsics!r}"
+            )
         if image_ext not in ("auto", "png", "jpg"):
             raise ValueError(f"image_ext must be 'auto', 'png' or 'jpg', got {image_ext!r}")
         self.data_root = pathlib.Path(data_root)
         if not self.data_root.is_dir():
-            raise FileNotFoundError(f"KITTI odometry root {self.data_root} does not exist (see docs/data.md)")
+            raise FileNotFoundError(
+                f"KITTI odometry root {self.data_root} does not exist (see docs/data.md)"
+            )
         self.frame_ids = _check_frame_ids(frame_ids)
         self.image_ext, self.cameras, self.intrinsics = image_ext, cameras, intrinsics
-        self.poses_dir = pathlib.Path(poses_dir) if poses_dir is not None else self.data_root / "poses"
+        self.poses_dir = (
+            pathlib.Path(poses_dir) if poses_dir is not None else self.data_root / "poses"
+        )
         self._calibs: dict[str, dict[int, np.ndarray]] = {}
         self._poses_cache: dict[str, np.ndarray | None] = {}
         if not isinstance(split, (str, os.PathLike)):
             split = list(split)
         if isinstance(split, list) and split and not isinstance(split[0], str):
-            self.entries = [e for seq in split for e in self._all_frames(int(seq))]  # whole sequences
+            self.entries = [
+                e for seq in split for e in self._all_frames(int(seq))
+            ]  # whole sequences
         else:
             self.entries = read_split(split, "odom")
         self._init_skipping(skip_unreadable)
@@ -901,7 +1039,9 @@ class KittiOdometrySource(_SkippingSource):
 
     def _cameras(self, seq: str, side: str) -> tuple[int, int]:
         """(target camera, stereo partner camera) for one side of a sequence."""
-        color = self.cameras == "color" or (self.cameras == "auto" and (self.sequence_dir(seq) / "image_2").is_dir())
+        color = self.cameras == "color" or (
+            self.cameras == "auto" and (self.sequence_dir(seq) / "image_2").is_dir()
+        )
         left, right = (2, 3) if color else (0, 1)
         return (left, right) if side == "l" else (right, left)
 

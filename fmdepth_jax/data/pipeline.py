@@ -30,7 +30,8 @@ The optional keys appear only when the source provides them.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import grain
@@ -126,7 +127,9 @@ def mirror_poses(poses: np.ndarray) -> np.ndarray:
     return (_MIRROR_X @ np.asarray(poses, np.float32) @ _MIRROR_X).astype(np.float32)
 
 
-def stereo_transform_np(side_sign: float, flip_sign: float, baseline: float = STEREO_BASELINE) -> np.ndarray:
+def stereo_transform_np(
+    side_sign: float, flip_sign: float, baseline: float = STEREO_BASELINE
+) -> np.ndarray:
     """[4,4] target -> stereo-partner transform, a pure x translation (SPEC §1).
 
     T = I with T[0,3] = side_sign * flip_sign * baseline; side_sign is -1 for a left-camera target,
@@ -230,14 +233,21 @@ def draw_augmentation(
 def _check_sample(sample: dict[str, Any], num_frames: int, record: Any) -> None:
     """Raises a ValueError naming the key and shape when a source returns a malformed sample."""
     images = np.asarray(sample.get("images"))
-    if images.ndim != 4 or images.shape[0] != num_frames or images.shape[-1] != 3 or images.dtype != np.uint8:
+    if (
+        images.ndim != 4
+        or images.shape[0] != num_frames
+        or images.shape[-1] != 3
+        or images.dtype != np.uint8
+    ):
         raise ValueError(
             f"source.load({record!r}) returned 'images' {images.dtype} {images.shape}; expected uint8 "
             f"[F={num_frames},H,W,3] in the order of source.frame_ids (see CONTRACT 'Data samples')."
         )
     for key in ("K_norm", "side_sign"):
         if key not in sample:
-            raise ValueError(f"source.load({record!r}) returned no '{key}' (required by CONTRACT 'Data samples').")
+            raise ValueError(
+                f"source.load({record!r}) returned no '{key}' (required by CONTRACT 'Data samples')."
+            )
     if np.shape(sample["K_norm"]) != (3, 3):
         raise ValueError(
             f"source.load({record!r}) returned 'K_norm' of shape {np.shape(sample['K_norm'])}; expected [3,3]."
@@ -274,7 +284,9 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
             sample, error = None, e
         if sample is not None:
             if attempt:
-                logging.warning("pipeline: replaced %d unreadable sample(s) before position %d", attempt, pos)
+                logging.warning(
+                    "pipeline: replaced %d unreadable sample(s) before position %d", attempt, pos
+                )
             return sample, attempt
         if not skip_unreadable:
             raise ValueError(
@@ -282,7 +294,10 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
                 "file or pass skip_unreadable=True to replace it by the next readable sample."
             )
         logging.warning(
-            "pipeline: unreadable sample at position %d (%r): %s", pos, record, error or "load returned None"
+            "pipeline: unreadable sample at position %d (%r): %s",
+            pos,
+            record,
+            error or "load returned None",
         )
     raise TooManyUnreadable(
         f"{_MAX_SUBSTITUTIONS} consecutive samples from position {position} of the source are unreadable; "
@@ -311,8 +326,9 @@ class LoadAndResize(grain.transforms.Map):
                 return {"unreadable": np.array(why), "index": np.int64(position)}
             num_replaced = 0
         else:
-            sample, num_replaced = load_sample(self.source, int(position),
-                                               skip_unreadable=self.skip_unreadable)
+            sample, num_replaced = load_sample(
+                self.source, int(position), skip_unreadable=self.skip_unreadable
+            )
         _check_sample(sample, len(frame_ids), position)
         native = np.asarray(sample["images"])
         out = {
@@ -325,7 +341,11 @@ class LoadAndResize(grain.transforms.Map):
         for key in ("depth_gt", "textureless"):
             if key in sample and sample[key] is not None:
                 value = np.asarray(sample[key], np.float32 if key == "depth_gt" else np.bool_)
-                out[key] = value.copy() if self.keep_gt_native else resize_nearest(value, self.height, self.width)
+                out[key] = (
+                    value.copy()
+                    if self.keep_gt_native
+                    else resize_nearest(value, self.height, self.width)
+                )
         if "poses_gt" in sample and sample["poses_gt"] is not None:
             out["poses_gt"] = np.asarray(sample["poses_gt"], np.float32)
         if self.skip_unreadable:
@@ -344,11 +364,15 @@ def load_or_why(source: Any, position: int) -> tuple[dict[str, Any] | None, str]
     except (OSError, ValueError) as error:
         return None, str(error)
     if sample is None:
-        return None, getattr(source, "last_skip_message", None) or f"source.load({record!r}) returned None"
+        return None, getattr(
+            source, "last_skip_message", None
+        ) or f"source.load({record!r}) returned None"
     return sample, ""
 
 
-def finalize_sample(element: dict[str, Any], flip: bool, jitter: JitterParams | None) -> dict[str, Any]:
+def finalize_sample(
+    element: dict[str, Any], flip: bool, jitter: JitterParams | None
+) -> dict[str, Any]:
     """Applies one augmentation decision to a resized sample and builds its batch entry.
 
     The flip mirrors every frame, the ground truth and the geometry (K, stereo sign, poses), and
@@ -369,7 +393,9 @@ def finalize_sample(element: dict[str, Any], flip: bool, jitter: JitterParams | 
         out["poses_gt"] = mirror_poses(element["poses_gt"]) if flip else element["poses_gt"]
     out["images"] = images
     out["images_aug"] = color_jitter(images, jitter) if jitter is not None else images.copy()
-    out["pose_images_aug"] = color_jitter(pose_images, jitter) if jitter is not None else pose_images
+    out["pose_images_aug"] = (
+        color_jitter(pose_images, jitter) if jitter is not None else pose_images
+    )
     out["K"] = K.astype(np.float32)
     flip_sign = -1.0 if flip else 1.0
     if element.get("has_stereo", False):
@@ -448,9 +474,13 @@ def make_map_dataset(
 ) -> grain.MapDataset:
     """Random-access dataset of batches (element i = batch i of this process); see ``make_dataset``."""
     if not 0 <= process_index < process_count:
-        raise ValueError(f"process_index={process_index} must lie in [0, process_count={process_count}).")
+        raise ValueError(
+            f"process_index={process_index} must lie in [0, process_count={process_count})."
+        )
     if batch_size < 1:
-        raise ValueError(f"batch_size={batch_size} must be positive (it is the per-process batch size).")
+        raise ValueError(
+            f"batch_size={batch_size} must be positive (it is the per-process batch size)."
+        )
     if drop_unreadable and (batch_size != 1 or augment):
         raise ValueError("drop_unreadable (evaluation) needs batch_size=1 and augment=False")
     local = len(range(process_index, len(source), process_count))
@@ -558,12 +588,15 @@ def make_dataset(
         drop_unreadable=drop_unreadable,
     )
     it_ds = ds.to_iter_dataset(
-        grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=max(prefetch_batches, read_threads))
+        grain.ReadOptions(
+            num_threads=read_threads, prefetch_buffer_size=max(prefetch_batches, read_threads)
+        )
     )
     if num_workers > 0:
         it_ds = it_ds.mp_prefetch(
             grain.MultiprocessingOptions(
-                num_workers=num_workers, per_worker_buffer_size=max(1, prefetch_batches // num_workers)
+                num_workers=num_workers,
+                per_worker_buffer_size=max(1, prefetch_batches // num_workers),
             ),
             worker_init_fn=_worker_init,
         )
@@ -573,7 +606,9 @@ def make_dataset(
 # ----------------------------------------------------------------------------------------------
 # Global arrays
 # ----------------------------------------------------------------------------------------------
-def to_global_batch(batch: dict[str, np.ndarray], mesh: Any, data_axis: str = "data") -> dict[str, Any]:
+def to_global_batch(
+    batch: dict[str, np.ndarray], mesh: Any, data_axis: str = "data"
+) -> dict[str, Any]:
     """This process's batch -> global ``jax.Array``s sharded ``P(data_axis)`` on the leading axis.
 
     Each process passes the rows it loaded (its process slice); the global batch is their
@@ -582,10 +617,13 @@ def to_global_batch(batch: dict[str, np.ndarray], mesh: Any, data_axis: str = "d
     """
     # Imported here so that grain worker processes, which import this module, never load jax.
     import jax
-    from jax.sharding import NamedSharding, PartitionSpec as P
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
 
     if data_axis not in mesh.axis_names:
-        raise ValueError(f"mesh axes {mesh.axis_names} have no '{data_axis}' axis; build the mesh with it.")
+        raise ValueError(
+            f"mesh axes {mesh.axis_names} have no '{data_axis}' axis; build the mesh with it."
+        )
     sharding = NamedSharding(mesh, P(data_axis))
     out = {}
     for key, value in batch.items():

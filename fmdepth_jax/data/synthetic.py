@@ -52,7 +52,8 @@ import math
 import os
 import pathlib
 import threading
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -88,8 +89,17 @@ _LOOP_MIN_AREA = 1500
 # Material ids (``render(...)["material"]``).
 SKY, ROAD, SIDEWALK, BRICK, WINDOWS, SIDING, FLAT_WALL, CAR_PAINT, CAR_GLASS, TYRE, POLE = range(11)
 MATERIAL_NAMES = (
-    "sky", "road", "sidewalk", "brick", "windows", "siding", "flat_wall", "car_paint",
-    "car_glass", "tyre", "pole",
+    "sky",
+    "road",
+    "sidewalk",
+    "brick",
+    "windows",
+    "siding",
+    "flat_wall",
+    "car_paint",
+    "car_glass",
+    "tyre",
+    "pole",
 )
 TEXTURELESS_MATERIALS = (SKY, FLAT_WALL, CAR_PAINT, CAR_GLASS, TYRE, POLE)
 _TEXTURELESS_LUT = np.isin(np.arange(len(MATERIAL_NAMES)), TEXTURELESS_MATERIALS)
@@ -232,8 +242,9 @@ def _cell_neighbour(x, fw, period):
 def _filtered_cells(ix, jx, wx, iy, jy, wy, salt):
     """Random cell values [0,1) (table lookups) box-filtered with the weights of
     ``_cell_neighbour`` along x and y (four cells)."""
-    return ((1 - wx) * ((1 - wy) * _lattice01(ix, iy, salt) + wy * _lattice01(ix, jy, salt))
-            + wx * ((1 - wy) * _lattice01(jx, iy, salt) + wy * _lattice01(jx, jy, salt)))
+    return (1 - wx) * ((1 - wy) * _lattice01(ix, iy, salt) + wy * _lattice01(ix, jy, salt)) + wx * (
+        (1 - wy) * _lattice01(jx, iy, salt) + wy * _lattice01(jx, jy, salt)
+    )
 
 
 def _rot_y(a: float) -> np.ndarray:
@@ -278,8 +289,16 @@ class Layout:
 
 
 _WALL_COLORS = np.array(
-    [[0.86, 0.82, 0.74], [0.78, 0.76, 0.72], [0.92, 0.90, 0.86], [0.70, 0.72, 0.76],
-     [0.84, 0.72, 0.60], [0.66, 0.70, 0.62], [0.88, 0.80, 0.66], [0.60, 0.58, 0.56]]
+    [
+        [0.86, 0.82, 0.74],
+        [0.78, 0.76, 0.72],
+        [0.92, 0.90, 0.86],
+        [0.70, 0.72, 0.76],
+        [0.84, 0.72, 0.60],
+        [0.66, 0.70, 0.62],
+        [0.88, 0.80, 0.66],
+        [0.60, 0.58, 0.56],
+    ]
 )
 _BRICK_COLORS = np.array(
     [[0.62, 0.30, 0.22], [0.55, 0.34, 0.26], [0.70, 0.42, 0.30], [0.48, 0.28, 0.22]]
@@ -288,8 +307,16 @@ _SIDING_COLORS = np.array(
     [[0.55, 0.62, 0.70], [0.62, 0.70, 0.58], [0.85, 0.80, 0.66], [0.75, 0.55, 0.50]]
 )
 _CAR_COLORS = np.array(
-    [[0.90, 0.90, 0.90], [0.65, 0.67, 0.70], [0.12, 0.12, 0.14], [0.70, 0.10, 0.10],
-     [0.12, 0.25, 0.60], [0.20, 0.40, 0.30], [0.85, 0.75, 0.25], [0.45, 0.30, 0.20]]
+    [
+        [0.90, 0.90, 0.90],
+        [0.65, 0.67, 0.70],
+        [0.12, 0.12, 0.14],
+        [0.70, 0.10, 0.10],
+        [0.12, 0.25, 0.60],
+        [0.20, 0.40, 0.30],
+        [0.85, 0.75, 0.25],
+        [0.45, 0.30, 0.20],
+    ]
 )
 
 
@@ -303,9 +330,19 @@ def _build_layout(seed: int, z_start: float, z_end: float) -> Layout:
         # index (which shifts when an earlier stream gets longer).
         rank = stream_key[2]
         stream_key[2] += 1
-        rows.append(dict(lo=lo, hi=hi, material=material, color=color, color2=color2,
-                         period=period, size=size, phase=phase,
-                         salt=_hash_salt(seed, stream_key[0], stream_key[1], rank)))
+        rows.append(
+            dict(
+                lo=lo,
+                hi=hi,
+                material=material,
+                color=color,
+                color2=color2,
+                period=period,
+                size=size,
+                phase=phase,
+                salt=_hash_salt(seed, stream_key[0], stream_key[1], rank),
+            )
+        )
 
     g = CAMERA_HEIGHT_M
     for side_code, side in enumerate((-1.0, 1.0)):
@@ -332,20 +369,41 @@ def _build_layout(seed: int, z_start: float, z_end: float) -> Layout:
             material = rng.choice([BRICK, WINDOWS, SIDING, FLAT_WALL], p=[0.2, 0.22, 0.13, 0.45])
             if material == BRICK:
                 color = _BRICK_COLORS[rng.integers(len(_BRICK_COLORS))] * rng.uniform(0.9, 1.1)
-                add(lo, hi, material, color, color2=(0.78, 0.76, 0.72),
-                    period=(rng.uniform(0.5, 0.7), rng.uniform(0.25, 0.32)), size=(0.05, 0.05),
-                    phase=(rng.uniform(0, 1), 0.0))
+                add(
+                    lo,
+                    hi,
+                    material,
+                    color,
+                    color2=(0.78, 0.76, 0.72),
+                    period=(rng.uniform(0.5, 0.7), rng.uniform(0.25, 0.32)),
+                    size=(0.05, 0.05),
+                    phase=(rng.uniform(0, 1), 0.0),
+                )
             elif material == WINDOWS:
                 color = _WALL_COLORS[rng.integers(len(_WALL_COLORS))] * rng.uniform(0.9, 1.05)
                 glass = np.array([0.16, 0.20, 0.26]) * rng.uniform(0.8, 1.3)
                 period = (rng.uniform(2.4, 3.6), rng.uniform(3.0, 3.6))
-                add(lo, hi, material, color, color2=glass, period=period,
+                add(
+                    lo,
+                    hi,
+                    material,
+                    color,
+                    color2=glass,
+                    period=period,
                     size=(period[0] * rng.uniform(0.35, 0.6), period[1] * rng.uniform(0.4, 0.6)),
-                    phase=(rng.uniform(0, period[0]), rng.uniform(0.6, 1.2)))
+                    phase=(rng.uniform(0, period[0]), rng.uniform(0.6, 1.2)),
+                )
             elif material == SIDING:
                 color = _SIDING_COLORS[rng.integers(len(_SIDING_COLORS))] * rng.uniform(0.9, 1.1)
-                add(lo, hi, material, color, color2=color * 0.6,
-                    period=(1.0, rng.uniform(0.22, 0.35)), size=(0.0, 0.05))
+                add(
+                    lo,
+                    hi,
+                    material,
+                    color,
+                    color2=color * 0.6,
+                    period=(1.0, rng.uniform(0.22, 0.35)),
+                    size=(0.0, 0.05),
+                )
             else:
                 color = _WALL_COLORS[rng.integers(len(_WALL_COLORS))] * rng.uniform(0.85, 1.05)
                 add(lo, hi, material, color, period=(1.0, height))
@@ -363,12 +421,21 @@ def _build_layout(seed: int, z_start: float, z_end: float) -> Layout:
                 glass = np.array([0.10, 0.12, 0.15]) * rng.uniform(0.8, 1.4)
                 x0, x1 = xc - width / 2, xc + width / 2
                 add((x0, g - top, z), (x1, g - 0.3, z + length), CAR_PAINT, paint)
-                add((x0 + 0.1, g - 0.3, z + 0.4), (x1 - 0.1, g, z + length - 0.4), TYRE,
-                    (0.05, 0.05, 0.06))
+                add(
+                    (x0 + 0.1, g - 0.3, z + 0.4),
+                    (x1 - 0.1, g, z + length - 0.4),
+                    TYRE,
+                    (0.05, 0.05, 0.06),
+                )
                 c0 = z + length * rng.uniform(0.25, 0.35)
                 cabin_top = g - top - rng.uniform(0.4, 0.5)
-                add((x0 + 0.12, cabin_top, c0), (x1 - 0.12, g - top, c0 + length * 0.45),
-                    CAR_GLASS, glass, color2=paint)  # color2: the painted roof
+                add(
+                    (x0 + 0.12, cabin_top, c0),
+                    (x1 - 0.12, g - top, c0 + length * 0.45),
+                    CAR_GLASS,
+                    glass,
+                    color2=paint,
+                )  # color2: the painted roof
                 z += length + rng.uniform(1.0, 3.0)
             else:
                 z += rng.uniform(4.0, 12.0)
@@ -388,9 +455,15 @@ def _build_layout(seed: int, z_start: float, z_end: float) -> Layout:
 
     salts = np.array([r["salt"] for r in rows], np.int64)
     return Layout(
-        lo=stack("lo"), hi=stack("hi"), material=stack("material", np.int64),
-        color=np.clip(stack("color"), 0.0, 1.0), color2=np.clip(stack("color2"), 0.0, 1.0),
-        period=stack("period"), size=stack("size"), phase=stack("phase"), salt=salts,
+        lo=stack("lo"),
+        hi=stack("hi"),
+        material=stack("material", np.int64),
+        color=np.clip(stack("color"), 0.0, 1.0),
+        color2=np.clip(stack("color2"), 0.0, 1.0),
+        period=stack("period"),
+        size=stack("size"),
+        phase=stack("phase"),
+        salt=salts,
     )
 
 
@@ -413,8 +486,9 @@ class Trajectory:
         k = 2 * math.pi / self.sway_len
         x = self.sway_amp * math.sin(k * z + self.sway_phase)
         yaw = math.atan(self.sway_amp * k * math.cos(k * z + self.sway_phase))
-        pitch = self.pitch_amp * math.sin(2 * math.pi * frame / self.pitch_period
-                                          + self.pitch_phase)
+        pitch = self.pitch_amp * math.sin(
+            2 * math.pi * frame / self.pitch_period + self.pitch_phase
+        )
         T = np.eye(4)
         T[:3, :3] = _rot_y(yaw) @ _rot_x(pitch)
         T[:3, 3] = (x, 0.0, z)
@@ -466,8 +540,13 @@ class SyntheticWorld:
       k_norm: normalised intrinsics [3,3] (default KITTI's); scaled to each render resolution.
     """
 
-    def __init__(self, seed: int, num_frames: int = 200, far_depth: float = FAR_DEPTH_M,
-                 k_norm: np.ndarray | None = None):
+    def __init__(
+        self,
+        seed: int,
+        num_frames: int = 200,
+        far_depth: float = FAR_DEPTH_M,
+        k_norm: np.ndarray | None = None,
+    ):
         if num_frames < 1:
             raise ValueError(f"SyntheticWorld: num_frames must be >= 1, got {num_frames}.")
         if not far_depth > 1.0:
@@ -517,8 +596,9 @@ class SyntheticWorld:
             )
 
     # ---------------------------------------------------------------- rendering
-    def render(self, frame: int, side: str = "l", height: int = 96,
-               width: int = 320) -> dict[str, np.ndarray]:
+    def render(
+        self, frame: int, side: str = "l", height: int = 96, width: int = 320
+    ) -> dict[str, np.ndarray]:
         """Ray-cast one view of camera ``side`` at ``frame``.
 
         Returns a dict: ``image`` float32 [H,W,3] in [0,1], ``depth`` float32 [H,W] camera-z in
@@ -545,9 +625,11 @@ class SyntheticWorld:
         depth = np.minimum(t, self.far_depth)
         image, material = self._shade(d, origin, R, K, depth, surface, axis)
         return dict(
-            image=image, depth=depth.astype(np.float32),
+            image=image,
+            depth=depth.astype(np.float32),
             textureless=_textureless_mask(surface, axis, material),
-            material=material, surface=surface,
+            material=material,
+            surface=surface,
         )
 
     def _cast(self, d, origin, R, K, height, width):
@@ -679,8 +761,9 @@ class SyntheticWorld:
             if a == 1:
                 ground = np.flatnonzero(sid == 1)
                 if ground.size:
-                    grey, mat = _ground_albedo(s[ground], h[ground], fw_s[ground], fw_h[ground],
-                                               self._texture_salt)
+                    grey, mat = _ground_albedo(
+                        s[ground], h[ground], fw_s[ground], fw_h[ground], self._texture_salt
+                    )
                     g = idx[ground]
                     for c in range(3):
                         albedo[c, g] = grey * _GROUND_TINT[c]
@@ -761,8 +844,12 @@ def _ground_albedo(x, z, fw_x, fw_z, salt: int):
         xr, zr, fxr, fzr = x[r], z[r], fw_x[r], fw_z[r]
         # Asphalt: grey with strong multi-scale grain and darker patches.
         g = 0.34 + 0.22 * _fbm(xr, zr, np.maximum(fxr, fzr), 0.35, 5, salt + 11)
-        for xc, dashed in ((-1.75, True), (1.75, True), (-(ROAD_HALF_WIDTH_M - 0.25), False),
-                           (ROAD_HALF_WIDTH_M - 0.25, False)):
+        for xc, dashed in (
+            (-1.75, True),
+            (1.75, True),
+            (-(ROAD_HALF_WIDTH_M - 0.25), False),
+            (ROAD_HALF_WIDTH_M - 0.25, False),
+        ):
             # Lane lines 16 cm wide: dashed (3 m every 9 m) between lanes, solid at the edges.
             near = np.flatnonzero(np.abs(xr - xc) < 0.08 + fxr)
             if near.size:
@@ -774,11 +861,14 @@ def _ground_albedo(x, z, fw_x, fw_z, salt: int):
     if w.size:
         xw, zw, fxw, fzw = x[w], z[w], fw_x[w], fw_z[w]
         # Sidewalk: 1.2 m slabs with joints and per-slab tone.
-        slab_area = (1 - _filtered_lines(xw, fxw, 1.2, 0.05)) * (1 - _filtered_lines(zw, fzw, 1.2, 0.05))
+        slab_area = (1 - _filtered_lines(xw, fxw, 1.2, 0.05)) * (
+            1 - _filtered_lines(zw, fzw, 1.2, 0.05)
+        )
         joints = 1 - slab_area
         fw = np.maximum(fxw, fzw)
-        slab = _filtered_cells(*_cell_neighbour(xw, fxw, 1.2), *_cell_neighbour(zw, fzw, 1.2),
-                               salt + 23)
+        slab = _filtered_cells(
+            *_cell_neighbour(xw, fxw, 1.2), *_cell_neighbour(zw, fzw, 1.2), salt + 23
+        )
         tone = 0.60 + 0.14 * (slab - 0.5) * _fade(fw * (1 / 1.2))
         tone += 0.10 * _fbm(xw, zw, fw, 1.0, 3, salt + 29)
         grey[w] = tone * (1 - joints) + 0.40 * joints
@@ -800,13 +890,22 @@ class _Textures:
     roof_material: np.ndarray  # [M] uint8
 
     @classmethod
-    def of(cls, lay: Layout) -> "_Textures":
+    def of(cls, lay: Layout) -> _Textures:
         f32 = lambda a: np.ascontiguousarray(a.T, np.float32)  # noqa: E731
         cabin = lay.material == CAR_GLASS
         roof = np.where(cabin[:, None], lay.color2, lay.color)
         roof_material = np.where(cabin, CAR_PAINT, lay.material).astype(np.uint8)
-        return cls(lay.material.astype(np.uint8), f32(lay.color), f32(lay.color2), f32(lay.period),
-                   f32(lay.size), f32(lay.phase), lay.salt, f32(roof), roof_material)
+        return cls(
+            lay.material.astype(np.uint8),
+            f32(lay.color),
+            f32(lay.color2),
+            f32(lay.period),
+            f32(lay.size),
+            f32(lay.phase),
+            lay.salt,
+            f32(roof),
+            roof_material,
+        )
 
 
 def _box_albedo(tex: _Textures, k, s, h, fw_s, fw_h):
@@ -846,8 +945,10 @@ def _box_albedo(tex: _Textures, k, s, h, fw_s, fw_h):
         ss, hh = s[sel] - tex.phase[0, b], h[sel] - tex.phase[1, b]
         glass = _filtered_lines(ss, fs, ps, tex.size[0, b])
         glass *= _filtered_lines(hh, fh, ph, tex.size[1, b]) * (hh > 0)
-        cell = _filtered_cells(*_cell_neighbour(ss, fs, ps), *_cell_neighbour(hh, fh, ph),
-                               tex.salt[b]) - 0.5
+        cell = (
+            _filtered_cells(*_cell_neighbour(ss, fs, ps), *_cell_neighbour(hh, fh, ph), tex.salt[b])
+            - 0.5
+        )
         glass_col = tex.color2[:, b] * (1 + 0.8 * cell * _fade(np.maximum(fs / ps, fh / ph)))
         grain = _fbm(s[sel], hh, np.maximum(fs, fh), 0.6, 2, tex.salt[b] + 1)
         wall = out[:, sel] * (1 + 0.12 * grain)
@@ -885,7 +986,7 @@ def _textureless_mask(surface, axis, material):
     for dv in range(3):
         for du in range(3):
             if dv != 1 or du != 1:
-                same &= padded[dv:dv + H, du:du + W] == key
+                same &= padded[dv : dv + H, du : du + W] == key
     return same
 
 
@@ -976,10 +1077,19 @@ class SyntheticSource:
         Samples are the same either way.
     """
 
-    def __init__(self, split: str = "train", num_samples: int = 1000, height: int = 96,
-                 width: int = 320, frame_ids: Sequence[int | str] = (0, -1, 1, "s"), seed: int = 0,
-                 frames_per_world: int = 100, right_fraction: float = 0.0,
-                 far_depth: float = FAR_DEPTH_M, view_cache_bytes: int = VIEW_CACHE_BYTES):
+    def __init__(
+        self,
+        split: str = "train",
+        num_samples: int = 1000,
+        height: int = 96,
+        width: int = 320,
+        frame_ids: Sequence[int | str] = (0, -1, 1, "s"),
+        seed: int = 0,
+        frames_per_world: int = 100,
+        right_fraction: float = 0.0,
+        far_depth: float = FAR_DEPTH_M,
+        view_cache_bytes: int = VIEW_CACHE_BYTES,
+    ):
         world_seed(split, 0, seed)  # validates split
         frame_ids = tuple(frame_ids)
         if not frame_ids or frame_ids[0] != 0:
@@ -1040,13 +1150,21 @@ class SyntheticSource:
             key = [self.seed, _SPLIT_OFFSETS[self.split], index, 0x51DE]
             if np.random.default_rng(np.random.SeedSequence(key)).random() < self.right_fraction:
                 side = "r"
-        return dict(world_seed=world_seed(self.split, w, self.seed), frame=self._margin + f,
-                    side=side, index=index)
+        return dict(
+            world_seed=world_seed(self.split, w, self.seed),
+            frame=self._margin + f,
+            side=side,
+            index=index,
+        )
 
     def world(self, record: dict[str, Any]) -> SyntheticWorld:
         """The (cached) world of a record."""
-        return _cached_world(int(record["world_seed"]), self.frames_per_world + 2 * self._margin,
-                             self.far_depth, self._k_norm.tobytes())
+        return _cached_world(
+            int(record["world_seed"]),
+            self.frames_per_world + 2 * self._margin,
+            self.far_depth,
+            self._k_norm.tobytes(),
+        )
 
     def load(self, record: dict[str, Any]) -> dict[str, np.ndarray]:
         """Render the sample of ``record`` (plain numpy, picklable).
@@ -1075,7 +1193,9 @@ class SyntheticSource:
             index=np.int64(record["index"]),
         )
 
-    def _view(self, world: SyntheticWorld, seed: int, frame: int, side: str) -> tuple[np.ndarray, ...]:
+    def _view(
+        self, world: SyntheticWorld, seed: int, frame: int, side: str
+    ) -> tuple[np.ndarray, ...]:
         """(uint8 image [H,W,3], depth float32 [H,W], textureless bool [H,W]) of one view, rendered
         or from the cache."""
         key = (seed, frame, side)
@@ -1156,8 +1276,13 @@ def _oxts_packets(world: SyntheticWorld) -> np.ndarray:
     poses = [A @ world.camera_to_world(f, "l") @ T_imu_to_cam for f in range(world.num_frames)]
     scale = math.cos(math.radians(_OXTS_LAT0))
     north0 = math.log(math.tan(math.radians(90.0 + _OXTS_LAT0) / 2))
-    mercator0 = np.array([scale * _EARTH_RADIUS_M * math.radians(_OXTS_LON0),
-                          scale * _EARTH_RADIUS_M * north0, _OXTS_ALT0])
+    mercator0 = np.array(
+        [
+            scale * _EARTH_RADIUS_M * math.radians(_OXTS_LON0),
+            scale * _EARTH_RADIUS_M * north0,
+            _OXTS_ALT0,
+        ]
+    )
     packets = np.zeros((len(poses), len(_OXTS_FIELDS)))
     for i, T in enumerate(poses):
         # Positions relative to the first frame, so that the first packet sits at lat0 exactly.
@@ -1207,10 +1332,18 @@ def read_calib_file(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return out
 
 
-def export_kitti_layout(out_dir: str | os.PathLike, *, num_train_drives: int = 2,
-                        num_test_drives: int = 1, frames_per_drive: int = 20, height: int = 192,
-                        width: int = 640, seed: int = 0, date: str = "2000_01_01",
-                        far_depth: float = FAR_DEPTH_M) -> dict[str, Any]:
+def export_kitti_layout(
+    out_dir: str | os.PathLike,
+    *,
+    num_train_drives: int = 2,
+    num_test_drives: int = 1,
+    frames_per_drive: int = 20,
+    height: int = 192,
+    width: int = 640,
+    seed: int = 0,
+    date: str = "2000_01_01",
+    far_depth: float = FAR_DEPTH_M,
+) -> dict[str, Any]:
     """Write synthetic drives as a folder in the KITTI raw layout (readable like kitti_raw_tiny).
 
     Layout under ``out_dir``:
@@ -1283,8 +1416,9 @@ def export_kitti_layout(out_dir: str | os.PathLike, *, num_train_drives: int = 2
     return dict(root=root, drives=drives, **paths)
 
 
-def _write_drive(world: SyntheticWorld, drive_dir: pathlib.Path, date: str, height: int,
-                 width: int) -> None:
+def _write_drive(
+    world: SyntheticWorld, drive_dir: pathlib.Path, date: str, height: int, width: int
+) -> None:
     """Images, timestamps and ground-truth depth of both cameras of one drive."""
     import cv2  # local: the renderer itself needs only numpy
 
@@ -1302,9 +1436,13 @@ def _write_drive(world: SyntheticWorld, drive_dir: pathlib.Path, date: str, heig
             depth = np.where(r["depth"] < world.far_depth, r["depth"], 0.0).astype(np.float32)
             bgr = cv2.cvtColor(_to_uint8(r["image"]), cv2.COLOR_RGB2BGR)
             depth_png = np.round(depth * 256.0).clip(0, 65535).astype(np.uint16)
-            for path, image in ((img_dir / f"{name}.png", bgr),
-                                (gt_dir / f"{name}.png", depth_png)):
+            for path, image in (
+                (img_dir / f"{name}.png", bgr),
+                (gt_dir / f"{name}.png", depth_png),
+            ):
                 if not cv2.imwrite(str(path), image):
-                    raise OSError(f"export_kitti_layout: could not write {path}; check the folder "
-                                  f"is writable and has space.")
+                    raise OSError(
+                        f"export_kitti_layout: could not write {path}; check the folder "
+                        f"is writable and has space."
+                    )
             np.savez_compressed(npz_dir / f"{name}.npz", velodyne_depth=depth)

@@ -46,7 +46,7 @@ import shutil
 import socket
 import time
 import warnings
-from typing import Iterator, Sequence
+from collections.abc import Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -87,11 +87,15 @@ def natural_key(name: str) -> tuple:
 
 
 def _images_in(folder: pathlib.Path) -> list[pathlib.Path]:
-    return sorted((p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
-                  key=lambda p: natural_key(p.name))
+    return sorted(
+        (p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS),
+        key=lambda p: natural_key(p.name),
+    )
 
 
-def find_sequences(root: str | os.PathLike, exclude: Sequence[str | os.PathLike] = ()) -> list[SequenceInput]:
+def find_sequences(
+    root: str | os.PathLike, exclude: Sequence[str | os.PathLike] = ()
+) -> list[SequenceInput]:
     """The sequences of ``root`` (module docstring), in name order, leaving out the folders of
     ``exclude`` (the stereo partner's frames, ground-truth maps) where they lie inside it. Raises
     ``DataError`` when the root does not exist, is a file of another kind, or holds neither frames
@@ -99,31 +103,41 @@ def find_sequences(root: str | os.PathLike, exclude: Sequence[str | os.PathLike]
     root = pathlib.Path(root)
     skip = {pathlib.Path(p).resolve() for p in exclude if str(p)}
     if not root.exists():
-        raise errors.DataError(f"data.root {root} does not exist; pass a video file, a folder of frames or "
-                               f"a folder of such folders and videos")
+        raise errors.DataError(
+            f"data.root {root} does not exist; pass a video file, a folder of frames or "
+            f"a folder of such folders and videos"
+        )
     if root.is_file():
         if root.suffix.lower() not in VIDEO_EXTENSIONS:
-            raise errors.DataError(f"data.root {root} is a {root.suffix or 'extension-less'} file; a file root "
-                                   f"must be a video ({', '.join(VIDEO_EXTENSIONS)})")
+            raise errors.DataError(
+                f"data.root {root} is a {root.suffix or 'extension-less'} file; a file root "
+                f"must be a video ({', '.join(VIDEO_EXTENSIONS)})"
+            )
         return [SequenceInput(root.name, "video", root)]
     sequences = []
     for folder, subfolders, names in os.walk(root):
-        subfolders[:] = sorted((d for d in subfolders if (pathlib.Path(folder) / d).resolve() not in skip),
-                               key=natural_key)
+        subfolders[:] = sorted(
+            (d for d in subfolders if (pathlib.Path(folder) / d).resolve() not in skip),
+            key=natural_key,
+        )
         folder = pathlib.Path(folder)
         if folder.resolve() in skip:
             continue
         rel = folder.relative_to(root).as_posix()
         images = _images_in(folder)
         if images:
-            sequences.append(SequenceInput(root.name if rel == "." else rel, "frames", folder, tuple(images)))
+            sequences.append(
+                SequenceInput(root.name if rel == "." else rel, "frames", folder, tuple(images))
+            )
         for name in sorted(names, key=natural_key):
             if pathlib.Path(name).suffix.lower() in VIDEO_EXTENSIONS:
                 path = folder / name
                 sequences.append(SequenceInput(path.relative_to(root).as_posix(), "video", path))
     if not sequences:
-        raise errors.DataError(f"data.root {root} holds no frames ({', '.join(IMAGE_EXTENSIONS)}) and no videos "
-                               f"({', '.join(VIDEO_EXTENSIONS)}), in it or any folder below it")
+        raise errors.DataError(
+            f"data.root {root} holds no frames ({', '.join(IMAGE_EXTENSIONS)}) and no videos "
+            f"({', '.join(VIDEO_EXTENSIONS)}), in it or any folder below it"
+        )
     return sorted(sequences, key=lambda s: natural_key(s.name))
 
 
@@ -144,8 +158,10 @@ def read_frames(seq: SequenceInput) -> Iterator[tuple[str, np.ndarray | None, st
         return
     capture = cv2.VideoCapture(str(seq.path))
     if not capture.isOpened():
-        raise errors.DataError(f"cannot open video {seq.path}: OpenCV has no decoder for it or it is not a "
-                               f"video; convert it (e.g. to H.264 MP4) or extract its frames into a folder")
+        raise errors.DataError(
+            f"cannot open video {seq.path}: OpenCV has no decoder for it or it is not a "
+            f"video; convert it (e.g. to H.264 MP4) or extract its frames into a folder"
+        )
     try:
         stated = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         index = 0
@@ -158,10 +174,20 @@ def read_frames(seq: SequenceInput) -> Iterator[tuple[str, np.ndarray | None, st
     finally:
         capture.release()
     if index == 0:
-        raise errors.DataError(f"video {seq.path} has no readable frame (truncated or an unsupported codec)")
-    if stated > index + 1:  # containers round their frame count; more than one missing is a decoding stop
-        yield f"{index:06d}", None, (f"{seq.path}: decoding stopped at frame {index} of the {stated} its "
-                                     f"container states (truncated file?)")
+        raise errors.DataError(
+            f"video {seq.path} has no readable frame (truncated or an unsupported codec)"
+        )
+    if (
+        stated > index + 1
+    ):  # containers round their frame count; more than one missing is a decoding stop
+        yield (
+            f"{index:06d}",
+            None,
+            (
+                f"{seq.path}: decoding stopped at frame {index} of the {stated} its "
+                f"container states (truncated file?)"
+            ),
+        )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -190,23 +216,30 @@ class FrameGeometry:
         return self.resized_hw[0] / cut_h, self.resized_hw[1] / cut_w
 
 
-def plan_geometry(source_hw: tuple[int, int], crop: Sequence[int], out_hw: tuple[int, int],
-                  fit: str = "crop") -> FrameGeometry:
+def plan_geometry(
+    source_hw: tuple[int, int], crop: Sequence[int], out_hw: tuple[int, int], fit: str = "crop"
+) -> FrameGeometry:
     """The ``FrameGeometry`` of ``fit`` ("crop" | "pad" | "stretch") for frames of ``source_hw``."""
     if fit not in FITS:
         raise errors.ConfigError(f"data.fit={fit!r}: must be one of {', '.join(FITS)}")
     top, bottom, left, right = (int(c) for c in crop)
     cut_h, cut_w = source_hw[0] - top - bottom, source_hw[1] - left - right
     if cut_h < 8 or cut_w < 8:
-        raise errors.ConfigError(f"data.crop={tuple(crop)} (top, bottom, left, right) leaves {cut_h}x{cut_w} of "
-                                 f"{source_hw[0]}x{source_hw[1]} frames; cut less")
+        raise errors.ConfigError(
+            f"data.crop={tuple(crop)} (top, bottom, left, right) leaves {cut_h}x{cut_w} of "
+            f"{source_hw[0]}x{source_hw[1]} frames; cut less"
+        )
     height, width = out_hw
     if fit == "stretch":
-        return FrameGeometry(tuple(source_hw), (top, bottom, left, right), (height, width), (0, 0), (height, width))
+        return FrameGeometry(
+            tuple(source_hw), (top, bottom, left, right), (height, width), (0, 0), (height, width)
+        )
     scale = (max if fit == "crop" else min)(height / cut_h, width / cut_w)
     # The side that decides the scale matches the output exactly; the other rounds to a whole pixel.
-    resized = (height if math.isclose(scale, height / cut_h) else max(1, round(cut_h * scale)),
-               width if math.isclose(scale, width / cut_w) else max(1, round(cut_w * scale)))
+    resized = (
+        height if math.isclose(scale, height / cut_h) else max(1, round(cut_h * scale)),
+        width if math.isclose(scale, width / cut_w) else max(1, round(cut_w * scale)),
+    )
     if fit == "crop":
         resized = (max(resized[0], height), max(resized[1], width))
     else:
@@ -214,14 +247,18 @@ def plan_geometry(source_hw: tuple[int, int], crop: Sequence[int], out_hw: tuple
     offset = ((resized[0] - height) // 2, (resized[1] - width) // 2)
     if fit == "pad":
         offset = (-((height - resized[0]) // 2), -((width - resized[1]) // 2))
-    return FrameGeometry(tuple(source_hw), (top, bottom, left, right), resized, offset, (height, width))
+    return FrameGeometry(
+        tuple(source_hw), (top, bottom, left, right), resized, offset, (height, width)
+    )
 
 
-def apply_geometry(image: np.ndarray, geometry: FrameGeometry, *, nearest: bool = False) -> np.ndarray:
+def apply_geometry(
+    image: np.ndarray, geometry: FrameGeometry, *, nearest: bool = False
+) -> np.ndarray:
     """An original frame [H0,W0,...] -> [H,W,...] (area/bilinear for images, nearest for depth maps)."""
     top, bottom, left, right = geometry.crop
     h0, w0 = geometry.source_hw
-    cut = image[top:h0 - bottom, left:w0 - right]
+    cut = image[top : h0 - bottom, left : w0 - right]
     rh, rw = geometry.resized_hw
     if nearest:
         flag = cv2.INTER_NEAREST_EXACT
@@ -231,9 +268,9 @@ def apply_geometry(image: np.ndarray, geometry: FrameGeometry, *, nearest: bool 
     oy, ox = geometry.offset
     height, width = geometry.out_hw
     if oy >= 0 and ox >= 0:
-        return np.ascontiguousarray(resized[oy:oy + height, ox:ox + width])
+        return np.ascontiguousarray(resized[oy : oy + height, ox : ox + width])
     out = np.zeros((height, width, *resized.shape[2:]), resized.dtype)
-    out[-oy:-oy + rh, -ox:-ox + rw] = resized
+    out[-oy : -oy + rh, -ox : -ox + rw] = resized
     return out
 
 
@@ -269,7 +306,9 @@ def transform_intrinsics(K: np.ndarray, geometry: FrameGeometry) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # Intrinsics
 # ----------------------------------------------------------------------------------------------
-def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float, source_hw: tuple[int, int]) -> np.ndarray:
+def intrinsics_matrix(
+    fx: float, fy: float, cx: float, cy: float, source_hw: tuple[int, int]
+) -> np.ndarray:
     """[3,3] pixel intrinsics; values all below 4 are read as normalised by width / height."""
     if max(abs(fx), abs(fy), abs(cx), abs(cy)) < 4:
         fx, cx = fx * source_hw[1], cx * source_hw[1]
@@ -297,14 +336,18 @@ def read_intrinsics_file(path: str | os.PathLike) -> tuple[float, float, float, 
             else:
                 bare.extend(float(v) for v in line.replace(",", " ").split())
     except ValueError as error:
-        raise errors.DataError(f"intrinsics file {path}: {error}; write a 3x3 or 3x4 matrix, or KITTI lines "
-                               f"'P_rect_02: 12 numbers'") from error
+        raise errors.DataError(
+            f"intrinsics file {path}: {error}; write a 3x3 or 3x4 matrix, or KITTI lines "
+            f"'P_rect_02: 12 numbers'"
+        ) from error
     values = next((labelled[k] for k in _CALIB_KEYS if k in labelled), None) if labelled else bare
     if values is None or len(values) not in (9, 12):
         found = f"keys {sorted(labelled)}" if labelled else f"{len(bare)} numbers"
-        raise errors.DataError(f"intrinsics file {path}: expected a 3x3 matrix (9 numbers), a 3x4 projection "
-                               f"matrix (12) or one of the lines {', '.join(k + ':' for k in _CALIB_KEYS)}; found "
-                               f"{found}")
+        raise errors.DataError(
+            f"intrinsics file {path}: expected a 3x3 matrix (9 numbers), a 3x4 projection "
+            f"matrix (12) or one of the lines {', '.join(k + ':' for k in _CALIB_KEYS)}; found "
+            f"{found}"
+        )
     M = np.asarray(values, np.float64).reshape(3, len(values) // 3)
     return float(M[0, 0]), float(M[1, 1]), float(M[0, 2]), float(M[1, 2])
 
@@ -345,13 +388,21 @@ def parse_intrinsics_setting(text: str) -> tuple[float, float, float, float] | p
     path = pathlib.Path(text)
     if path.is_file():
         return path
-    raise errors.ConfigError(f"data.intrinsics={text!r}: expected 'fx,fy,cx,cy' (pixels of the original frames, "
-                             f"or normalised by their width and height when all are below 4) or the path of "
-                             f"an intrinsics file")
+    raise errors.ConfigError(
+        f"data.intrinsics={text!r}: expected 'fx,fy,cx,cy' (pixels of the original frames, "
+        f"or normalised by their width and height when all are below 4) or the path of "
+        f"an intrinsics file"
+    )
 
 
-def sequence_intrinsics(seq: SequenceInput, root: pathlib.Path, source_hw: tuple[int, int], *,
-                        setting: str = "", fov_deg: float = 0.0) -> tuple[np.ndarray, str]:
+def sequence_intrinsics(
+    seq: SequenceInput,
+    root: pathlib.Path,
+    source_hw: tuple[int, int],
+    *,
+    setting: str = "",
+    fov_deg: float = 0.0,
+) -> tuple[np.ndarray, str]:
     """(pixel intrinsics [3,3] of the original frames, where they came from) for one sequence."""
     given = parse_intrinsics_setting(setting)
     if isinstance(given, tuple):
@@ -362,14 +413,17 @@ def sequence_intrinsics(seq: SequenceInput, root: pathlib.Path, source_hw: tuple
         return intrinsics_matrix(*read_intrinsics_file(path), source_hw), str(path)
     if fov_deg and 0 < fov_deg < 180:
         fx = source_hw[1] / 2 / math.tan(math.radians(fov_deg) / 2)
-        return (intrinsics_matrix(fx, fx, source_hw[1] / 2, source_hw[0] / 2, source_hw),
-                f"data.fov_deg={fov_deg:g} (a guess: square pixels, principal point at the centre)")
+        return (
+            intrinsics_matrix(fx, fx, source_hw[1] / 2, source_hw[0] / 2, source_hw),
+            f"data.fov_deg={fov_deg:g} (a guess: square pixels, principal point at the centre)",
+        )
     raise errors.ConfigError(
         f"no intrinsics for sequence {seq.name!r} of {root}: give one of --config.data.intrinsics=fx,fy,cx,cy "
         f"(pixels of the original frames, or normalised when all are below 4), a file {' or '.join(INTRINSICS_FILES)} "
         f"beside the frames (3x3 or 3x4 matrix, KITTI 'P_rect_02:' lines accepted), or "
         f"--config.data.fov_deg=<horizontal field of view> (a guess); README 'Train on your own video' says how "
-        f"to measure them")
+        f"to measure them"
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -398,7 +452,10 @@ class PreparedSequence:
 def default_cache_dir() -> pathlib.Path:
     if os.environ.get("FMDEPTH_CACHE"):
         return pathlib.Path(os.environ["FMDEPTH_CACHE"])
-    return pathlib.Path(os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache") / "fmdepth_jax"
+    return (
+        pathlib.Path(os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache")
+        / "fmdepth_jax"
+    )
 
 
 def _fingerprint(seq: SequenceInput) -> list:
@@ -410,9 +467,13 @@ def _fingerprint(seq: SequenceInput) -> list:
     return out
 
 
-def sequence_cache_key(seq: SequenceInput, out_hw: tuple[int, int], crop: Sequence[int], fit: str) -> str:
+def sequence_cache_key(
+    seq: SequenceInput, out_hw: tuple[int, int], crop: Sequence[int], fit: str
+) -> str:
     """Hex key of a sequence's files (names, sizes, times) and the geometry that prepares it."""
-    payload = json.dumps([_CACHE_VERSION, seq.kind, _fingerprint(seq), list(out_hw), [int(c) for c in crop], fit])
+    payload = json.dumps(
+        [_CACHE_VERSION, seq.kind, _fingerprint(seq), list(out_hw), [int(c) for c in crop], fit]
+    )
     return hashlib.sha1(payload.encode()).hexdigest()[:20]
 
 
@@ -427,13 +488,26 @@ def _read_prepared(folder: pathlib.Path) -> PreparedSequence | None:
             return None
     except (OSError, ValueError, KeyError, TypeError):  # damaged: prepared again
         return None
-    return PreparedSequence(meta["name"], folder, meta["names"], np.asarray(meta["segments"], np.int32),
-                            tuple(meta["source_hw"]), (h, w), meta["dropped"])
+    return PreparedSequence(
+        meta["name"],
+        folder,
+        meta["names"],
+        np.asarray(meta["segments"], np.int32),
+        tuple(meta["source_hw"]),
+        (h, w),
+        meta["dropped"],
+    )
 
 
-def prepare_sequence(seq: SequenceInput, out_hw: tuple[int, int], *, crop: Sequence[int] = (0, 0, 0, 0),
-                     fit: str = "crop", cache_dir: str | os.PathLike | None = None,
-                     progress: bool = True) -> PreparedSequence:
+def prepare_sequence(
+    seq: SequenceInput,
+    out_hw: tuple[int, int],
+    *,
+    crop: Sequence[int] = (0, 0, 0, 0),
+    fit: str = "crop",
+    cache_dir: str | os.PathLike | None = None,
+    progress: bool = True,
+) -> PreparedSequence:
     """Decodes a sequence once into ``cache_dir/<key>/`` (reused when the key matches).
 
     The first readable frame sets the sequence's size; later frames of another size and unreadable
@@ -463,27 +537,44 @@ def prepare_sequence(seq: SequenceInput, out_hw: tuple[int, int], *, crop: Seque
                     dropped["unreadable"].append(f"{name}: {why}")
                     segment += 1
                 elif geometry is not None and rgb.shape[:2] != geometry.source_hw:
-                    dropped["other size"].append(f"{name}: {rgb.shape[0]}x{rgb.shape[1]}, the sequence is "
-                                                 f"{geometry.source_hw[0]}x{geometry.source_hw[1]} (height x width)")
+                    dropped["other size"].append(
+                        f"{name}: {rgb.shape[0]}x{rgb.shape[1]}, the sequence is "
+                        f"{geometry.source_hw[0]}x{geometry.source_hw[1]} (height x width)"
+                    )
                     segment += 1
                 else:
                     if geometry is None:
                         geometry = plan_geometry(rgb.shape[:2], crop, out_hw, fit)
-                    out.write(np.ascontiguousarray(apply_geometry(rgb, geometry), np.uint8).tobytes())
+                    out.write(
+                        np.ascontiguousarray(apply_geometry(rgb, geometry), np.uint8).tobytes()
+                    )
                     names.append(name)
                     segments.append(segment)
                 if progress and stated > _PROGRESS_EVERY and count % _PROGRESS_EVERY == 0:
                     from fmdepth_jax.runtime import logs
 
-                    logs.print_progress(f"decoding {seq.name}", count, max(stated, count), start, "frames")
+                    logs.print_progress(
+                        f"decoding {seq.name}", count, max(stated, count), start, "frames"
+                    )
         if geometry is None:
             first = (dropped["unreadable"] or ["no frames"])[0]
-            raise errors.DataError(f"sequence {seq.path} has no readable frame (the first: {first}); remove it "
-                                   f"from data.root or fix it")
-        meta = {"name": seq.name, "path": str(seq.path), "names": names, "segments": segments,
-                "source_hw": list(geometry.source_hw), "out_hw": list(out_hw), "dropped": dropped}
+            raise errors.DataError(
+                f"sequence {seq.path} has no readable frame (the first: {first}); remove it "
+                f"from data.root or fix it"
+            )
+        meta = {
+            "name": seq.name,
+            "path": str(seq.path),
+            "names": names,
+            "segments": segments,
+            "source_hw": list(geometry.source_hw),
+            "out_hw": list(out_hw),
+            "dropped": dropped,
+        }
         (partial / "meta.json").write_text(json.dumps(meta))
-        if folder.is_dir() and _read_prepared(folder) is None:  # a damaged copy (a crash while copying)
+        if (
+            folder.is_dir() and _read_prepared(folder) is None
+        ):  # a damaged copy (a crash while copying)
             shutil.rmtree(folder, ignore_errors=True)
         try:
             partial.rename(folder)
@@ -521,10 +612,10 @@ def frame_differences(frames: np.ndarray, pairs: np.ndarray, chunk: int = 256) -
     step = 4 if min(frames.shape[1:3]) >= 32 else 1
     weights = np.array([0.299, 0.587, 0.114], np.float32)
     for s in range(0, len(pairs), chunk):
-        p = pairs[s:s + chunk]
+        p = pairs[s : s + chunk]
         a = np.asarray(frames[p[:, 0], ::step, ::step], np.float32) @ weights
         b = np.asarray(frames[p[:, 1], ::step, ::step], np.float32) @ weights
-        out[s:s + chunk] = np.abs(a - b).mean(axis=(1, 2)) / 255.0
+        out[s : s + chunk] = np.abs(a - b).mean(axis=(1, 2)) / 255.0
     return out
 
 
@@ -549,7 +640,9 @@ class _Sequence:
         if self.input.path == self.root:
             return pathlib.Path(gt_root)
         name = pathlib.Path(self.input.name)
-        return pathlib.Path(gt_root) / (name.with_suffix("") if self.input.kind == "video" else name)
+        return pathlib.Path(gt_root) / (
+            name.with_suffix("") if self.input.kind == "video" else name
+        )
 
 
 class VideoSource:
@@ -559,8 +652,18 @@ class VideoSource:
     ``report`` counts what was dropped and why.
     """
 
-    def __init__(self, sequences: list[_Sequence], targets: list[tuple[int, int]], *, frame_ids: Sequence,
-                 stride: int, split: str, report: dict, geometry: dict[int, FrameGeometry], gt_root: str = ""):
+    def __init__(
+        self,
+        sequences: list[_Sequence],
+        targets: list[tuple[int, int]],
+        *,
+        frame_ids: Sequence,
+        stride: int,
+        split: str,
+        report: dict,
+        geometry: dict[int, FrameGeometry],
+        gt_root: str = "",
+    ):
         self.sequences = sequences
         self.targets = targets
         self.frame_ids = tuple(frame_ids)
@@ -597,8 +700,13 @@ class VideoSource:
         key, pos = self.targets[index]
         seq = self.sequences[key]
         name = seq.prepared.names[pos]
-        return {"index": index, "sequence": key, "position": pos, "line": f"{seq.prepared.name} frame {name}",
-                "name": name}
+        return {
+            "index": index,
+            "sequence": key,
+            "position": pos,
+            "line": f"{seq.prepared.name} frame {name}",
+            "name": name,
+        }
 
     def load(self, record: dict) -> dict:
         key, pos = record["sequence"], record["position"]
@@ -610,8 +718,12 @@ class VideoSource:
                 images.append(self._frames(key, right=True)[seq.right_index[record["name"]]])
             else:
                 images.append(frames[pos + int(f) * self.stride])
-        sample = {"images": np.stack(images), "K_norm": seq.K_norm.astype(np.float32),
-                  "side_sign": np.float32(-1.0), "index": np.int64(record["index"])}
+        sample = {
+            "images": np.stack(images),
+            "K_norm": seq.K_norm.astype(np.float32),
+            "side_sign": np.float32(-1.0),
+            "index": np.int64(record["index"]),
+        }
         if self.gt_root:
             sample["depth_gt"] = self._ground_truth(key, record["name"])
         return sample
@@ -623,9 +735,11 @@ class VideoSource:
         depth = read_ground_truth(path)
         geometry = self.geometry[key]
         if depth.shape != geometry.source_hw:
-            raise errors.DataError(f"ground truth {path} is {depth.shape[0]}x{depth.shape[1]}; its frame is "
-                                   f"{geometry.source_hw[0]}x{geometry.source_hw[1]} (height x width; maps must be at "
-                                   f"the frames' original size)")
+            raise errors.DataError(
+                f"ground truth {path} is {depth.shape[0]}x{depth.shape[1]}; its frame is "
+                f"{geometry.source_hw[0]}x{geometry.source_hw[1]} (height x width; maps must be at "
+                f"the frames' original size)"
+            )
         return apply_geometry(depth, geometry, nearest=True).astype(np.float32)
 
 
@@ -633,8 +747,10 @@ def find_ground_truth(folder: pathlib.Path, name: str) -> pathlib.Path:
     for ext in (".npy", ".png"):
         if (folder / f"{name}{ext}").is_file():
             return folder / f"{name}{ext}"
-    raise errors.DataError(f"no ground-truth depth for frame {name}: looked for {folder / (name + '.npy')} and "
-                           f"{folder / (name + '.png')} (eval.gt_root: .npy in metres or 16-bit png of metres x 256)")
+    raise errors.DataError(
+        f"no ground-truth depth for frame {name}: looked for {folder / (name + '.npy')} and "
+        f"{folder / (name + '.png')} (eval.gt_root: .npy in metres or 16-bit png of metres x 256)"
+    )
 
 
 def read_ground_truth(path: pathlib.Path) -> np.ndarray:
@@ -642,12 +758,16 @@ def read_ground_truth(path: pathlib.Path) -> np.ndarray:
     if path.suffix == ".npy":
         depth = np.load(path)
         if depth.ndim != 2:
-            raise errors.DataError(f"ground truth {path} has shape {depth.shape}; expected [H,W] metres")
+            raise errors.DataError(
+                f"ground truth {path} has shape {depth.shape}; expected [H,W] metres"
+            )
         return np.asarray(depth, np.float32)
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
         what = "unreadable" if raw is None else f"{raw.dtype} {raw.shape}"
-        raise errors.DataError(f"ground truth {path} is {what}; a png must be 16-bit single-channel, metres x 256")
+        raise errors.DataError(
+            f"ground truth {path} is {what}; a png must be 16-bit single-channel, metres x 256"
+        )
     return raw.astype(np.float32) / 256.0
 
 
@@ -661,9 +781,17 @@ def window_length(frame_ids: Sequence, stride: int) -> int:
     return (max(offsets) - min(offsets)) * int(stride) + 1
 
 
-def split_targets(prepared: PreparedSequence, *, frame_ids: Sequence, stride: int, val_fraction: float,
-                  held_out: bool, frames: np.ndarray, static_threshold: float,
-                  has_partner: np.ndarray | None) -> tuple[dict[str, list[int]], dict[str, int], int]:
+def split_targets(
+    prepared: PreparedSequence,
+    *,
+    frame_ids: Sequence,
+    stride: int,
+    val_fraction: float,
+    held_out: bool,
+    frames: np.ndarray,
+    static_threshold: float,
+    has_partner: np.ndarray | None,
+) -> tuple[dict[str, list[int]], dict[str, int], int]:
     """({"train": positions, "val": positions}, dropped counts, held-out frames) of one sequence.
 
     A target's window (its temporal neighbours ``f * stride``) must lie in one segment and one part;
@@ -694,7 +822,10 @@ def split_targets(prepared: PreparedSequence, *, frame_ids: Sequence, stride: in
         moving = diffs >= static_threshold
         counts["static"] = int(np.count_nonzero(~moving))
         candidates = [t for t, keep in zip(candidates, moving) if keep]
-    out = {"train": [t for t in candidates if part[t] == 0], "val": [t for t in candidates if part[t] == 1]}
+    out = {
+        "train": [t for t in candidates if part[t] == 0],
+        "val": [t for t in candidates if part[t] == 1],
+    }
     return out, counts, n - val_start
 
 
@@ -718,12 +849,32 @@ def make_video_source(data, split: str, *, gt_root: str = "", progress: bool = T
     stereo = "s" in frame_ids
     if gt_root and pathlib.Path(data.root).is_dir():
         inside = pathlib.Path(gt_root).resolve()
-        if inside == pathlib.Path(data.root).resolve() or pathlib.Path(data.root).resolve() in inside.parents:
-            raise errors.ConfigError(f"eval.gt_root={gt_root} lies inside data.root={data.root}: training reads "
-                                     f"every image below data.root as frames; move the depth maps elsewhere")
-    key = json.dumps([str(data.root), data.height, data.width, list(data.crop), data.fit, list(frame_ids),
-                      stride, data.val_fraction, list(data.val_sequences), data.static_threshold,
-                      str(data.intrinsics), data.fov_deg, data.stereo_root, str(data.cache_dir)])
+        if (
+            inside == pathlib.Path(data.root).resolve()
+            or pathlib.Path(data.root).resolve() in inside.parents
+        ):
+            raise errors.ConfigError(
+                f"eval.gt_root={gt_root} lies inside data.root={data.root}: training reads "
+                f"every image below data.root as frames; move the depth maps elsewhere"
+            )
+    key = json.dumps(
+        [
+            str(data.root),
+            data.height,
+            data.width,
+            list(data.crop),
+            data.fit,
+            list(frame_ids),
+            stride,
+            data.val_fraction,
+            list(data.val_sequences),
+            data.static_threshold,
+            str(data.intrinsics),
+            data.fov_deg,
+            data.stereo_root,
+            str(data.cache_dir),
+        ]
+    )
     if key not in _SOURCES:
         _SOURCES[key] = _build(data, frame_ids, stride, stereo, progress)
         print(format_report(_SOURCES[key]["report"]), flush=True)
@@ -733,59 +884,97 @@ def make_video_source(data, split: str, *, gt_root: str = "", progress: bool = T
     if not targets:
         r = built["report"]
         if part == "val" and not r["val_frames"]:
-            raise NoHeldOutTargets(f"data.root {data.root} has no validation part: data.val_fraction=0 and no "
-                                   f"data.val_sequences")
+            raise NoHeldOutTargets(
+                f"data.root {data.root} has no validation part: data.val_fraction=0 and no "
+                f"data.val_sequences"
+            )
         if part == "val":  # training goes on without validation; an evaluation says so in one line
             raise NoHeldOutTargets(
                 f"data.root {data.root}: the held-out part ({r['val_frames']} frames) has no usable target "
                 f"({_dropped_text(r)}); a target needs {r['window']} moving frames of one part: raise "
-                f"data.val_fraction, or hold out whole sequences with data.val_sequences")
-        raise errors.DataError(f"data.root {data.root}: no usable training targets of {r['frames']} frames in "
-                               f"{len(r['sequences'])} sequence(s) ({_dropped_text(r)}); lower data.frame_stride, "
-                               f"data.static_threshold or data.val_fraction, or add footage")
-    return VideoSource(built["sequences"], targets, frame_ids=frame_ids, stride=stride, split=split,
-                       report=built["report"], geometry=built["geometry"], gt_root=gt_root)
+                f"data.val_fraction, or hold out whole sequences with data.val_sequences"
+            )
+        raise errors.DataError(
+            f"data.root {data.root}: no usable training targets of {r['frames']} frames in "
+            f"{len(r['sequences'])} sequence(s) ({_dropped_text(r)}); lower data.frame_stride, "
+            f"data.static_threshold or data.val_fraction, or add footage"
+        )
+    return VideoSource(
+        built["sequences"],
+        targets,
+        frame_ids=frame_ids,
+        stride=stride,
+        split=split,
+        report=built["report"],
+        geometry=built["geometry"],
+        gt_root=gt_root,
+    )
 
 
 def _build(data, frame_ids, stride, stereo, progress) -> dict:
     root = pathlib.Path(data.root)
     if not str(data.root):
-        raise errors.ConfigError("data.name='video' needs --config.data.root=<a video, a folder of frames, or a "
-                                 "folder of them>")
+        raise errors.ConfigError(
+            "data.name='video' needs --config.data.root=<a video, a folder of frames, or a "
+            "folder of them>"
+        )
     out_hw = (int(data.height), int(data.width))
     inputs = find_sequences(root, exclude=(data.stereo_root,))
     if stereo:
         if not str(data.stereo_root):
-            raise errors.ConfigError("frame_ids has 's' (stereo) but data.stereo_root is empty: point it at the "
-                                     "right camera's frames (same folder layout and names)")
+            raise errors.ConfigError(
+                "frame_ids has 's' (stereo) but data.stereo_root is empty: point it at the "
+                "right camera's frames (same folder layout and names)"
+            )
         stereo_root = pathlib.Path(data.stereo_root)
     held = set(data.val_sequences)
     unknown = held - {s.name for s in inputs}
     if unknown:
-        raise errors.ConfigError(f"data.val_sequences names {sorted(unknown)}, not sequences of {root}; they are: "
-                                 f"{', '.join(s.name for s in inputs)}")
+        raise errors.ConfigError(
+            f"data.val_sequences names {sorted(unknown)}, not sequences of {root}; they are: "
+            f"{', '.join(s.name for s in inputs)}"
+        )
     sequences, geometry = [], {}
     targets = {"train": [], "val": []}
-    report = {"root": str(root), "out_hw": out_hw, "fit": data.fit, "crop": tuple(data.crop), "stride": stride,
-              "window": window_length(frame_ids, stride),
-              "sequences": [], "frames": 0, "val_frames": 0,
-              "dropped_frames": {"unreadable": 0, "other size": 0},
-              "dropped_targets": {"window": 0, "static": 0, "no stereo partner": 0},
-              "short_sequences": [], "first_dropped": {}}
+    report = {
+        "root": str(root),
+        "out_hw": out_hw,
+        "fit": data.fit,
+        "crop": tuple(data.crop),
+        "stride": stride,
+        "window": window_length(frame_ids, stride),
+        "sequences": [],
+        "frames": 0,
+        "val_frames": 0,
+        "dropped_frames": {"unreadable": 0, "other size": 0},
+        "dropped_targets": {"window": 0, "static": 0, "no stereo partner": 0},
+        "short_sequences": [],
+        "first_dropped": {},
+    }
     for seq in inputs:
-        prepared = prepare_sequence(seq, out_hw, crop=tuple(data.crop), fit=data.fit,
-                                    cache_dir=str(data.cache_dir) or None, progress=progress)
+        prepared = prepare_sequence(
+            seq,
+            out_hw,
+            crop=tuple(data.crop),
+            fit=data.fit,
+            cache_dir=str(data.cache_dir) or None,
+            progress=progress,
+        )
         for reason, names in prepared.dropped.items():
             report["dropped_frames"][reason] += len(names)
             if names:
                 report["first_dropped"].setdefault(reason, f"{seq.name}, frame {names[0]}")
         geo = plan_geometry(prepared.source_hw, tuple(data.crop), out_hw, data.fit)
-        K, how = sequence_intrinsics(seq, root, prepared.source_hw, setting=str(data.intrinsics),
-                                     fov_deg=float(data.fov_deg))
+        K, how = sequence_intrinsics(
+            seq, root, prepared.source_hw, setting=str(data.intrinsics), fov_deg=float(data.fov_deg)
+        )
         check_intrinsics(K, prepared.source_hw, f"sequence {seq.name} (intrinsics from {how})")
         if how.startswith("data.fov_deg"):
-            warnings.warn(f"sequence {seq.name}: intrinsics from {how}; depth and pose will be off by what the "
-                          f"guess is off. Measure them (README 'Train on your own video').", stacklevel=2)
+            warnings.warn(
+                f"sequence {seq.name}: intrinsics from {how}; depth and pose will be off by what the "
+                f"guess is off. Measure them (README 'Train on your own video').",
+                stacklevel=2,
+            )
         K_net = transform_intrinsics(K, geo)
         K_norm = K_net.copy()
         K_norm[0] /= out_hw[1]
@@ -793,22 +982,36 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
         right, right_index, has_partner = None, None, None
         if stereo:
             right_input = _partner_sequence(seq, root, stereo_root)
-            right = prepare_sequence(right_input, out_hw, crop=tuple(data.crop), fit=data.fit,
-                                     cache_dir=str(data.cache_dir) or None, progress=progress)
+            right = prepare_sequence(
+                right_input,
+                out_hw,
+                crop=tuple(data.crop),
+                fit=data.fit,
+                cache_dir=str(data.cache_dir) or None,
+                progress=progress,
+            )
             if right.source_hw != prepared.source_hw:
-                raise errors.DataError(f"the stereo partner {right_input.path} has frames of "
-                                       f"{right.source_hw[0]}x{right.source_hw[1]}, its left sequence "
-                                       f"{prepared.source_hw[0]}x{prepared.source_hw[1]} (height x width)")
+                raise errors.DataError(
+                    f"the stereo partner {right_input.path} has frames of "
+                    f"{right.source_hw[0]}x{right.source_hw[1]}, its left sequence "
+                    f"{prepared.source_hw[0]}x{prepared.source_hw[1]} (height x width)"
+                )
             right_index = {n: i for i, n in enumerate(right.names)}
             has_partner = np.array([n in right_index for n in prepared.names])
         key = len(sequences)
         sequences.append(_Sequence(prepared, K_norm, how, right, right_index, seq, root))
         geometry[key] = geo
         frames = open_frames(prepared)
-        parts, counts, held_out_frames = split_targets(prepared, frame_ids=frame_ids, stride=stride,
-                                      val_fraction=float(data.val_fraction), held_out=seq.name in held,
-                                      frames=frames, static_threshold=float(data.static_threshold),
-                                      has_partner=has_partner)
+        parts, counts, held_out_frames = split_targets(
+            prepared,
+            frame_ids=frame_ids,
+            stride=stride,
+            val_fraction=float(data.val_fraction),
+            held_out=seq.name in held,
+            frames=frames,
+            static_threshold=float(data.static_threshold),
+            has_partner=has_partner,
+        )
         for reason, count in counts.items():
             report["dropped_targets"][reason] += count
         if len(prepared) < report["window"]:
@@ -817,16 +1020,29 @@ def _build(data, frame_ids, stride, stereo, progress) -> dict:
             targets[part].extend((key, t) for t in parts[part])
         report["frames"] += len(prepared)
         report["val_frames"] += held_out_frames
-        report["sequences"].append({
-            "name": seq.name, "kind": seq.kind, "frames": len(prepared),
-            "source_hw": prepared.source_hw, "intrinsics_from": how,
-            "K": [round(float(K_net[0, 0]), 2), round(float(K_net[1, 1]), 2), round(float(K_net[0, 2]), 2),
-                  round(float(K_net[1, 2]), 2)],
-            "train": len(parts["train"]), "val": len(parts["val"])})
+        report["sequences"].append(
+            {
+                "name": seq.name,
+                "kind": seq.kind,
+                "frames": len(prepared),
+                "source_hw": prepared.source_hw,
+                "intrinsics_from": how,
+                "K": [
+                    round(float(K_net[0, 0]), 2),
+                    round(float(K_net[1, 1]), 2),
+                    round(float(K_net[0, 2]), 2),
+                    round(float(K_net[1, 2]), 2),
+                ],
+                "train": len(parts["train"]),
+                "val": len(parts["val"]),
+            }
+        )
     if not targets["train"] and not targets["val"]:
-        raise errors.DataError(f"data.root {root}: none of its {report['frames']} frames can be a target "
-                               f"({_dropped_text(report)}); a target needs {report['window']} frames of one "
-                               f"sequence (frame_ids {tuple(frame_ids)} at data.frame_stride={stride})")
+        raise errors.DataError(
+            f"data.root {root}: none of its {report['frames']} frames can be a target "
+            f"({_dropped_text(report)}); a target needs {report['window']} frames of one "
+            f"sequence (frame_ids {tuple(frame_ids)} at data.frame_stride={stride})"
+        )
     return {"sequences": sequences, "targets": targets, "report": report, "geometry": geometry}
 
 
@@ -840,22 +1056,29 @@ def check_intrinsics(K: np.ndarray, source_hw: tuple[int, int], where: str) -> N
         raise errors.ConfigError(
             f"{where}: fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g} cannot be a camera of {h}x{w} (height x width) "
             f"frames: the principal point must lie in the frame and the focal lengths above 5 % of its size. "
-            f"Give pixels of the original frames, or values normalised by width / height (all below 4)")
+            f"Give pixels of the original frames, or values normalised by width / height (all below 4)"
+        )
 
 
-def _partner_sequence(seq: SequenceInput, root: pathlib.Path, stereo_root: pathlib.Path) -> SequenceInput:
+def _partner_sequence(
+    seq: SequenceInput, root: pathlib.Path, stereo_root: pathlib.Path
+) -> SequenceInput:
     """The right camera's sequence of a left one: the same path below data.stereo_root."""
     own = seq.path == root  # the root is the sequence: its partner is data.stereo_root itself
     if seq.kind == "video":
         path = stereo_root if own else stereo_root / seq.name
         if not path.is_file():
-            raise errors.DataError(f"no stereo partner for {seq.path}: {path} does not exist (data.stereo_root "
-                                   f"mirrors data.root's layout)")
+            raise errors.DataError(
+                f"no stereo partner for {seq.path}: {path} does not exist (data.stereo_root "
+                f"mirrors data.root's layout)"
+            )
         return SequenceInput(seq.name, "video", path)
     folder = stereo_root if own else stereo_root / seq.name
     if not folder.is_dir():
-        raise errors.DataError(f"no stereo partner for {seq.path}: {folder} does not exist (data.stereo_root "
-                               f"mirrors data.root's layout, with the same frame names)")
+        raise errors.DataError(
+            f"no stereo partner for {seq.path}: {folder} does not exist (data.stereo_root "
+            f"mirrors data.root's layout, with the same frame names)"
+        )
     by_stem = {p.stem: p for p in _images_in(folder)}
     frames = tuple(by_stem[p.stem] for p in seq.frames if p.stem in by_stem)
     return SequenceInput(seq.name, "frames", folder, frames)
@@ -863,14 +1086,19 @@ def _partner_sequence(seq: SequenceInput, root: pathlib.Path, stereo_root: pathl
 
 def _dropped_text(report: dict) -> str:
     f, t = report["dropped_frames"], report["dropped_targets"]
-    parts = [f"{f['unreadable']} unreadable frames", f"{f['other size']} frames of another size",
-             f"{t['static']} static targets (camera not moving)",
-             f"{t['window']} targets whose window leaves the sequence or its part"]
+    parts = [
+        f"{f['unreadable']} unreadable frames",
+        f"{f['other size']} frames of another size",
+        f"{t['static']} static targets (camera not moving)",
+        f"{t['window']} targets whose window leaves the sequence or its part",
+    ]
     if t["no stereo partner"]:
         parts.append(f"{t['no stereo partner']} targets without a stereo partner")
     if report["short_sequences"]:
-        parts.append(f"{len(report['short_sequences'])} sequences shorter than the {report['window']}-frame "
-                     f"window: {', '.join(report['short_sequences'][:3])}")
+        parts.append(
+            f"{len(report['short_sequences'])} sequences shorter than the {report['window']}-frame "
+            f"window: {', '.join(report['short_sequences'][:3])}"
+        )
     return "; ".join(parts)
 
 
@@ -879,18 +1107,21 @@ def format_report(report: dict) -> str:
     h, w = report["out_hw"]
     train = sum(s["train"] for s in report["sequences"])
     val = sum(s["val"] for s in report["sequences"])
-    lines = [f"video data {report['root']}: {len(report['sequences'])} sequence(s), {report['frames']} frames, "
-             f"{train} training and {val} validation targets at {h}x{w} (sizes are height x width; fit "
-             f"{report['fit']}, crop {report['crop']} top/bottom/left/right, frame stride {report['stride']})"]
+    lines = [
+        f"video data {report['root']}: {len(report['sequences'])} sequence(s), {report['frames']} frames, "
+        f"{train} training and {val} validation targets at {h}x{w} (sizes are height x width; fit "
+        f"{report['fit']}, crop {report['crop']} top/bottom/left/right, frame stride {report['stride']})"
+    ]
     for s in report["sequences"][:20]:
         fx, fy, cx, cy = s["K"]
-        lines.append(f"  {s['name']} ({s['kind']}, {s['source_hw'][0]}x{s['source_hw'][1]}): {s['frames']} frames, "
-                     f"{s['train']} train / {s['val']} val targets; fx {fx} fy {fy} cx {cx} cy {cy} at {h}x{w} "
-                     f"from {s['intrinsics_from']}")
+        lines.append(
+            f"  {s['name']} ({s['kind']}, {s['source_hw'][0]}x{s['source_hw'][1]}): {s['frames']} frames, "
+            f"{s['train']} train / {s['val']} val targets; fx {fx} fy {fy} cx {cx} cy {cy} at {h}x{w} "
+            f"from {s['intrinsics_from']}"
+        )
     if len(report["sequences"]) > 20:
         lines.append(f"  ... and {len(report['sequences']) - 20} more sequences")
     lines.append(f"  dropped: {_dropped_text(report)}")
     for reason, where in report["first_dropped"].items():
         lines.append(f"  first {reason} frame: {where}")
     return "\n".join(lines)
-

@@ -71,9 +71,11 @@ def format_for(out: str | os.PathLike) -> str:
     """``"onnx"`` or ``"jaxexport"`` from the suffix of ``out``; UsageError for anything else."""
     suffix = pathlib.Path(out).suffix.lower()
     if suffix not in FORMATS:
-        raise errors.UsageError(f"--out={out}: unknown artefact type {suffix or '(no suffix)'!r}; name the "
-                                f"file {' or '.join('*' + s for s in FORMATS)} (ONNX for ONNX Runtime / "
-                                f"TensorRT, a serialised jax.export for JAX alone)")
+        raise errors.UsageError(
+            f"--out={out}: unknown artefact type {suffix or '(no suffix)'!r}; name the "
+            f"file {' or '.join('*' + s for s in FORMATS)} (ONNX for ONNX Runtime / "
+            f"TensorRT, a serialised jax.export for JAX alone)"
+        )
     return FORMATS[suffix]
 
 
@@ -81,21 +83,27 @@ def parse_batch(batch: int | str | None, fmt: str) -> int | None:
     """``None`` (dynamic batch) or a positive int from ``--batch`` (an int, ``"dynamic"`` or None)."""
     if batch is None or (isinstance(batch, str) and batch.strip().lower() == DYNAMIC):
         if fmt not in DYNAMIC_BATCH_FORMATS:
-            raise errors.UsageError(f"--batch=dynamic: {fmt} artefacts take a fixed batch only; pass "
-                                    f"--batch=N (dynamic works for {', '.join(DYNAMIC_BATCH_FORMATS)})")
+            raise errors.UsageError(
+                f"--batch=dynamic: {fmt} artefacts take a fixed batch only; pass "
+                f"--batch=N (dynamic works for {', '.join(DYNAMIC_BATCH_FORMATS)})"
+            )
         return None
     text = str(batch).strip()
     value = int(text) if text.isdigit() else 0
     if value < 1:
-        raise errors.UsageError(f"--batch={batch}: pass a positive number of images per call, or "
-                                f"--batch=dynamic (any batch size at run time)")
+        raise errors.UsageError(
+            f"--batch={batch}: pass a positive number of images per call, or "
+            f"--batch=dynamic (any batch size at run time)"
+        )
     return value
 
 
 def check_what(what: str) -> str:
     if what not in WHATS:
-        raise errors.UsageError(f"--what={what}: export one of {', '.join(WHATS)} (depth: one image -> "
-                                f"disparity and depth; pose: two frames -> 4x4 transform; both: all three)")
+        raise errors.UsageError(
+            f"--what={what}: export one of {', '.join(WHATS)} (depth: one image -> "
+            f"disparity and depth; pose: two frames -> 4x4 transform; both: all three)"
+        )
     return what
 
 
@@ -103,8 +111,10 @@ def check_size(height: int, width: int) -> tuple[int, int]:
     """The networks take sizes that are multiples of 32 and at least 64 (as predict.py)."""
     height, width = int(height), int(width)
     if height % 32 or width % 32 or min(height, width) < 64:
-        raise errors.UsageError(f"--height={height} --width={width}: the networks take sizes that are "
-                                f"multiples of 32 and at least 64 (e.g. 192x640 or 320x1024)")
+        raise errors.UsageError(
+            f"--height={height} --width={width}: the networks take sizes that are "
+            f"multiples of 32 and at least 64 (e.g. 192x640 or 320x1024)"
+        )
     return height, width
 
 
@@ -125,8 +135,12 @@ def upsample2x_linear(x):
 
     def along(y, axis: int):
         n = y.shape[axis]
-        before = jnp.concatenate([lax.slice_in_dim(y, 0, 1, axis=axis), lax.slice_in_dim(y, 0, n - 1, axis=axis)], axis)
-        after = jnp.concatenate([lax.slice_in_dim(y, 1, n, axis=axis), lax.slice_in_dim(y, n - 1, n, axis=axis)], axis)
+        before = jnp.concatenate(
+            [lax.slice_in_dim(y, 0, 1, axis=axis), lax.slice_in_dim(y, 0, n - 1, axis=axis)], axis
+        )
+        after = jnp.concatenate(
+            [lax.slice_in_dim(y, 1, n, axis=axis), lax.slice_in_dim(y, n - 1, n, axis=axis)], axis
+        )
         pairs = jnp.stack([0.25 * before + 0.75 * y, 0.75 * y + 0.25 * after], axis=axis + 1)
         shape = list(y.shape)
         shape[axis] = 2 * n
@@ -154,8 +168,9 @@ def upsample_to(x, height: int, width: int, method: str):
     return jax.image.resize(x, (b, height, width), "linear", antialias=False)
 
 
-def depth_outputs(nets, params: Mapping, batch_stats: Mapping, images, *, scale: float,
-                  upsample: str = "resize") -> dict:
+def depth_outputs(
+    nets, params: Mapping, batch_stats: Mapping, images, *, scale: float, upsample: str = "resize"
+) -> dict:
     """``{"disparity": [B,H,W], "depth": [B,H,W]}`` of images [B,H,W,3] in [0,1]:
     ``system.predict_disparity`` (predict.py's function) with the upsampling ``method`` of
     ``upsample_to``, and the stereo scale predict.py multiplies by (1 for a monocular model)."""
@@ -164,7 +179,8 @@ def depth_outputs(nets, params: Mapping, batch_stats: Mapping, images, *, scale:
     from fmdepth_jax import system
 
     disparity, depth = system.predict_disparity(
-        nets, params, batch_stats, images, upsample=lambda x, h, w: upsample_to(x, h, w, upsample))
+        nets, params, batch_stats, images, upsample=lambda x, h, w: upsample_to(x, h, w, upsample)
+    )
     return {"disparity": disparity, "depth": depth * jnp.float32(scale)}
 
 
@@ -180,7 +196,8 @@ def pose_output(nets, params: Mapping, batch_stats: Mapping, frame_a, frame_b, *
 
     pair = jnp.concatenate([frame_a, frame_b], axis=-1)
     axis_angle, translation = nets.pose.apply(
-        {"params": params["pose"], "batch_stats": batch_stats["pose"]}, pair, train=False)
+        {"params": params["pose"], "batch_stats": batch_stats["pose"]}, pair, train=False
+    )
     return geometry.pose_to_matrix(axis_angle, translation * jnp.float32(scale), invert=False)
 
 
@@ -201,7 +218,9 @@ class Model:
             return 1.0
         from fmdepth_jax import config_base
 
-        return config_base.stereo_scale(self.config)  # eval.stereo_scale, or an own video's baseline
+        return config_base.stereo_scale(
+            self.config
+        )  # eval.stereo_scale, or an own video's baseline
 
 
 @dataclasses.dataclass(frozen=True)
@@ -224,8 +243,11 @@ class Predictor:
 
     def tuple_fn(self) -> Callable[..., tuple]:
         """``fn`` returning its outputs as a tuple in ``outputs`` order (what jax2onnx names)."""
+
         def ordered(*xs):
-            out = self.fn(*xs)  # once: a comprehension calling fn per output would trace the network twice
+            out = self.fn(
+                *xs
+            )  # once: a comprehension calling fn per output would trace the network twice
             return tuple(out[name] for name in self.outputs)
 
         return ordered
@@ -246,13 +268,20 @@ def load_model(checkpoint: str | os.PathLike, config=None, *, what: str = "depth
                 raise errors.UsageError(
                     f"--what={what}: {checkpoint} holds no PoseNet (it holds {held.describe()}); export "
                     f"--what=depth, or pass a checkpoint of a run that trained poses (a run folder or "
-                    f"the authors' FeatDepth checkpoint)") from error
+                    f"the authors' FeatDepth checkpoint)"
+                ) from error
         raise
     return Model(*loaded)
 
 
-def predictor(model: Model, *, what: str = "depth", height: int | None = None, width: int | None = None,
-              upsample: str = "resize") -> Predictor:
+def predictor(
+    model: Model,
+    *,
+    what: str = "depth",
+    height: int | None = None,
+    width: int | None = None,
+    upsample: str = "resize",
+) -> Predictor:
     """The function of one artefact (module docstring for its tensors).
 
     Args:
@@ -262,29 +291,40 @@ def predictor(model: Model, *, what: str = "depth", height: int | None = None, w
     """
     check_what(what)
     data = model.config.data
-    default_hw = (data.pose_height, data.pose_width) if what == "pose" else (data.height, data.width)
+    default_hw = (
+        (data.pose_height, data.pose_width) if what == "pose" else (data.height, data.width)
+    )
     height, width = check_size(height or default_hw[0], width or default_hw[1])
     nets, params, stats, scale = model.nets, model.params, model.batch_stats, model.scale
 
     if what == "depth":
+
         def fn(image):
             return depth_outputs(nets, params, stats, image, scale=scale, upsample=upsample)
+
         inputs, outputs = ("image",), ("disparity", "depth")
     elif what == "pose":
+
         def fn(frame_a, frame_b):
             return {"transform": pose_output(nets, params, stats, frame_a, frame_b, scale=scale)}
+
         inputs, outputs = ("frame_a", "frame_b"), ("transform",)
     else:
+
         def fn(frame_a, frame_b):
             out = depth_outputs(nets, params, stats, frame_a, scale=scale, upsample=upsample)
             out["transform"] = pose_output(nets, params, stats, frame_a, frame_b, scale=scale)
             return out
+
         inputs, outputs = ("frame_a", "frame_b"), ("disparity", "depth", "transform")
-    return Predictor(fn, inputs, outputs, height, width, metadata(model, what, height, width, inputs, outputs))
+    return Predictor(
+        fn, inputs, outputs, height, width, metadata(model, what, height, width, inputs, outputs)
+    )
 
 
-def metadata(model: Model, what: str, height: int, width: int, inputs: Sequence[str],
-             outputs: Sequence[str]) -> dict[str, str]:
+def metadata(
+    model: Model, what: str, height: int, width: int, inputs: Sequence[str], outputs: Sequence[str]
+) -> dict[str, str]:
     """The strings an artefact carries: what the numbers mean and where they came from."""
     obj = model.nets.objective_config
     stereo = model.nets.stereo
@@ -309,13 +349,17 @@ def metadata(model: Model, what: str, height: int, width: int, inputs: Sequence[
     }
     data = model.config.data
     if data.name == "video":  # own footage: frames are cut and fitted as in training, aspect kept
-        meta["input_fit"] = (f"cut data.crop={tuple(data.crop)} (top, bottom, left, right), then fit "
-                             f"'{data.fit}' to {height}x{width} (fmdepth_jax.data.video.apply_geometry)")
+        meta["input_fit"] = (
+            f"cut data.crop={tuple(data.crop)} (top, bottom, left, right), then fit "
+            f"'{data.fit}' to {height}x{width} (fmdepth_jax.data.video.apply_geometry)"
+        )
     else:
         meta["input_fit"] = f"resized to {height}x{width} (area when shrinking), aspect not kept"
     if what != "depth":
-        meta["transform"] = (f"X_b = T X_a: points of camera frame_a (earlier) into camera frame_b; translation "
-                             f"in {'metres' if stereo else 'the units of relative depth'}")
+        meta["transform"] = (
+            f"X_b = T X_a: points of camera frame_a (earlier) into camera frame_b; translation "
+            f"in {'metres' if stereo else 'the units of relative depth'}"
+        )
     return {METADATA_PREFIX + k: v for k, v in meta.items()}
 
 
@@ -328,7 +372,10 @@ def input_specs(pred: Predictor, batch: int | None) -> list:
 
     if batch is None:
         scope = jax_export.SymbolicScope()
-        shapes = [jax_export.symbolic_shape(f"b, {pred.height}, {pred.width}, 3", scope=scope) for _ in pred.inputs]
+        shapes = [
+            jax_export.symbolic_shape(f"b, {pred.height}, {pred.width}, 3", scope=scope)
+            for _ in pred.inputs
+        ]
     else:
         shapes = [(batch, pred.height, pred.width, 3)] * len(pred.inputs)
     return [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
@@ -360,7 +407,9 @@ def fuse_select_max(graph) -> int:
         del node.attribute[:]
         count += 1
     used = {name for node in graph.node for name in node.input} | {o.name for o in graph.output}
-    dead = [n for n in graph.node if n.op_type == "Greater" and not any(o in used for o in n.output)]
+    dead = [
+        n for n in graph.node if n.op_type == "Greater" and not any(o in used for o in n.output)
+    ]
     for node in dead:
         graph.node.remove(node)
     return count
@@ -375,19 +424,29 @@ def onnx_model(pred: Predictor, batch: int | None):
     logging.getLogger("onnx_ir").setLevel(logging.ERROR)
     dims = ["B" if batch is None else batch, pred.height, pred.width, 3]
     try:
-        model = jax2onnx.to_onnx(pred.tuple_fn(), [tuple(dims)] * len(pred.inputs), model_name="fmdepth",
-                                 opset=ONNX_OPSET, input_names=list(pred.inputs), output_names=list(pred.outputs))
+        model = jax2onnx.to_onnx(
+            pred.tuple_fn(),
+            [tuple(dims)] * len(pred.inputs),
+            model_name="fmdepth",
+            opset=ONNX_OPSET,
+            input_names=list(pred.inputs),
+            output_names=list(pred.outputs),
+        )
     except Exception as error:  # an op jax2onnx has no rule for: the other format still works
-        raise ExportError(f"jax2onnx cannot convert this model ({errors.first_line(error)}); export to a "
-                          f".jaxexport file instead, or a fixed --batch=N (run with --debug for the "
-                          f"traceback)") from error
+        raise ExportError(
+            f"jax2onnx cannot convert this model ({errors.first_line(error)}); export to a "
+            f".jaxexport file instead, or a fixed --batch=N (run with --debug for the "
+            f"traceback)"
+        ) from error
     fuse_select_max(model.graph)
     for function in model.functions:
         fuse_select_max(function)
     onnx.helper.set_model_props(model, pred.metadata)
-    model.doc_string = (f"fmdepth-jax {pred.metadata[METADATA_PREFIX + 'what']}: inputs "
-                        f"{', '.join(pred.inputs)} {pred.metadata[METADATA_PREFIX + 'input_layout']}; "
-                        f"outputs {', '.join(pred.outputs)}; depth in {pred.metadata[METADATA_PREFIX + 'depth_units']}")
+    model.doc_string = (
+        f"fmdepth-jax {pred.metadata[METADATA_PREFIX + 'what']}: inputs "
+        f"{', '.join(pred.inputs)} {pred.metadata[METADATA_PREFIX + 'input_layout']}; "
+        f"outputs {', '.join(pred.outputs)}; depth in {pred.metadata[METADATA_PREFIX + 'depth_units']}"
+    )
     onnx.checker.check_model(model)
     return model
 
@@ -401,8 +460,10 @@ def export_onnx(pred: Predictor, path: str | os.PathLike, batch: int | None) -> 
     path = pathlib.Path(path)
     model = onnx_model(pred, batch)
     if model.ByteSize() >= 2**31:  # protobuf's limit for one message
-        raise ExportError(f"{path}: the model is {model.ByteSize() / 2**30:.1f} GiB, over ONNX's 2 GiB "
-                          f"single-file limit; export a smaller network or use .jaxexport")
+        raise ExportError(
+            f"{path}: the model is {model.ByteSize() / 2**30:.1f} GiB, over ONNX's 2 GiB "
+            f"single-file limit; export a smaller network or use .jaxexport"
+        )
     with files.replaced_when_done(path) as tmp:
         onnx.save_model(model, str(tmp), save_as_external_data=False)
     return path
@@ -440,12 +501,16 @@ def exported(pred: Predictor, batch: int | None, platforms: Sequence[str] = PLAT
     from jax import export as jax_export
 
     try:
-        return jax_export.export(jax.jit(pred.fn), platforms=tuple(platforms))(*input_specs(pred, batch))
+        return jax_export.export(jax.jit(pred.fn), platforms=tuple(platforms))(
+            *input_specs(pred, batch)
+        )
     except Exception as error:  # e.g. a platform this jax cannot lower for
-        raise ExportError(f"jax.export cannot lower this model for {', '.join(platforms)} "
-                          f"({errors.first_line(error)}); export to .onnx instead, or call "
-                          f"fmdepth_jax.deploy.export.export(..., platforms=('cpu',)) (--debug shows the "
-                          f"traceback)") from error
+        raise ExportError(
+            f"jax.export cannot lower this model for {', '.join(platforms)} "
+            f"({errors.first_line(error)}); export to .onnx instead, or call "
+            f"fmdepth_jax.deploy.export.export(..., platforms=('cpu',)) (--debug shows the "
+            f"traceback)"
+        ) from error
 
 
 #: What to pass as ``jax.jit(exported.call, compiler_options=...)`` on a CPU: ``fmdepth_jax.runtime.compiler``'s
@@ -461,8 +526,12 @@ def sidecar_path(path: str | os.PathLike) -> pathlib.Path:
     return path.with_name(path.name + ".json")
 
 
-def export_jax(pred: Predictor, path: str | os.PathLike, batch: int | None,
-               platforms: Sequence[str] = PLATFORMS) -> pathlib.Path:
+def export_jax(
+    pred: Predictor,
+    path: str | os.PathLike,
+    batch: int | None,
+    platforms: Sequence[str] = PLATFORMS,
+) -> pathlib.Path:
     """Writes ``pred`` as ``Exported.serialize()`` bytes, and its metadata as ``<path>.json``."""
     from fmdepth_jax.runtime import files
 
@@ -470,11 +539,13 @@ def export_jax(pred: Predictor, path: str | os.PathLike, batch: int | None,
     artefact = exported(pred, batch, platforms)
     with files.replaced_when_done(path) as tmp:
         tmp.write_bytes(artefact.serialize())
-    described = {k[len(METADATA_PREFIX):]: v for k, v in pred.metadata.items()}
+    described = {k[len(METADATA_PREFIX) :]: v for k, v in pred.metadata.items()}
     described["platforms"] = ",".join(artefact.platforms)
     described["batch"] = DYNAMIC if batch is None else str(batch)
-    described["load"] = ("exp = jax.export.deserialize(open(path, 'rb').read()); jax.jit(exp.call, "
-                         f"compiler_options=...)({', '.join(pred.inputs)}) -> dict {', '.join(pred.outputs)}")
+    described["load"] = (
+        "exp = jax.export.deserialize(open(path, 'rb').read()); jax.jit(exp.call, "
+        f"compiler_options=...)({', '.join(pred.inputs)}) -> dict {', '.join(pred.outputs)}"
+    )
     described["cpu_compiler_options"] = CPU_COMPILER_OPTIONS
     files.write_text(sidecar_path(path), json.dumps(described, indent=2) + "\n")
     return path
@@ -493,7 +564,11 @@ def run_jax(path: str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> dict[s
 
     artefact = load_jax(path)
     meta_file = sidecar_path(path)
-    order = (json.loads(meta_file.read_text())["inputs"].split(",") if meta_file.is_file() else list(inputs))
+    order = (
+        json.loads(meta_file.read_text())["inputs"].split(",")
+        if meta_file.is_file()
+        else list(inputs)
+    )
     out = jax.jit(artefact.call)(*(np.asarray(inputs[name], np.float32) for name in order))
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -518,11 +593,13 @@ def max_relative_difference(got: np.ndarray, want: np.ndarray, floor: float = 0.
 def verification_inputs(pred: Predictor, batch: int) -> dict[str, np.ndarray]:
     """Fixed inputs [batch,H,W,3] in [0,1]: smooth colour waves plus seeded noise; frame_b is
     frame_a shifted by 4 pixels, a plausible small camera motion."""
-    yy, xx = np.mgrid[0:pred.height, 0:pred.width].astype(np.float32)
+    yy, xx = np.mgrid[0 : pred.height, 0 : pred.width].astype(np.float32)
     rng = np.random.default_rng(19)
     images = []
     for k in range(batch):
-        waves = np.stack([np.sin(xx / 11.0 + k), np.cos(yy / 7.0 - 0.5 * k), np.sin((xx + yy) / 17.0)], -1)
+        waves = np.stack(
+            [np.sin(xx / 11.0 + k), np.cos(yy / 7.0 - 0.5 * k), np.sin((xx + yy) / 17.0)], -1
+        )
         images.append(np.clip(0.5 + 0.4 * waves + 0.1 * rng.standard_normal(waves.shape), 0.0, 1.0))
     frame_a = np.stack(images).astype(np.float32)
     if pred.inputs == ("image",):
@@ -530,7 +607,9 @@ def verification_inputs(pred: Predictor, batch: int) -> dict[str, np.ndarray]:
     return {"frame_a": frame_a, "frame_b": np.roll(frame_a, 4, axis=2)}
 
 
-def reference_outputs(reference: Predictor, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+def reference_outputs(
+    reference: Predictor, inputs: Mapping[str, np.ndarray]
+) -> dict[str, np.ndarray]:
     """The JAX function's outputs (jitted with the library's compiler options, as predict.py)."""
     from fmdepth_jax.runtime import compiler
 
@@ -538,12 +617,16 @@ def reference_outputs(reference: Predictor, inputs: Mapping[str, np.ndarray]) ->
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def run_artefact(fmt: str, path: str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+def run_artefact(
+    fmt: str, path: str | os.PathLike, inputs: Mapping[str, np.ndarray]
+) -> dict[str, np.ndarray]:
     """Runs a written file as a deployment would (looked up at call time: tests replace them)."""
     return run_onnx(path, inputs) if fmt == "onnx" else run_jax(path, inputs)
 
 
-def verify(fmt: str, path: str | os.PathLike, reference: Predictor, batch: int | None) -> dict[str, float]:
+def verify(
+    fmt: str, path: str | os.PathLike, reference: Predictor, batch: int | None
+) -> dict[str, float]:
     """Runs the written artefact once on ``verification_inputs`` and compares it with ``reference``.
 
     Returns ``{output: max relative difference}``; deletes the file (and its sidecar) and raises
@@ -556,17 +639,23 @@ def verify(fmt: str, path: str | os.PathLike, reference: Predictor, batch: int |
         got = run_artefact(fmt, path, inputs)
     except Exception as error:  # whatever the runtime raises, the file is not usable
         remove(path)
-        raise ExportError(f"{path}: the exported {fmt} file fails to run ({errors.first_line(error)}); it "
-                          f"was deleted. Run with --debug for the traceback") from error
-    report = {name: max_relative_difference(got.get(name, np.empty(0)), want[name], RELATIVE_FLOOR[name])
-              for name in reference.outputs}
+        raise ExportError(
+            f"{path}: the exported {fmt} file fails to run ({errors.first_line(error)}); it "
+            f"was deleted. Run with --debug for the traceback"
+        ) from error
+    report = {
+        name: max_relative_difference(got.get(name, np.empty(0)), want[name], RELATIVE_FLOOR[name])
+        for name in reference.outputs
+    }
     bad = {k: v for k, v in report.items() if not v <= PARITY_TOLERANCE}
     if bad:
         remove(path)
         worst = ", ".join(f"{k} {v:.3g}" for k, v in bad.items())
-        raise ExportError(f"{path}: the exported {fmt} model disagrees with the JAX model on the check input "
-                          f"(max relative difference {worst}; tolerance {PARITY_TOLERANCE:g}); the file was "
-                          f"deleted. Try the other format, or report it with the command line")
+        raise ExportError(
+            f"{path}: the exported {fmt} model disagrees with the JAX model on the check input "
+            f"(max relative difference {worst}; tolerance {PARITY_TOLERANCE:g}); the file was "
+            f"deleted. Try the other format, or report it with the command line"
+        )
     return report
 
 
@@ -580,9 +669,18 @@ def remove(path: str | os.PathLike) -> None:
 # ------------------------------------------------------------------------------------------------
 # The command's job
 # ------------------------------------------------------------------------------------------------
-def export(checkpoint: str | os.PathLike, out: str | os.PathLike, *, config=None, height: int | None = None,
-           width: int | None = None, batch: int | str | None = DYNAMIC, what: str = "depth",
-           platforms: Sequence[str] = PLATFORMS, announce: bool = True) -> dict:
+def export(
+    checkpoint: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    config=None,
+    height: int | None = None,
+    width: int | None = None,
+    batch: int | str | None = DYNAMIC,
+    what: str = "depth",
+    platforms: Sequence[str] = PLATFORMS,
+    announce: bool = True,
+) -> dict:
     """Exports ``checkpoint`` to ``out`` (the suffix picks the format) and verifies the file.
 
     Returns a summary: format, tensors, metadata, parity (max relative difference per output),
@@ -599,15 +697,20 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, *, config=None
     if height is not None or width is not None:
         check_size(height or 64, width or 64)
     if out.is_dir():
-        raise errors.UsageError(f"--out={out} is a folder; pass a file name ending in {' or '.join(FORMATS)}")
+        raise errors.UsageError(
+            f"--out={out} is a folder; pass a file name ending in {' or '.join(FORMATS)}"
+        )
     if fmt == "onnx":
         _require("onnx", "jax2onnx", "onnxruntime")
     model = load_model(checkpoint, config, what=what)
     # The JAX artefact runs predict.py's own resize; ONNX the equivalent slices (jax2onnx's resize
     # needs a fixed batch). verify compares either with predict.py's function.
     reference = predictor(model, what=what, height=height, width=width, upsample="resize")
-    pred = reference if fmt == "jaxexport" else predictor(model, what=what, height=height, width=width,
-                                                          upsample="slices")
+    pred = (
+        reference
+        if fmt == "jaxexport"
+        else predictor(model, what=what, height=height, width=width, upsample="slices")
+    )
     out.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "onnx":
         export_onnx(pred, out, batch_size)
@@ -615,18 +718,34 @@ def export(checkpoint: str | os.PathLike, out: str | os.PathLike, *, config=None
         export_jax(pred, out, batch_size, platforms)
     parity = verify(fmt, out, reference, batch_size)
     summary = {
-        "out": str(out), "format": fmt, "what": what, "batch": DYNAMIC if batch_size is None else batch_size,
-        "inputs": {n: ["B" if batch_size is None else batch_size, pred.height, pred.width, 3] for n in pred.inputs},
-        "outputs": list(pred.outputs), "platforms": list(platforms) if fmt == "jaxexport" else ["onnxruntime"],
-        "metadata": {k[len(METADATA_PREFIX):]: v for k, v in pred.metadata.items()},
-        "parity_max_relative_difference": parity, "size_bytes": out.stat().st_size,
+        "out": str(out),
+        "format": fmt,
+        "what": what,
+        "batch": DYNAMIC if batch_size is None else batch_size,
+        "inputs": {
+            n: ["B" if batch_size is None else batch_size, pred.height, pred.width, 3]
+            for n in pred.inputs
+        },
+        "outputs": list(pred.outputs),
+        "platforms": list(platforms) if fmt == "jaxexport" else ["onnxruntime"],
+        "metadata": {k[len(METADATA_PREFIX) :]: v for k, v in pred.metadata.items()},
+        "parity_max_relative_difference": parity,
+        "size_bytes": out.stat().st_size,
         "seconds": round(time.perf_counter() - start, 2),
     }
     if announce:
-        units = "depth in metres" if summary["metadata"]["depth_units"] == "metres" else "relative depth"
-        print(f"export: wrote {out} ({fmt}, {what}, {pred.height}x{pred.width}, batch {summary['batch']}, "
-              f"{summary['size_bytes'] / 2**20:.1f} MiB, {units}); parity with the JAX model: "
-              + ", ".join(f"{k} {v:.2g}" for k, v in parity.items()), file=sys.stderr, flush=True)
+        units = (
+            "depth in metres"
+            if summary["metadata"]["depth_units"] == "metres"
+            else "relative depth"
+        )
+        print(
+            f"export: wrote {out} ({fmt}, {what}, {pred.height}x{pred.width}, batch {summary['batch']}, "
+            f"{summary['size_bytes'] / 2**20:.1f} MiB, {units}); parity with the JAX model: "
+            + ", ".join(f"{k} {v:.2g}" for k, v in parity.items()),
+            file=sys.stderr,
+            flush=True,
+        )
     return summary
 
 
@@ -641,5 +760,7 @@ def _require(*modules: str) -> None:
         except ImportError:
             missing.append(name)
     if missing:
-        raise errors.UsageError(f"ONNX export needs {', '.join(missing)}: pip install -e '.[export]' (or "
-                                f"export to a .jaxexport file, which needs only jax)")
+        raise errors.UsageError(
+            f"ONNX export needs {', '.join(missing)}: pip install -e '.[export]' (or "
+            f"export to a .jaxexport file, which needs only jax)"
+        )

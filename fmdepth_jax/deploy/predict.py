@@ -17,8 +17,8 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 
 from fmdepth_jax import config_base
-from fmdepth_jax.runtime import files
 from fmdepth_jax.data import video
+from fmdepth_jax.runtime import files
 from fmdepth_jax.runtime.errors import DataError, UsageError
 
 # FFmpeg's own log lines ("moov atom not found") would precede the error that names the file.
@@ -53,14 +53,20 @@ def load_model(checkpoint: str | pathlib.Path, config=None):
 def expand_inputs(inputs: Sequence[str]) -> list[tuple[str, pathlib.Path]]:
     """[(kind "image" | "video", path)] of the command-line inputs (folders expanded, sorted)."""
     if not inputs:
-        raise UsageError("no inputs: pass image files, folders of images or video files after the flags")
+        raise UsageError(
+            "no inputs: pass image files, folders of images or video files after the flags"
+        )
     items = []
     for raw in inputs:
         p = pathlib.Path(raw)
         if p.is_dir():
-            images = sorted(f for f in p.rglob("*") if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS)
+            images = sorted(
+                f for f in p.rglob("*") if f.is_file() and f.suffix.lower() in IMAGE_EXTENSIONS
+            )
             if not images:
-                raise FileNotFoundError(f"folder {p} contains no {'/'.join(IMAGE_EXTENSIONS)} images")
+                raise FileNotFoundError(
+                    f"folder {p} contains no {'/'.join(IMAGE_EXTENSIONS)} images"
+                )
             items.extend(("image", f) for f in images)
         elif p.is_file():
             if p.suffix.lower() in IMAGE_EXTENSIONS:
@@ -68,15 +74,18 @@ def expand_inputs(inputs: Sequence[str]) -> list[tuple[str, pathlib.Path]]:
             elif p.suffix.lower() in VIDEO_EXTENSIONS:
                 items.append(("video", p))
             else:
-                raise UsageError(f"{p}: unknown file type {p.suffix!r}; images must be "
-                                 f"{'/'.join(IMAGE_EXTENSIONS)}, videos {'/'.join(VIDEO_EXTENSIONS)}")
+                raise UsageError(
+                    f"{p}: unknown file type {p.suffix!r}; images must be "
+                    f"{'/'.join(IMAGE_EXTENSIONS)}, videos {'/'.join(VIDEO_EXTENSIONS)}"
+                )
         else:
             raise FileNotFoundError(f"input {p} does not exist")
     return items
 
 
-def iterate_frames(items: Sequence[tuple[str, pathlib.Path]], *, with_source: bool = False
-                   ) -> Iterator[tuple[str, np.ndarray]]:
+def iterate_frames(
+    items: Sequence[tuple[str, pathlib.Path]], *, with_source: bool = False
+) -> Iterator[tuple[str, np.ndarray]]:
     """(name, RGB uint8 [H,W,3]) of every image and video frame; names are made unique. With
     ``with_source``: (name, RGB, (kind, path) of the input it came from)."""
     import cv2
@@ -94,11 +103,19 @@ def iterate_frames(items: Sequence[tuple[str, pathlib.Path]], *, with_source: bo
             if bgr is None:
                 raise DataError(f"cannot read image {path} (corrupt or not an image)")
             rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-            yield (unique(path.stem), rgb, (kind, path)) if with_source else (unique(path.stem), rgb)
+            yield (
+                (unique(path.stem), rgb, (kind, path)) if with_source else (unique(path.stem), rgb)
+            )
             continue
-        for index, (_, rgb, why) in enumerate(video.read_frames(video.SequenceInput(path.stem, "video", path))):
+        for index, (_, rgb, why) in enumerate(
+            video.read_frames(video.SequenceInput(path.stem, "video", path))
+        ):
             if rgb is None:  # decoding stopped before the container's frame count: keep what came
-                print(f"predict: {why}; its {index} decoded frames are predicted", file=sys.stderr, flush=True)
+                print(
+                    f"predict: {why}; its {index} decoded frames are predicted",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 continue
             name = unique(f"{path.stem}_{index:06d}")
             yield (name, rgb, (kind, path)) if with_source else (name, rgb)
@@ -113,15 +130,19 @@ def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = Tru
     for i, (kind, path) in enumerate(items):
         if kind == "image":
             if cv2.imread(str(path), cv2.IMREAD_COLOR) is None:
-                raise DataError(f"cannot read image {path} (corrupt, truncated or not an image); nothing "
-                                f"was written: remove it or fix it")
+                raise DataError(
+                    f"cannot read image {path} (corrupt, truncated or not an image); nothing "
+                    f"was written: remove it or fix it"
+                )
             total += 1
         else:
             cap = cv2.VideoCapture(str(path))
             try:
                 if not cap.isOpened() or not cap.read()[0]:
-                    raise DataError(f"cannot read video {path} (OpenCV found no decoder for it, or it "
-                                    f"has no readable frame); nothing was written")
+                    raise DataError(
+                        f"cannot read video {path} (OpenCV found no decoder for it, or it "
+                        f"has no readable frame); nothing was written"
+                    )
                 total += max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 1)
             finally:
                 cap.release()
@@ -140,10 +161,15 @@ def _resize_rgb(rgb: np.ndarray, height: int, width: int, data=None) -> np.ndarr
     from fmdepth_jax.data import pipeline
 
     if data is not None and data.name == "video":
-        return video.apply_geometry(rgb, _video_geometry(rgb.shape[:2], height, width, data)
-                                    ).astype(np.float32) / np.float32(255.0)
+        return video.apply_geometry(
+            rgb, _video_geometry(rgb.shape[:2], height, width, data)
+        ).astype(np.float32) / np.float32(255.0)
     if rgb.shape[:2] != (height, width):
-        rgb = cv2.resize(rgb, (width, height), interpolation=pipeline.interpolation_for(rgb.shape[:2], (height, width)))
+        rgb = cv2.resize(
+            rgb,
+            (width, height),
+            interpolation=pipeline.interpolation_for(rgb.shape[:2], (height, width)),
+        )
     return rgb.astype(np.float32) / np.float32(255.0)
 
 
@@ -171,8 +197,12 @@ class _Progress:
         rate = self.done / max(elapsed, 1e-9)
         total = max(self.total, self.done)
         eta = (total - self.done) / rate if rate > 0 else float("inf")
-        print(f"\rpredict: {self.done}/{total} frames, {rate:.1f} frames/s, ETA {eta:.0f} s",
-              end="", file=sys.stderr, flush=True)
+        print(
+            f"\rpredict: {self.done}/{total} frames, {rate:.1f} frames/s, ETA {eta:.0f} s",
+            end="",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def close(self) -> None:
         print(file=sys.stderr, flush=True)
@@ -200,8 +230,12 @@ class _DisparityMovies:
             self._open(video_path, image.shape[:2], disparity.shape[:2])
         h, w = self._size
         top = cv2.resize(np.asarray(image, np.float32), (w, h), interpolation=cv2.INTER_AREA)
-        bottom = cv2.resize(np.asarray(disparity, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
-        frame = (np.clip(np.concatenate([top, bottom], axis=0), 0, 1) * 255).round().astype(np.uint8)
+        bottom = cv2.resize(
+            np.asarray(disparity, np.float32), (w, h), interpolation=cv2.INTER_NEAREST
+        )
+        frame = (
+            (np.clip(np.concatenate([top, bottom], axis=0), 0, 1) * 255).round().astype(np.uint8)
+        )
         self._writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
 
     def _open(self, video_path: pathlib.Path, image_hw, disparity_hw) -> None:
@@ -220,11 +254,17 @@ class _DisparityMovies:
             name = f"{stem}_{n}_disp.mp4"
         self._final = self.out / name
         self._partial = self.out / f".{name}.partial.mp4"
-        self._writer = cv2.VideoWriter(str(self._partial), cv2.VideoWriter_fourcc(*"mp4v"),
-                                       fps if 0 < fps < 1000 else 10.0, (self._size[1], 2 * self._size[0]))
+        self._writer = cv2.VideoWriter(
+            str(self._partial),
+            cv2.VideoWriter_fourcc(*"mp4v"),
+            fps if 0 < fps < 1000 else 10.0,
+            (self._size[1], 2 * self._size[0]),
+        )
         if not self._writer.isOpened():
-            raise DataError(f"cannot write {self._final}: OpenCV has no MPEG-4 encoder here; give the video's "
-                            f"frames as images instead (e.g. extracted with ffmpeg) to get their depth maps")
+            raise DataError(
+                f"cannot write {self._final}: OpenCV has no MPEG-4 encoder here; give the video's "
+                f"frames as images instead (e.g. extracted with ffmpeg) to get their depth maps"
+            )
         self._path = video_path
 
     def close(self, keep: bool = True) -> None:
@@ -242,9 +282,18 @@ class _DisparityMovies:
 # ----------------------------------------------------------------------------------------------
 # Prediction
 # ----------------------------------------------------------------------------------------------
-def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: str | pathlib.Path, *,
-                  config=None, batch_size: int | None = None, native_size: bool = False,
-                  progress: bool = True, height: int | None = None, width: int | None = None) -> dict:
+def predict_files(
+    checkpoint: str | pathlib.Path,
+    inputs: Sequence[str],
+    out: str | pathlib.Path,
+    *,
+    config=None,
+    batch_size: int | None = None,
+    native_size: bool = False,
+    progress: bool = True,
+    height: int | None = None,
+    width: int | None = None,
+) -> dict:
     """Predicts depth for every image / video frame and writes NAME.npy and NAME_disp.png into ``out``.
 
     Returns the summary also written to ``out/predictions.json``: units, scale, resolution, step and
@@ -253,9 +302,9 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
     import cv2
     import jax.numpy as jnp
 
-    from fmdepth_jax.runtime import compiler
     from fmdepth_jax import system
     from fmdepth_jax.analysis import viz
+    from fmdepth_jax.runtime import compiler
 
     items = expand_inputs(inputs)  # fails on missing inputs before the model is loaded
     out = pathlib.Path(out)
@@ -270,18 +319,26 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         config.data.width = int(width or config.data.width)
     height, width = int(config.data.height), int(config.data.width)
     if height % 32 or width % 32 or min(height, width) < 64:
-        raise UsageError(f"--height={height} --width={width}: the networks take sizes that are multiples "
-                         f"of 32 and at least 64")
+        raise UsageError(
+            f"--height={height} --width={width}: the networks take sizes that are multiples "
+            f"of 32 and at least 64"
+        )
     batch_size = int(batch_size or config.eval.batch_size)
     scale = config_base.stereo_scale(config) if nets.stereo else 1.0
-    units = (f"metres: the model is stereo-trained (MS), depth = {scale:g} x predicted depth "
-             f"(nominal baseline 0.015)" if nets.stereo else
-             "relative depth of unknown scale: the model is monocular (M); scale it, e.g. by the "
-             "median of known depths")
+    units = (
+        f"metres: the model is stereo-trained (MS), depth = {scale:g} x predicted depth "
+        f"(nominal baseline 0.015)"
+        if nets.stereo
+        else "relative depth of unknown scale: the model is monocular (M); scale it, e.g. by the "
+        "median of known depths"
+    )
     out.mkdir(parents=True, exist_ok=True)
     at = f"step {step} of " if step is not None else ""
-    print(f"predict: {at}{checkpoint} ({loaded.form}), {height}x{width}, batch {batch_size}; depth in {units}",
-          file=sys.stderr, flush=True)
+    print(
+        f"predict: {at}{checkpoint} ({loaded.form}), {height}x{width}, batch {batch_size}; depth in {units}",
+        file=sys.stderr,
+        flush=True,
+    )
 
     predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     bar = _Progress(total) if progress else None
@@ -296,10 +353,14 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         batch = np.stack([x for _, _, x, _ in pending])
         if count < batch_size:  # pad so that every call has the compiled shape
             batch = np.concatenate([batch, np.repeat(batch[-1:], batch_size - count, axis=0)])
-        depths = np.asarray(predict(params, batch_stats, jnp.asarray(batch)))[:count] * np.float32(scale)
+        depths = np.asarray(predict(params, batch_stats, jnp.asarray(batch)))[:count] * np.float32(
+            scale
+        )
         for (name, native_hw, _, movie_frame), depth in zip(pending, depths):
             if native_size and fitted is not None:  # 0 where the fitted frame did not reach
-                depth = video.restore_geometry(depth, _video_geometry(native_hw, height, width, fitted))
+                depth = video.restore_geometry(
+                    depth, _video_geometry(native_hw, height, width, fitted)
+                )
             elif native_size:
                 depth = _resize_depth(depth, *native_hw)
             with files.replaced_when_done(out / f"{name}.npy") as tmp:
@@ -308,9 +369,15 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
             if movie_frame is not None:
                 movies.add(movie_frame[0], movie_frame[1], disp)
             with files.replaced_when_done(out / f"{name}_disp.png") as tmp:
-                if not cv2.imwrite(str(tmp), cv2.cvtColor((np.clip(disp, 0, 1) * 255).round().astype(np.uint8),
-                                                          cv2.COLOR_RGB2BGR)):
-                    raise DataError(f"cannot write {out / f'{name}_disp.png'} (disk full or not writable?)")
+                if not cv2.imwrite(
+                    str(tmp),
+                    cv2.cvtColor(
+                        (np.clip(disp, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR
+                    ),
+                ):
+                    raise DataError(
+                        f"cannot write {out / f'{name}_disp.png'} (disk full or not writable?)"
+                    )
             names.append(name)
         pending.clear()
         if bar:
@@ -318,8 +385,11 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
 
     def summary(error: str | None = None) -> dict:
         written = {
-            "checkpoint": str(checkpoint), "step": None if step is None else int(step),
-            "stereo": nets.stereo, "scale": scale, "units": units,
+            "checkpoint": str(checkpoint),
+            "step": None if step is None else int(step),
+            "stereo": nets.stereo,
+            "scale": scale,
+            "units": units,
             "resolution": "native input size" if native_size else [height, width],
             "files": {n: {"depth": f"{n}.npy", "disparity_png": f"{n}_disp.png"} for n in names},
             "videos": movies.written,
@@ -339,19 +409,28 @@ def predict_files(checkpoint: str | pathlib.Path, inputs: Sequence[str], out: st
         if pending:
             flush()
         movies.close()
-    except BaseException as error:  # a bad frame, a full disk, Ctrl-C: the folder still says what it holds
+    except (
+        BaseException
+    ) as error:  # a bad frame, a full disk, Ctrl-C: the folder still says what it holds
         movies.close(keep=False)
         if bar:
             bar.close()
         summary(f"stopped after {len(names)} frames: {type(error).__name__}: {error}")
         if isinstance(error, DataError):
-            raise DataError(f"{error}; the {len(names)} depth maps before it are in {out} "
-                            f"(predictions.json says so)") from error
+            raise DataError(
+                f"{error}; the {len(names)} depth maps before it are in {out} "
+                f"(predictions.json says so)"
+            ) from error
         raise
     if bar:
         bar.close()
     result = summary()
-    print(f"predict: wrote {len(names)} depth maps to {out} ({units})"
-          + "".join(f"; {out / movie} (input above, disparity below)" for movie in movies.written.values()),
-          file=sys.stderr, flush=True)
+    print(
+        f"predict: wrote {len(names)} depth maps to {out} ({units})"
+        + "".join(
+            f"; {out / movie} (input above, disparity below)" for movie in movies.written.values()
+        ),
+        file=sys.stderr,
+        flush=True,
+    )
     return result

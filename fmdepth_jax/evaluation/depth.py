@@ -25,8 +25,15 @@ GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 # Table headings of SPEC §7 for each metric.
-_TABLE_HEADINGS = {"abs_rel": "abs_rel", "sq_rel": "sq_rel", "rmse": "rmse", "rmse_log": "rmse_log",
-                   "a1": "δ1", "a2": "δ2", "a3": "δ3"}
+_TABLE_HEADINGS = {
+    "abs_rel": "abs_rel",
+    "sq_rel": "sq_rel",
+    "rmse": "rmse",
+    "rmse_log": "rmse_log",
+    "a1": "δ1",
+    "a2": "δ2",
+    "a3": "δ3",
+}
 
 # Metric depth per unit of predicted depth in stereo-trained (MS) models: true KITTI baseline
 # 0.54 m over the nominal 0.015 of the training stereo transform (SPEC §1).
@@ -40,10 +47,12 @@ def garg_crop_mask(height: int, width: int) -> np.ndarray:
     (half-open, truncation as in the reference). At 375x1242: rows 153:371, columns 44:1197.
     """
     if height <= 0 or width <= 0:
-        raise ValueError(f"garg_crop_mask needs a positive image size, got height={height}, width={width}")
+        raise ValueError(
+            f"garg_crop_mask needs a positive image size, got height={height}, width={width}"
+        )
     top, bottom, left, right = GARG_CROP_FRACTIONS
     mask = np.zeros((height, width), dtype=bool)
-    mask[int(top * height):int(bottom * height), int(left * width):int(right * width)] = True
+    mask[int(top * height) : int(bottom * height), int(left * width) : int(right * width)] = True
     return mask
 
 
@@ -67,18 +76,25 @@ def compute_depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     diff = gt - pred
     return {
         "abs_rel": float(np.mean(np.abs(diff) / gt)),
-        "sq_rel": float(np.mean(diff ** 2 / gt)),
-        "rmse": float(np.sqrt(np.mean(diff ** 2))),
+        "sq_rel": float(np.mean(diff**2 / gt)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
         "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
         "a1": float(np.mean(ratio < 1.25)),
-        "a2": float(np.mean(ratio < 1.25 ** 2)),
-        "a3": float(np.mean(ratio < 1.25 ** 3)),
+        "a2": float(np.mean(ratio < 1.25**2)),
+        "a3": float(np.mean(ratio < 1.25**3)),
     }
 
 
-def depth_metrics(gt: np.ndarray, pred: np.ndarray, *, median_scaling: bool = True,
-                  scale: float | None = None, crop: str | None = "garg", min_depth: float = 1e-3,
-                  max_depth: float = 80.0) -> dict[str, float]:
+def depth_metrics(
+    gt: np.ndarray,
+    pred: np.ndarray,
+    *,
+    median_scaling: bool = True,
+    scale: float | None = None,
+    crop: str | None = "garg",
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+) -> dict[str, float]:
     """Eigen-split metrics of one predicted depth map against its ground truth (SPEC §6).
 
     Args:
@@ -103,7 +119,8 @@ def depth_metrics(gt: np.ndarray, pred: np.ndarray, *, median_scaling: bool = Tr
         raise ValueError(
             f"depth_metrics needs gt and pred of the same [H,W] shape, got gt {gt.shape} and pred "
             f"{pred.shape}; resize the predicted disparity to the ground-truth size first "
-            "(resize_disparity_to_gt) and pass single images, not batches")
+            "(resize_disparity_to_gt) and pass single images, not batches"
+        )
     if not min_depth < max_depth:
         raise ValueError(f"min_depth ({min_depth}) must be below max_depth ({max_depth})")
 
@@ -112,20 +129,25 @@ def depth_metrics(gt: np.ndarray, pred: np.ndarray, *, median_scaling: bool = Tr
         raise ValueError(
             f"no valid ground-truth pixels in this image of shape {gt.shape}: none has "
             f"{min_depth} < gt < {max_depth} inside crop={crop!r}; check that gt is in metres with "
-            "0 for missing returns, and that it is not an empty lidar map")
+            "0 for missing returns, and that it is not an empty lidar map"
+        )
     gt_valid = gt[valid].astype(np.float64)
     pred_valid = pred[valid].astype(np.float64)
     if not np.all(np.isfinite(pred_valid)):
-        raise ValueError(f"pred contains {int(np.sum(~np.isfinite(pred_valid)))} non-finite values on "
-                         "valid ground-truth pixels; check the disparity -> depth conversion")
+        raise ValueError(
+            f"pred contains {int(np.sum(~np.isfinite(pred_valid)))} non-finite values on "
+            "valid ground-truth pixels; check the disparity -> depth conversion"
+        )
 
     if scale is not None:
         ratio = float(scale)
     elif median_scaling:
         median_pred = float(np.median(pred_valid))
         if median_pred <= 0:
-            raise ValueError(f"median of pred over the valid pixels is {median_pred}; median scaling "
-                             "needs positive predicted depths")
+            raise ValueError(
+                f"median of pred over the valid pixels is {median_pred}; median scaling "
+                "needs positive predicted depths"
+            )
         ratio = float(np.median(gt_valid)) / median_pred
     else:
         ratio = 1.0
@@ -149,8 +171,10 @@ def resize_disparity_to_gt(disp: np.ndarray, gt_shape: Sequence[int]) -> np.ndar
     if disp.ndim == 3 and disp.shape[-1] == 1:
         disp = disp[..., 0]
     if disp.ndim != 2:
-        raise ValueError(f"resize_disparity_to_gt expects one disparity map [h,w] or [h,w,1], got shape "
-                         f"{disp.shape}")
+        raise ValueError(
+            f"resize_disparity_to_gt expects one disparity map [h,w] or [h,w,1], got shape "
+            f"{disp.shape}"
+        )
     if len(gt_shape) != 2:
         raise ValueError(f"gt_shape must be (H, W), got {tuple(gt_shape)}")
     height, width = int(gt_shape[0]), int(gt_shape[1])
@@ -163,15 +187,24 @@ def disparity_to_depth(disp: np.ndarray) -> np.ndarray:
     disp = np.asarray(disp)
     bad = ~(disp > 0)
     if bad.any():
-        raise ValueError(f"disparity of shape {disp.shape} has {int(bad.sum())} non-positive or NaN "
-                         "values; depth = 1/disp needs disp > 0 (use disp_to_depth's scaled output)")
+        raise ValueError(
+            f"disparity of shape {disp.shape} has {int(bad.sum())} non-positive or NaN "
+            "values; depth = 1/disp needs disp > 0 (use disp_to_depth's scaled output)"
+        )
     return 1.0 / disp
 
 
-def evaluate_depth(gts: Sequence[np.ndarray], preds: Sequence[np.ndarray], *,
-                   preds_are_disparities: bool = False, median_scaling: bool = True,
-                   scale: float | None = None, crop: str | None = "garg", min_depth: float = 1e-3,
-                   max_depth: float = 80.0) -> dict[str, float]:
+def evaluate_depth(
+    gts: Sequence[np.ndarray],
+    preds: Sequence[np.ndarray],
+    *,
+    preds_are_disparities: bool = False,
+    median_scaling: bool = True,
+    scale: float | None = None,
+    crop: str | None = "garg",
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+) -> dict[str, float]:
     """Average the per-image `depth_metrics` over a split.
 
     Args:
@@ -186,7 +219,9 @@ def evaluate_depth(gts: Sequence[np.ndarray], preds: Sequence[np.ndarray], *,
       (what the Monodepth2 evaluation prints as "Scaling ratios | med | std"; 0 for a fixed scale).
     """
     if len(gts) != len(preds):
-        raise ValueError(f"evaluate_depth got {len(gts)} ground-truth maps but {len(preds)} predictions")
+        raise ValueError(
+            f"evaluate_depth got {len(gts)} ground-truth maps but {len(preds)} predictions"
+        )
     if len(gts) == 0:
         raise ValueError("evaluate_depth got no images")
     rows, ratios = [], []
@@ -195,8 +230,15 @@ def evaluate_depth(gts: Sequence[np.ndarray], preds: Sequence[np.ndarray], *,
         if preds_are_disparities:
             pred = disparity_to_depth(resize_disparity_to_gt(pred, gt.shape))
         try:
-            row = depth_metrics(gt, pred, median_scaling=median_scaling, scale=scale, crop=crop,
-                                min_depth=min_depth, max_depth=max_depth)
+            row = depth_metrics(
+                gt,
+                pred,
+                median_scaling=median_scaling,
+                scale=scale,
+                crop=crop,
+                min_depth=min_depth,
+                max_depth=max_depth,
+            )
         except ValueError as error:
             raise ValueError(f"image {index}: {error}") from error
         rows.append(row)
@@ -229,32 +271,43 @@ def post_process_disparity(disp: np.ndarray, disp_of_flipped: np.ndarray) -> np.
     return right * disp + left * other + (1.0 - left - right) * 0.5 * (disp + other)
 
 
-def format_depth_table(results_by_setting: Mapping[str, Mapping[str, float]], digits: int = 3) -> str:
+def format_depth_table(
+    results_by_setting: Mapping[str, Mapping[str, float]], digits: int = 3
+) -> str:
     """Markdown table in the layout of SPEC §7, one row per setting (insertion order).
 
     | setting | abs_rel | sq_rel | rmse | rmse_log | δ1 | δ2 | δ3 |
     |---|---|---|---|---|---|---|---|
     | FeatDepth M | 0.104 | 0.729 | 4.481 | 0.179 | 0.893 | 0.965 | 0.984 |
     """
-    lines = ["| setting | " + " | ".join(_TABLE_HEADINGS[name] for name in METRIC_NAMES) + " |",
-             "|" + "---|" * (len(METRIC_NAMES) + 1)]
+    lines = [
+        "| setting | " + " | ".join(_TABLE_HEADINGS[name] for name in METRIC_NAMES) + " |",
+        "|" + "---|" * (len(METRIC_NAMES) + 1),
+    ]
     for setting, results in results_by_setting.items():
         missing = [name for name in METRIC_NAMES if name not in results]
         if missing:
-            raise KeyError(f"results for setting {setting!r} lack the metrics {missing}; "
-                           f"expected keys {list(METRIC_NAMES)} (from depth_metrics / evaluate_depth)")
+            raise KeyError(
+                f"results for setting {setting!r} lack the metrics {missing}; "
+                f"expected keys {list(METRIC_NAMES)} (from depth_metrics / evaluate_depth)"
+            )
         cells = [f"{float(results[name]):.{digits}f}" for name in METRIC_NAMES]
         lines.append(f"| {setting} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-def comparison_sentence(results_by_setting: Mapping[str, Mapping[str, float]],
-                        model: str = "model (median scaling)",
-                        baselines: Sequence[tuple[str, str]] = (("constant depth (median scaling)", "the constant map"),
-                                                               ("layout prior (median scaling)", "the layout prior")),
-                        textureless: tuple[str, str] = ("model, textureless pixels",
-                                                        "layout prior, textureless pixels")
-                        ) -> str | None:
+def comparison_sentence(
+    results_by_setting: Mapping[str, Mapping[str, float]],
+    model: str = "model (median scaling)",
+    baselines: Sequence[tuple[str, str]] = (
+        ("constant depth (median scaling)", "the constant map"),
+        ("layout prior (median scaling)", "the layout prior"),
+    ),
+    textureless: tuple[str, str] = (
+        "model, textureless pixels",
+        "layout prior, textureless pixels",
+    ),
+) -> str | None:
     """One plain sentence comparing the model's abs_rel and δ1 with the trivial baselines present, e.g.
     "abs_rel 0.138: 0.28x the constant map's, 0.72x the layout prior's; δ1 0.815 against 0.741
     for the layout prior: better than both in abs_rel and δ1." When a baseline row and both
@@ -267,19 +320,33 @@ def comparison_sentence(results_by_setting: Mapping[str, Mapping[str, float]],
     present = [(key, name) for key, name in baselines if key in results_by_setting]
     if not present:
         return f"abs_rel {mine['abs_rel']:.3f}, δ1 {mine['a1']:.3f} (no baseline rows to compare with)."
-    ratios = ", ".join(f"{mine['abs_rel'] / results_by_setting[key]['abs_rel']:.2f}x {name}'s"
-                       for key, name in present)
+    ratios = ", ".join(
+        f"{mine['abs_rel'] / results_by_setting[key]['abs_rel']:.2f}x {name}'s"
+        for key, name in present
+    )
     strongest_key, strongest = present[-1]
     other = results_by_setting[strongest_key]
-    beats = [name for key, name in present if mine["abs_rel"] < results_by_setting[key]["abs_rel"]
-             and mine["a1"] > results_by_setting[key]["a1"]]
-    verdict = ("better than both in abs_rel and δ1" if len(beats) == len(present) == 2
-               else f"better than {' and '.join(beats)} in abs_rel and δ1" if beats
-               else "not better than any baseline in both abs_rel and δ1")
+    beats = [
+        name
+        for key, name in present
+        if mine["abs_rel"] < results_by_setting[key]["abs_rel"]
+        and mine["a1"] > results_by_setting[key]["a1"]
+    ]
+    verdict = (
+        "better than both in abs_rel and δ1"
+        if len(beats) == len(present) == 2
+        else f"better than {' and '.join(beats)} in abs_rel and δ1"
+        if beats
+        else "not better than any baseline in both abs_rel and δ1"
+    )
     clause = ""
     if all(key in results_by_setting for key in textureless):
         mine_t, prior_t = (results_by_setting[key] for key in textureless)
-        clause = (f"; textureless pixels: abs_rel {mine_t['abs_rel']:.3f} against {prior_t['abs_rel']:.3f} "
-                  f"for the layout prior")
-    return (f"abs_rel {mine['abs_rel']:.3f}: {ratios}; δ1 {mine['a1']:.3f} against "
-            f"{other['a1']:.3f} for {strongest}: {verdict}{clause}.")
+        clause = (
+            f"; textureless pixels: abs_rel {mine_t['abs_rel']:.3f} against {prior_t['abs_rel']:.3f} "
+            f"for the layout prior"
+        )
+    return (
+        f"abs_rel {mine['abs_rel']:.3f}: {ratios}; δ1 {mine['a1']:.3f} against "
+        f"{other['a1']:.3f} for {strongest}: {verdict}{clause}."
+    )

@@ -32,6 +32,7 @@ _CONVENTIONS = ("next_to_current", "current_to_next")
 # Shapes, files
 # ----------------------------------------------------------------------------------------------
 
+
 def to_homogeneous(poses: np.ndarray) -> np.ndarray:
     """[..., 3, 4] or [..., 4, 4] poses -> float64 [..., 4, 4] (bottom row [0, 0, 0, 1])."""
     poses = np.asarray(poses, dtype=np.float64)
@@ -40,8 +41,10 @@ def to_homogeneous(poses: np.ndarray) -> np.ndarray:
     if poses.shape[-2] == 4:
         bottom = poses[..., 3, :]
         if not np.allclose(bottom, [0.0, 0.0, 0.0, 1.0], atol=1e-5):
-            raise ValueError(f"4x4 poses of shape {poses.shape} have a bottom row other than [0, 0, 0, 1]; "
-                             "pass rigid transforms (or the top 3x4 block)")
+            raise ValueError(
+                f"4x4 poses of shape {poses.shape} have a bottom row other than [0, 0, 0, 1]; "
+                "pass rigid transforms (or the top 3x4 block)"
+            )
         return poses.copy()
     out = np.zeros(poses.shape[:-2] + (4, 4), dtype=np.float64)
     out[..., :3, :] = poses
@@ -53,7 +56,9 @@ def _trajectory(poses: np.ndarray, name: str) -> np.ndarray:
     """Validate a trajectory [N,3,4] / [N,4,4] and return it as [N,4,4] float64."""
     poses = np.asarray(poses)
     if poses.ndim != 3 or poses.shape[1:] not in ((3, 4), (4, 4)):
-        raise ValueError(f"{name} must be a trajectory of shape [N,4,4] or [N,3,4], got {poses.shape}")
+        raise ValueError(
+            f"{name} must be a trajectory of shape [N,4,4] or [N,3,4], got {poses.shape}"
+        )
     try:
         return to_homogeneous(poses)
     except ValueError as error:
@@ -69,8 +74,10 @@ def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
                 continue
             values = line.split()
             if len(values) != 12:
-                raise ValueError(f"{path}, line {line_number}: expected 12 numbers (a 3x4 pose), got "
-                                 f"{len(values)}")
+                raise ValueError(
+                    f"{path}, line {line_number}: expected 12 numbers (a 3x4 pose), got "
+                    f"{len(values)}"
+                )
             try:
                 rows.append([float(value) for value in values])
             except ValueError as error:
@@ -90,14 +97,16 @@ def write_kitti_poses(path: str | os.PathLike, poses: np.ndarray, fmt: str = "%.
 # Trajectories
 # ----------------------------------------------------------------------------------------------
 
+
 def relative_poses(poses: np.ndarray) -> np.ndarray:
     """Absolute trajectory [N,4,4]/[N,3,4] -> relative poses [N-1,4,4], rel[i] = inv(P[i]) @ P[i+1]."""
     poses = _trajectory(poses, "poses")
     return np.linalg.inv(poses[:-1]) @ poses[1:]
 
 
-def chain_relative_poses(rel: np.ndarray, convention: str = "next_to_current",
-                         initial: np.ndarray | None = None) -> np.ndarray:
+def chain_relative_poses(
+    rel: np.ndarray, convention: str = "next_to_current", initial: np.ndarray | None = None
+) -> np.ndarray:
     """Chain relative poses [N-1,4,4] (or [N-1,3,4]) into an absolute trajectory [N,4,4].
 
     convention:
@@ -126,8 +135,9 @@ def chain_relative_poses(rel: np.ndarray, convention: str = "next_to_current",
     return poses
 
 
-def trajectory_from_target_to_next(target_to_next: np.ndarray, initial: np.ndarray | None = None
-                                   ) -> np.ndarray:
+def trajectory_from_target_to_next(
+    target_to_next: np.ndarray, initial: np.ndarray | None = None
+) -> np.ndarray:
     """Trajectory [N,4,4] from the network's target -> source transforms [N-1,4,4] with source = next frame.
 
     target_to_next[i] maps points of camera i (target) into camera i+1 (source): what
@@ -165,8 +175,9 @@ def umeyama_scale(p: np.ndarray, g: np.ndarray) -> float:
     return float(np.sum(D * signs)) / variance
 
 
-def align_scale(pred_poses: np.ndarray, gt_poses: np.ndarray, method: str = "least_squares"
-                ) -> tuple[np.ndarray, float]:
+def align_scale(
+    pred_poses: np.ndarray, gt_poses: np.ndarray, method: str = "least_squares"
+) -> tuple[np.ndarray, float]:
     """One global scale for a monocular trajectory.
 
     Both trajectories [N,4,4]/[N,3,4] are taken relative to their own first camera (a no-op when both
@@ -187,7 +198,9 @@ def align_scale(pred_poses: np.ndarray, gt_poses: np.ndarray, method: str = "lea
     pred = _trajectory(pred_poses, "pred_poses")
     gt = _trajectory(gt_poses, "gt_poses")
     if pred.shape != gt.shape:
-        raise ValueError(f"pred_poses {pred.shape} and gt_poses {gt.shape} must have the same number of frames")
+        raise ValueError(
+            f"pred_poses {pred.shape} and gt_poses {gt.shape} must have the same number of frames"
+        )
     p = (np.linalg.inv(pred[0]) @ pred)[:, :3, 3]
     g = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
     if method == "umeyama":
@@ -204,6 +217,7 @@ def align_scale(pred_poses: np.ndarray, gt_poses: np.ndarray, method: str = "lea
 # KITTI devkit metric
 # ----------------------------------------------------------------------------------------------
 
+
 def trajectory_distances(poses: np.ndarray) -> np.ndarray:
     """Cumulative path length [N] (metres) along a trajectory: dist[0] = 0, dist[i] = dist[i-1] + |p_i - p_{i-1}|."""
     poses = _trajectory(poses, "poses")
@@ -211,8 +225,9 @@ def trajectory_distances(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
-def kitti_segments(gt_poses: np.ndarray, lengths: Sequence[float] = KITTI_LENGTHS,
-                   step_size: int = KITTI_STEP_SIZE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def kitti_segments(
+    gt_poses: np.ndarray, lengths: Sequence[float] = KITTI_LENGTHS, step_size: int = KITTI_STEP_SIZE
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The evaluation segments of the devkit: (first [M], last [M], length [M]).
 
     First frames 0, step_size, 2*step_size, ...; for each length, the last frame is the first frame
@@ -229,13 +244,20 @@ def kitti_segments(gt_poses: np.ndarray, lengths: Sequence[float] = KITTI_LENGTH
         firsts.append(np.full(int(keep.sum()), first))
         lasts.append(ends[keep])
         seg_lengths.append(np.asarray(lengths, dtype=np.float64)[keep])
-    return (np.concatenate(firsts).astype(np.int64), np.concatenate(lasts).astype(np.int64),
-            np.concatenate(seg_lengths))
+    return (
+        np.concatenate(firsts).astype(np.int64),
+        np.concatenate(lasts).astype(np.int64),
+        np.concatenate(seg_lengths),
+    )
 
 
-def kitti_odometry_errors(pred_poses: np.ndarray, gt_poses: np.ndarray, *,
-                          lengths: Sequence[float] = KITTI_LENGTHS,
-                          step_size: int = KITTI_STEP_SIZE) -> dict:
+def kitti_odometry_errors(
+    pred_poses: np.ndarray,
+    gt_poses: np.ndarray,
+    *,
+    lengths: Sequence[float] = KITTI_LENGTHS,
+    step_size: int = KITTI_STEP_SIZE,
+) -> dict:
     """The KITTI odometry devkit metric (SPEC §6) of an absolute trajectory against ground truth.
 
     pred_poses, gt_poses: [N,4,4] or [N,3,4] absolute poses, KITTI convention, same N. No alignment
@@ -264,12 +286,16 @@ def kitti_odometry_errors(pred_poses: np.ndarray, gt_poses: np.ndarray, *,
     pred = _trajectory(pred_poses, "pred_poses")
     gt = _trajectory(gt_poses, "gt_poses")
     if pred.shape != gt.shape:
-        raise ValueError(f"pred_poses {pred.shape} and gt_poses {gt.shape} must have the same number of frames")
+        raise ValueError(
+            f"pred_poses {pred.shape} and gt_poses {gt.shape} must have the same number of frames"
+        )
     first, last, seg_length = kitti_segments(gt, lengths, step_size)
     if first.size == 0:
         total = trajectory_distances(gt)[-1]
-        raise ValueError(f"the ground-truth trajectory ({gt.shape[0]} frames, {total:.1f} m long) is "
-                         f"shorter than the shortest segment length ({min(lengths)} m): no segment to evaluate")
+        raise ValueError(
+            f"the ground-truth trajectory ({gt.shape[0]} frames, {total:.1f} m long) is "
+            f"shorter than the shortest segment length ({min(lengths)} m): no segment to evaluate"
+        )
 
     delta_pred = np.linalg.inv(pred[first]) @ pred[last]
     delta_gt = np.linalg.inv(gt[first]) @ gt[last]
@@ -294,14 +320,21 @@ def kitti_odometry_errors(pred_poses: np.ndarray, gt_poses: np.ndarray, *,
         "r_err": float(r_seg.mean() * r_scale),
         "num_segments": int(first.size),
         "per_length": per_length,
-        "segments": {"first": first, "last": last, "length": seg_length, "t_err": t_seg,
-                     "r_err": r_seg, "speed": speed},
+        "segments": {
+            "first": first,
+            "last": last,
+            "length": seg_length,
+            "t_err": t_seg,
+            "r_err": r_seg,
+            "speed": speed,
+        },
     }
 
 
 # ----------------------------------------------------------------------------------------------
 # Snippet ATE (Monodepth2 / SfMLearner protocol)
 # ----------------------------------------------------------------------------------------------
+
 
 def snippets_from_trajectory(poses: np.ndarray, length: int = 5, stride: int = 1) -> np.ndarray:
     """Overlapping windows of `length` consecutive absolute poses: [N,4,4] -> [M,length,4,4].
@@ -311,15 +344,20 @@ def snippets_from_trajectory(poses: np.ndarray, length: int = 5, stride: int = 1
     """
     poses = _trajectory(poses, "poses")
     if length < 2 or stride < 1:
-        raise ValueError(f"snippet length must be >= 2 and stride >= 1, got length={length}, stride={stride}")
+        raise ValueError(
+            f"snippet length must be >= 2 and stride >= 1, got length={length}, stride={stride}"
+        )
     if poses.shape[0] < length:
-        raise ValueError(f"a trajectory of {poses.shape[0]} frames has no snippet of {length} frames")
+        raise ValueError(
+            f"a trajectory of {poses.shape[0]} frames has no snippet of {length} frames"
+        )
     starts = np.arange(0, poses.shape[0] - length + 1, stride)
-    return np.stack([poses[s:s + length] for s in starts])
+    return np.stack([poses[s : s + length] for s in starts])
 
 
-def snippet_ate(pred_snippets: np.ndarray, gt_snippets: np.ndarray, *,
-                monodepth2_normalisation: bool = False) -> dict:
+def snippet_ate(
+    pred_snippets: np.ndarray, gt_snippets: np.ndarray, *, monodepth2_normalisation: bool = False
+) -> dict:
     """Absolute trajectory error of short snippets, as in the Monodepth2 pose evaluation.
 
     pred_snippets, gt_snippets: [M,L,4,4] or [M,L,3,4] absolute poses (see `snippets_from_trajectory`).
@@ -338,16 +376,26 @@ def snippet_ate(pred_snippets: np.ndarray, gt_snippets: np.ndarray, *,
         if array.ndim != 4 or array.shape[2:] not in ((3, 4), (4, 4)):
             raise ValueError(f"{name} must have shape [M,L,4,4] or [M,L,3,4], got {array.shape}")
     if pred.shape[:2] != gt.shape[:2]:
-        raise ValueError(f"pred_snippets {pred.shape} and gt_snippets {gt.shape} differ in snippet count or length")
+        raise ValueError(
+            f"pred_snippets {pred.shape} and gt_snippets {gt.shape} differ in snippet count or length"
+        )
     pred, gt = to_homogeneous(pred), to_homogeneous(gt)
     p = (np.linalg.inv(pred[:, :1]) @ pred)[..., :3, 3]  # [M,L,3]
     g = (np.linalg.inv(gt[:, :1]) @ gt)[..., :3, 3]
     denominator = np.sum(p * p, axis=(1, 2))
     if np.any(denominator == 0):
-        raise ValueError(f"{int(np.sum(denominator == 0))} predicted snippets do not move; no scale can be fitted")
+        raise ValueError(
+            f"{int(np.sum(denominator == 0))} predicted snippets do not move; no scale can be fitted"
+        )
     scales = np.sum(g * p, axis=(1, 2)) / denominator
     squared = np.sum((scales[:, None, None] * p - g) ** 2, axis=(1, 2))
     length = p.shape[1]
-    per_snippet = np.sqrt(squared) / length if monodepth2_normalisation else np.sqrt(squared / length)
-    return {"ate_mean": float(per_snippet.mean()), "ate_std": float(per_snippet.std()),
-            "per_snippet": per_snippet, "scales": scales}
+    per_snippet = (
+        np.sqrt(squared) / length if monodepth2_normalisation else np.sqrt(squared / length)
+    )
+    return {
+        "ate_mean": float(per_snippet.mean()),
+        "ate_std": float(per_snippet.std()),
+        "per_snippet": per_snippet,
+        "scales": scales,
+    }

@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax.runtime import compiler, errors, files, logs
 from fmdepth_jax import config_base
 from fmdepth_jax.evaluation import depth as depth_eval
+from fmdepth_jax.runtime import compiler, errors, files, logs
 
 # Rows of depth_examples.png.
 _PICTURE_ROWS = 4
@@ -26,7 +26,9 @@ _PICTURE_ROWS = 4
 MAX_EVAL_DEPTH = 80.0
 
 
-def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> dict[str, np.ndarray]:
+def collect_test_set(
+    config: ml_collections.ConfigDict, split: str = "test"
+) -> dict[str, np.ndarray]:
     """Loads the whole test split once (un-augmented): network inputs and native ground truth.
 
     With ``data.skip_unreadable``, samples that cannot be read are left out (not replaced: the
@@ -34,48 +36,87 @@ def collect_test_set(config: ml_collections.ConfigDict, split: str = "test") -> 
     """
     from fmdepth_jax.data import check_files, make_source, pipeline
 
-    source = make_source(config.data, split, ground_truth=config.eval.ground_truth if split == "test" else None,
-                         gt_root=str(config.eval.get("gt_root", "")))
+    source = make_source(
+        config.data,
+        split,
+        ground_truth=config.eval.ground_truth if split == "test" else None,
+        gt_root=str(config.eval.get("gt_root", "")),
+    )
     d = config.data
     check_files(source, split, skip_unreadable=d.skip_unreadable)
     dataset = pipeline.make_dataset(
-        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=1, seed=0, shuffle=False, repeat=False, augment=False, keep_gt_native=True,
-        drop_unreadable=d.skip_unreadable)
+        source,
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=1,
+        seed=0,
+        shuffle=False,
+        repeat=False,
+        augment=False,
+        keep_gt_native=True,
+        drop_unreadable=d.skip_unreadable,
+    )
     rows: dict[str, list] = {}
     unreadable: list[str] = []
     for batch in dataset:
         if "unreadable" in batch:
             unreadable.append(str(batch["unreadable"][0]))
             continue
-        for key in ("images", "depth_gt", "textureless", "K", "pose_images_aug", "images_aug",
-                    "stereo_T"):
+        for key in (
+            "images",
+            "depth_gt",
+            "textureless",
+            "K",
+            "pose_images_aug",
+            "images_aug",
+            "stereo_T",
+        ):
             if key in batch:
                 rows.setdefault(key, []).append(np.asarray(batch[key][0]))
     if "depth_gt" not in rows:
         raise FileNotFoundError(
             f"the {split} split of data.name={d.name!r} has no ground-truth depth; for KITTI export "
-            f"it first (fmdepth_jax.data.kitti.export_eigen_gt) or point data.root at lidar data.")
+            f"it first (fmdepth_jax.data.kitti.export_eigen_gt) or point data.root at lidar data."
+        )
     if unreadable:
-        print(f"{split} split: {len(unreadable)} of {len(source)} samples unreadable and left out of the "
-              f"metrics (data.skip_unreadable); the first: {unreadable[0]}", flush=True)
-    return {**{k: np.stack(v) for k, v in rows.items()}, "num_unreadable": np.int64(len(unreadable)),
-            "ground_truth": ground_truth_description(config, source, split)}
+        print(
+            f"{split} split: {len(unreadable)} of {len(source)} samples unreadable and left out of the "
+            f"metrics (data.skip_unreadable); the first: {unreadable[0]}",
+            flush=True,
+        )
+    return {
+        **{k: np.stack(v) for k, v in rows.items()},
+        "num_unreadable": np.int64(len(unreadable)),
+        "ground_truth": ground_truth_description(config, source, split),
+    }
 
 
-def ground_truth_description(config: ml_collections.ConfigDict, source, split: str = "test") -> dict:
+def ground_truth_description(
+    config: ml_collections.ConfigDict, source, split: str = "test"
+) -> dict:
     """What the metrics are measured against: ``{"ground_truth", "split", "files"}``, where
     ``files`` counts the samples by the kind of file their depth came from (KITTI)."""
     d = config.data
     if d.name == "synthetic":
-        return {"ground_truth": "rendered (exact depth of the synthetic world)",
-                "split": f"the synthetic {split} world", "files": {}}
+        return {
+            "ground_truth": "rendered (exact depth of the synthetic world)",
+            "split": f"the synthetic {split} world",
+            "files": {},
+        }
     if d.name == "video":
-        return {"ground_truth": f"depth maps of {config.eval.gt_root}",
-                "split": f"the held-out frames of {d.root}", "files": {}}
+        return {
+            "ground_truth": f"depth maps of {config.eval.gt_root}",
+            "split": f"the held-out frames of {d.root}",
+            "files": {},
+        }
     inline = tuple(d.get(f"{split}_lines", ()))
-    where = f"data.{split}_lines ({len(inline)} lines)" if inline else str(
-        pathlib.Path(d.split_dir) / d[f"{split}_split"])
+    where = (
+        f"data.{split}_lines ({len(inline)} lines)"
+        if inline
+        else str(pathlib.Path(d.split_dir) / d[f"{split}_split"])
+    )
     files: dict[str, int] = {}
     for index in range(len(source)):
         try:
@@ -83,15 +124,26 @@ def ground_truth_description(config: ml_collections.ConfigDict, source, split: s
         except (errors.DataError, OSError):  # left out with data.skip_unreadable
             files["unreadable"] = files.get("unreadable", 0) + 1
             continue
-        kind = ("Velodyne scan" if path.endswith(".bin") else
-                "proj_depth/groundtruth" if "groundtruth" in path else
-                "proj_depth/velodyne" if path else "none")
+        kind = (
+            "Velodyne scan"
+            if path.endswith(".bin")
+            else "proj_depth/groundtruth"
+            if "groundtruth" in path
+            else "proj_depth/velodyne"
+            if path
+            else "none"
+        )
         files[kind] = files.get(kind, 0) + 1
-    return {"ground_truth": config.eval.ground_truth if d.name == "kitti_raw" else "none",
-            "split": where, "files": files}
+    return {
+        "ground_truth": config.eval.ground_truth if d.name == "kitti_raw" else "none",
+        "split": where,
+        "files": files,
+    }
 
 
-def layout_prior(config: ml_collections.ConfigDict, shape: tuple[int, int], num: int = 256) -> np.ndarray:
+def layout_prior(
+    config: ml_collections.ConfigDict, shape: tuple[int, int], num: int = 256
+) -> np.ndarray:
     """Per-pixel median of the training worlds' ground-truth depth, [H,W] (0 where never valid)."""
     from fmdepth_jax.data import make_source
 
@@ -119,7 +171,9 @@ def layout_prior(config: ml_collections.ConfigDict, shape: tuple[int, int], num:
     return np.nan_to_num(prior, nan=0.0).astype(np.float32)
 
 
-def predict_test_depths(nets, params, batch_stats, images: np.ndarray, batch_size: int) -> np.ndarray:
+def predict_test_depths(
+    nets, params, batch_stats, images: np.ndarray, batch_size: int
+) -> np.ndarray:
     """Depth [N,H,W] for target images [N,H,W,3], predicted in jitted batches (the last one padded)."""
     from fmdepth_jax.system import predict_depth
 
@@ -128,11 +182,11 @@ def predict_test_depths(nets, params, batch_stats, images: np.ndarray, batch_siz
     start = time.time()
     n = images.shape[0]
     for i in range(0, n, batch_size):
-        chunk = images[i:i + batch_size]
+        chunk = images[i : i + batch_size]
         pad = batch_size - chunk.shape[0]
         if pad:
             chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
-        out.append(np.asarray(predict(params, batch_stats, jnp.asarray(chunk)))[:batch_size - pad])
+        out.append(np.asarray(predict(params, batch_stats, jnp.asarray(chunk)))[: batch_size - pad])
         logs.print_progress("predicting", min(i + batch_size, n), n, start, "images")
     return np.concatenate(out)
 
@@ -144,29 +198,57 @@ def _resize_depth(depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return depth_eval.disparity_to_depth(depth_eval.resize_disparity_to_gt(1.0 / depth, shape))
 
 
-def depth_results(gts: np.ndarray, preds: np.ndarray, *, textureless: np.ndarray | None = None,
-                  stereo_scale: float | None = None, crop: str | None = None) -> dict[str, dict]:
+def depth_results(
+    gts: np.ndarray,
+    preds: np.ndarray,
+    *,
+    textureless: np.ndarray | None = None,
+    stereo_scale: float | None = None,
+    crop: str | None = None,
+) -> dict[str, dict]:
     """Metrics under median scaling (and a fixed stereo scale when given), overall and textureless."""
     preds = [_resize_depth(p, g.shape) for p, g in zip(preds, gts)]
-    results = {"median": depth_eval.evaluate_depth(list(gts), preds, median_scaling=True, crop=crop,
-                                                   max_depth=MAX_EVAL_DEPTH)}
+    results = {
+        "median": depth_eval.evaluate_depth(
+            list(gts), preds, median_scaling=True, crop=crop, max_depth=MAX_EVAL_DEPTH
+        )
+    }
     if stereo_scale:
         results["stereo_scale"] = depth_eval.evaluate_depth(
-            list(gts), preds, median_scaling=False, scale=stereo_scale, crop=crop,
-            max_depth=MAX_EVAL_DEPTH)
+            list(gts),
+            preds,
+            median_scaling=False,
+            scale=stereo_scale,
+            crop=crop,
+            max_depth=MAX_EVAL_DEPTH,
+        )
     if textureless is not None:
         masked = [np.where(m, g, 0.0) for g, m in zip(gts, textureless)]
-        keep = [i for i, g in enumerate(masked) if np.count_nonzero((g > 1e-3) & (g < MAX_EVAL_DEPTH)) > 10]
+        keep = [
+            i
+            for i, g in enumerate(masked)
+            if np.count_nonzero((g > 1e-3) & (g < MAX_EVAL_DEPTH)) > 10
+        ]
         if keep:
             results["median_textureless"] = depth_eval.evaluate_depth(
-                [masked[i] for i in keep], [preds[i] for i in keep], median_scaling=True, crop=crop,
-                max_depth=MAX_EVAL_DEPTH)
+                [masked[i] for i in keep],
+                [preds[i] for i in keep],
+                median_scaling=True,
+                crop=crop,
+                max_depth=MAX_EVAL_DEPTH,
+            )
     return results
 
 
-def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathlib.Path, *,
-                        nets=None, state: dict | None = None, checkpoint: str | None = None,
-                        baselines: bool = True) -> dict[str, Any]:
+def evaluate_checkpoint(
+    config: ml_collections.ConfigDict,
+    workdir: str | pathlib.Path,
+    *,
+    nets=None,
+    state: dict | None = None,
+    checkpoint: str | None = None,
+    baselines: bool = True,
+) -> dict[str, Any]:
     """Evaluates a model as ``config.eval`` says, prints the tables and writes ``results.json``.
 
     Depth on the test split (``eval.depth``), optionally after online refinement
@@ -185,8 +267,11 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
     if state is None:
         source = checkpoint or workdir
         config, nets, params, batch_stats, _ = weights.load_for_inference(
-            source, config, needs=networks_needed(config),
-            what="--checkpoint" if checkpoint else "evaluation")
+            source,
+            config,
+            needs=networks_needed(config),
+            what="--checkpoint" if checkpoint else "evaluation",
+        )
         if _split_refinement(config):
             from fmdepth_jax.refinement import on_split
 
@@ -198,20 +283,30 @@ def evaluate_checkpoint(config: ml_collections.ConfigDict, workdir: str | pathli
 
     results: dict[str, Any] = {}
     if config.eval.depth:
-        results.update(_evaluate_depth(config, nets, params, batch_stats, workdir, baselines, opt_state))
+        results.update(
+            _evaluate_depth(config, nets, params, batch_stats, workdir, baselines, opt_state)
+        )
     if config.eval.odometry_sequences:
         from fmdepth_jax.evaluation import odometry_run
 
-        odo = odometry_run.evaluate_config_sequences(config, nets, params, batch_stats,
-                                                     workdir / "odometry")
-        print(f"\nOdometry (one global scale per sequence, fitted by {config.eval.odometry_alignment})\n"
-              + odometry_run.format_odometry_table(odo), flush=True)
+        odo = odometry_run.evaluate_config_sequences(
+            config, nets, params, batch_stats, workdir / "odometry"
+        )
+        print(
+            f"\nOdometry (one global scale per sequence, fitted by {config.eval.odometry_alignment})\n"
+            + odometry_run.format_odometry_table(odo),
+            flush=True,
+        )
         results["odometry"] = odo
     if not results:
-        raise ValueError("nothing to evaluate: eval.depth is False and eval.odometry_sequences is empty")
+        raise ValueError(
+            "nothing to evaluate: eval.depth is False and eval.odometry_sequences is empty"
+        )
     if jax.process_index() == 0:
         workdir.mkdir(parents=True, exist_ok=True)
-        files.write_text(workdir / "results.json", json.dumps(results, indent=2, default=_json_default))
+        files.write_text(
+            workdir / "results.json", json.dumps(results, indent=2, default=_json_default)
+        )
         print(f"wrote {workdir / 'results.json'}", flush=True)
     return results
 
@@ -224,8 +319,9 @@ def networks_needed(config: ml_collections.ConfigDict) -> tuple[str, ...]:
     self_supervised = config.eval.depth and _without_ground_truth(config)
     if config.eval.odometry_sequences or refining or self_supervised:
         needs.append("pose")
-    if (refining and config.loss.use_feature_metric) or (self_supervised and (
-            config.loss.use_feature_metric or config.train.feature_mode == "joint")):
+    if (refining and config.loss.use_feature_metric) or (
+        self_supervised and (config.loss.use_feature_metric or config.train.feature_mode == "joint")
+    ):
         needs.append("feature")
     return tuple(needs)
 
@@ -236,11 +332,16 @@ def _without_ground_truth(config: ml_collections.ConfigDict) -> bool:
 
 
 def _sample_refinement(config: ml_collections.ConfigDict) -> bool:
-    return config.eval.get("refine_mode", "sample") == "sample" and int(config.eval.refine_steps) > 0
+    return (
+        config.eval.get("refine_mode", "sample") == "sample" and int(config.eval.refine_steps) > 0
+    )
 
 
 def _split_refinement(config: ml_collections.ConfigDict) -> bool:
-    return config.eval.get("refine_mode", "sample") == "split" and int(config.eval.get("refine_epochs", 0)) > 0
+    return (
+        config.eval.get("refine_mode", "sample") == "split"
+        and int(config.eval.get("refine_epochs", 0)) > 0
+    )
 
 
 def _json_default(value):
@@ -256,14 +357,23 @@ def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathli
     (running statistics, no augmentation) and a picture of their predicted disparity. No depth
     metric is printed: without ground truth every one would be made up."""
     from fmdepth_jax import system
-    from fmdepth_jax.train import training
     from fmdepth_jax.data import make_source, pipeline
+    from fmdepth_jax.train import training
 
     d = config.data
     source = make_source(d, "test")
     dataset = pipeline.make_dataset(
-        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=1, seed=0, shuffle=False, repeat=False, augment=False)
+        source,
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=1,
+        seed=0,
+        shuffle=False,
+        repeat=False,
+        augment=False,
+    )
     eval_step = compiler.jit(training.make_eval_step(nets))
     state = {"params": params, "batch_stats": batch_stats, "rng": jax.random.PRNGKey(config.seed)}
     terms: list[dict] = []
@@ -276,19 +386,27 @@ def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathli
         logs.print_progress("held-out loss", i + 1, len(source), start, "frames")
     mean = {k: float(np.mean([t[k] for t in terms])) for k in terms[0]}
     targets = np.stack(images)
-    preds = predict_test_depths(nets, params, batch_stats, targets, min(config.eval.batch_size, len(targets)))
+    preds = predict_test_depths(
+        nets, params, batch_stats, targets, min(config.eval.batch_size, len(targets))
+    )
     rows = "\n".join(f"| {k} | {v:.5f} |" for k, v in sorted(mean.items()))
-    print(f"\nSelf-supervised loss on the {len(terms)} held-out frames of {d.root} (no ground truth: "
-          f"eval.gt_root is empty, so no depth metric is computed)\n| term | mean |\n|---|---|\n{rows}",
-          flush=True)
+    print(
+        f"\nSelf-supervised loss on the {len(terms)} held-out frames of {d.root} (no ground truth: "
+        f"eval.gt_root is empty, so no depth metric is computed)\n| term | mean |\n|---|---|\n{rows}",
+        flush=True,
+    )
     _write_pictures(workdir, targets, preds, None)
-    print(f"Depth pictures: {workdir / 'depth_examples.png'}. For the depth table give "
-          f"--config.eval.gt_root=<folder of depth maps> (README 'Train on your own video').", flush=True)
+    print(
+        f"Depth pictures: {workdir / 'depth_examples.png'}. For the depth table give "
+        f"--config.eval.gt_root=<folder of depth maps> (README 'Train on your own video').",
+        flush=True,
+    )
     return {"self_supervised": mean, "num_test_images": len(terms), "ground_truth": "none"}
 
 
-def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool,
-                    opt_state=None) -> dict:
+def _evaluate_depth(
+    config, nets, params, batch_stats, workdir: pathlib.Path, baselines: bool, opt_state=None
+) -> dict:
     """Depth rows of the test split (model, refined model, baselines) and the example picture."""
     if _without_ground_truth(config):
         return _evaluate_self_supervised(config, nets, params, batch_stats, workdir)
@@ -304,7 +422,9 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
 
     def add_rows(name: str, depths: np.ndarray, short: str | None = None) -> None:
         """``name (median scaling)``, ``short (xS stereo scale)`` and ``short, textureless pixels``."""
-        results = depth_results(gts, depths, textureless=textureless, stereo_scale=stereo_scale, crop=crop)
+        results = depth_results(
+            gts, depths, textureless=textureless, stereo_scale=stereo_scale, crop=crop
+        )
         settings[f"{name} (median scaling)"] = results["median"]
         if "stereo_scale" in results:
             settings[f"{short or name} (x{stereo_scale:g} stereo scale)"] = results["stereo_scale"]
@@ -313,40 +433,75 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
 
     add_rows("model", preds)
     if config.eval.post_process:
-        mirrored = predict_test_depths(nets, params, batch_stats, np.ascontiguousarray(target_images[:, :, ::-1]),
-                                       config.eval.batch_size)[:, :, ::-1]
-        add_rows("model + flip post-processing",
-                 1.0 / depth_eval.post_process_disparity(1.0 / preds, 1.0 / mirrored), "model + post-processing")
+        mirrored = predict_test_depths(
+            nets,
+            params,
+            batch_stats,
+            np.ascontiguousarray(target_images[:, :, ::-1]),
+            config.eval.batch_size,
+        )[:, :, ::-1]
+        add_rows(
+            "model + flip post-processing",
+            1.0 / depth_eval.post_process_disparity(1.0 / preds, 1.0 / mirrored),
+            "model + post-processing",
+        )
     steps = int(config.eval.refine_steps)
     refinement = {}
     if _split_refinement(config):
         from fmdepth_jax.refinement import on_split
 
         epochs = int(config.eval.refine_epochs)
-        print(f"Refining on the test split as the authors' code does: {epochs} epochs, Adam "
-              f"{'resumed from the checkpoint' if opt_state is not None else 'fresh (the weights hold no optimiser state)'}",
-              flush=True)
+        print(
+            f"Refining on the test split as the authors' code does: {epochs} epochs, Adam "
+            f"{'resumed from the checkpoint' if opt_state is not None else 'fresh (the weights hold no optimiser state)'}",
+            flush=True,
+        )
         refined_params, refined_stats, info = on_split.continue_training(
-            config, nets, params, batch_stats, epochs=epochs, opt_state=opt_state)
-        add_rows(f"model + {epochs}-epoch split refinement",
-                 predict_test_depths(nets, refined_params, refined_stats, target_images, config.eval.batch_size))
-        refinement = {"mode": "split", "epochs": epochs, "steps": info["steps"],
-                      "resumed_optimizer": info["resumed_optimizer"], "seconds": info["seconds"]}
+            config, nets, params, batch_stats, epochs=epochs, opt_state=opt_state
+        )
+        add_rows(
+            f"model + {epochs}-epoch split refinement",
+            predict_test_depths(
+                nets, refined_params, refined_stats, target_images, config.eval.batch_size
+            ),
+        )
+        refinement = {
+            "mode": "split",
+            "epochs": epochs,
+            "steps": info["steps"],
+            "resumed_optimizer": info["resumed_optimizer"],
+            "seconds": info["seconds"],
+        }
     if _sample_refinement(config):
         from fmdepth_jax.refinement import per_sample
 
-        refined = per_sample.refine_split(nets, params, batch_stats, test, chunk_size=config.eval.refine_chunk,
-                                      steps=steps, lr=config.eval.refine_lr,
-                                      rng=jax.random.PRNGKey(config.seed), progress=True)
-        add_rows(f"model + {steps}-step online refinement per sample", refined,
-                 f"model + {steps}-step refinement per sample")
+        refined = per_sample.refine_split(
+            nets,
+            params,
+            batch_stats,
+            test,
+            chunk_size=config.eval.refine_chunk,
+            steps=steps,
+            lr=config.eval.refine_lr,
+            rng=jax.random.PRNGKey(config.seed),
+            progress=True,
+        )
+        add_rows(
+            f"model + {steps}-step online refinement per sample",
+            refined,
+            f"model + {steps}-step refinement per sample",
+        )
         refinement = {"mode": "sample", "steps": steps}
     if baselines:
         constant = np.ones_like(gts)
-        settings["constant depth (median scaling)"] = depth_results(gts, constant, crop=crop)["median"]
+        settings["constant depth (median scaling)"] = depth_results(gts, constant, crop=crop)[
+            "median"
+        ]
         try:
             prior = layout_prior(config, gts.shape[1:])
-            prior_maps = np.repeat(np.where(prior > 0, prior, MAX_EVAL_DEPTH)[None], len(gts), axis=0)
+            prior_maps = np.repeat(
+                np.where(prior > 0, prior, MAX_EVAL_DEPTH)[None], len(gts), axis=0
+            )
             prior_results = depth_results(gts, prior_maps, textureless=textureless, crop=crop)
             settings["layout prior (median scaling)"] = prior_results["median"]
             if "median_textureless" in prior_results:
@@ -357,8 +512,11 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     table = depth_eval.format_depth_table(settings)
     truth = test["ground_truth"]
     files = ", ".join(f"{kind}: {count}" for kind, count in truth["files"].items())
-    print(f"\nDepth on the test split ({len(gts)} images of {truth['split']}; ground truth: "
-          f"{truth['ground_truth']}{f' ({files})' if files else ''})\n{table}", flush=True)
+    print(
+        f"\nDepth on the test split ({len(gts)} images of {truth['split']}; ground truth: "
+        f"{truth['ground_truth']}{f' ({files})' if files else ''})\n{table}",
+        flush=True,
+    )
     _write_pictures(workdir, target_images, preds, gts)
     sentence = depth_eval.comparison_sentence(settings)
     if sentence:
@@ -367,13 +525,22 @@ def _evaluate_depth(config, nets, params, batch_stats, workdir: pathlib.Path, ba
     if (workdir / "tensorboard").is_dir():
         where += f"; training curves: tensorboard --logdir {workdir / 'tensorboard'}"
     print(where + ".", flush=True)
-    return {"depth": settings, "num_test_images": int(len(gts)), "ground_truth": truth,
-            **({"refinement": refinement} if refinement else {}),
-            "num_unreadable_skipped": int(test["num_unreadable"])}
+    return {
+        "depth": settings,
+        "num_test_images": int(len(gts)),
+        "ground_truth": truth,
+        **({"refinement": refinement} if refinement else {}),
+        "num_unreadable_skipped": int(test["num_unreadable"]),
+    }
 
 
-def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray, gts: np.ndarray | None,
-                    count: int = 4) -> None:
+def _write_pictures(
+    workdir: pathlib.Path,
+    images: np.ndarray,
+    preds: np.ndarray,
+    gts: np.ndarray | None,
+    count: int = 4,
+) -> None:
     """A few rows of image | predicted disparity | ground-truth disparity (when ``gts``) as
     ``depth_examples.png``."""
     if jax.process_index() != 0:
@@ -388,8 +555,13 @@ def _write_pictures(workdir: pathlib.Path, images: np.ndarray, preds: np.ndarray
         h, w = images[i].shape[:2]
         cells = [images[i], viz.colorize_disparity(1.0 / pred)]
         if gts is not None:
-            cells.append(viz.colorize_disparity(np.where(gts[i] > 0, 1.0 / np.maximum(gts[i], 1e-3), 0.0)))
-        cells = [cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_NEAREST) for c in cells]
+            cells.append(
+                viz.colorize_disparity(np.where(gts[i] > 0, 1.0 / np.maximum(gts[i], 1e-3), 0.0))
+            )
+        cells = [
+            cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
+            for c in cells
+        ]
         rows.append(np.concatenate(cells, axis=1))
     picture = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
     workdir.mkdir(parents=True, exist_ok=True)

@@ -23,9 +23,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 from fmdepth_jax.models.resnet import (
     ResNetEncoder,
@@ -55,7 +55,9 @@ class CRPBlock(nn.Module):
         top = x
         for i in range(self.stages):
             top = max_pool_torch(top, 5, 1, 2)
-            top = conv(top, self.features, 1, name=f"{i + 1}_pointwise", dtype=self.dtype, use_bias=False)
+            top = conv(
+                top, self.features, 1, name=f"{i + 1}_pointwise", dtype=self.dtype, use_bias=False
+            )
             x = x + top
         return x
 
@@ -157,24 +159,41 @@ class DepthNet(nn.Module):
     def __call__(self, images: jax.Array, train: bool = False) -> tuple[jax.Array, ...]:
         if self.decoder not in DECODERS:
             raise ValueError(f"DepthNet: decoder must be one of {DECODERS}, got {self.decoder!r}")
-        check_images(images, channels=3, multiple=32, min_size=64, who=f"DepthNet(decoder={self.decoder!r})")
+        check_images(
+            images, channels=3, multiple=32, min_size=64, who=f"DepthNet(decoder={self.decoder!r})"
+        )
         encoder = ResNetEncoder(
-            self.num_layers, 1, normalize_input=True, width=self.width, stage_sizes=self.stage_sizes,
-            dtype=self.dtype, name="encoder",
+            self.num_layers,
+            1,
+            normalize_input=True,
+            width=self.width,
+            stage_sizes=self.stage_sizes,
+            dtype=self.dtype,
+            name="encoder",
         )
         features = encoder(images, train)
         if self.decoder == "featdepth":
             bottleneck = 256 if self.decoder_channels is None else int(self.decoder_channels)
-            dec = FeatDepthDecoder(bottleneck, dropout_rate=self.dropout_rate, dtype=self.dtype, name="decoder")
+            dec = FeatDepthDecoder(
+                bottleneck, dropout_rate=self.dropout_rate, dtype=self.dtype, name="decoder"
+            )
         else:
-            channels = (16, 32, 64, 128, 256) if self.decoder_channels is None else tuple(self.decoder_channels)
+            channels = (
+                (16, 32, 64, 128, 256)
+                if self.decoder_channels is None
+                else tuple(self.decoder_channels)
+            )
             if len(channels) != 5:
-                raise ValueError(f"DepthNet: Monodepth2 decoder_channels must have 5 entries, got {channels!r}")
+                raise ValueError(
+                    f"DepthNet: Monodepth2 decoder_channels must have 5 entries, got {channels!r}"
+                )
             dec = Monodepth2Decoder(channels, dtype=self.dtype, name="decoder")
         return dec(features, train)
 
 
-def output_shapes(height: int, width: int, decoder: str = "featdepth") -> tuple[tuple[int, int], ...]:
+def output_shapes(
+    height: int, width: int, decoder: str = "featdepth"
+) -> tuple[tuple[int, int], ...]:
     """(h, w) of the 4 disparities, finest first, for an input of height x width."""
     if decoder not in DECODERS:
         raise ValueError(f"output_shapes: decoder must be one of {DECODERS}, got {decoder!r}")

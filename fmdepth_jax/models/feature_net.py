@@ -16,9 +16,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 from fmdepth_jax.models.resnet import ResNetEncoder, check_images, conv, upsample_nearest2x
 
@@ -77,9 +77,15 @@ class FeatureNet(nn.Module):
 
     def setup(self):
         if len(self.decoder_channels) != 5:
-            raise ValueError(f"FeatureNet: decoder_channels must have 5 entries, got {tuple(self.decoder_channels)!r}")
+            raise ValueError(
+                f"FeatureNet: decoder_channels must have 5 entries, got {tuple(self.decoder_channels)!r}"
+            )
         self.encoder = ResNetEncoder(
-            self.num_layers, 1, normalize_input=False, width=self.width, stage_sizes=self.stage_sizes,
+            self.num_layers,
+            1,
+            normalize_input=False,
+            width=self.width,
+            stage_sizes=self.stage_sizes,
             dtype=self.dtype,
         )
         self.decoder = AutoencoderDecoder(tuple(self.decoder_channels), 3, self.dtype)

@@ -17,9 +17,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 from fmdepth_jax.models.resnet import ResNetEncoder, check_images, conv
 
@@ -64,10 +64,20 @@ class PoseNet(nn.Module):
 
     @nn.compact
     def __call__(self, pair: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
-        check_images(pair, channels=3 * self.num_input_images, multiple=32, min_size=32,
-                     who=f"PoseNet(num_input_images={self.num_input_images})")
+        check_images(
+            pair,
+            channels=3 * self.num_input_images,
+            multiple=32,
+            min_size=32,
+            who=f"PoseNet(num_input_images={self.num_input_images})",
+        )
         features = ResNetEncoder(
-            self.num_layers, self.num_input_images, normalize_input=True, width=self.width,
-            stage_sizes=self.stage_sizes, dtype=self.dtype, name="encoder",
+            self.num_layers,
+            self.num_input_images,
+            normalize_input=True,
+            width=self.width,
+            stage_sizes=self.stage_sizes,
+            dtype=self.dtype,
+            name="encoder",
         )(pair, train)
         return PoseDecoder(self.decoder_channels, self.dtype, name="decoder")(features[4])

@@ -26,12 +26,12 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
-from fmdepth_jax.models.ops.conv import conv_general_dilated
 from fmdepth_jax.models.ops import norm, pooling
+from fmdepth_jax.models.ops.conv import conv_general_dilated
 
 Dtype = Any
 
@@ -49,6 +49,7 @@ _resnet_kernel_init = nn.initializers.variance_scaling(2.0, "fan_out", "normal")
 # ------------------------------------------------------------------------------------------------
 # torch-style layer helpers (also used by the decoders)
 # ------------------------------------------------------------------------------------------------
+
 
 def torch_default_kernel_init():
     """torch.nn.Conv2d's default weight init, kaiming_uniform(a=sqrt(5)) = U(+-1/sqrt(fan_in))."""
@@ -82,7 +83,9 @@ def encoder_channels(num_layers: int = 50, width: int = 64) -> tuple[int, ...]:
 
 def _check_num_layers(num_layers: int) -> None:
     if num_layers not in STAGE_SIZES:
-        raise ValueError(f"num_layers={num_layers!r} is not a ResNet depth we build; use one of {sorted(STAGE_SIZES)}")
+        raise ValueError(
+            f"num_layers={num_layers!r} is not a ResNet depth we build; use one of {sorted(STAGE_SIZES)}"
+        )
 
 
 def check_images(x: jax.Array, *, channels: int, multiple: int, min_size: int, who: str) -> None:
@@ -91,7 +94,9 @@ def check_images(x: jax.Array, *, channels: int, multiple: int, min_size: int, w
     Shapes are static under jit, so this runs once per trace at no cost.
     """
     if x.ndim != 4:
-        raise ValueError(f"{who}: expected images of shape [B,H,W,{channels}] (NHWC), got shape {tuple(x.shape)}")
+        raise ValueError(
+            f"{who}: expected images of shape [B,H,W,{channels}] (NHWC), got shape {tuple(x.shape)}"
+        )
     _, h, w, c = x.shape
     if c != channels:
         raise ValueError(
@@ -168,6 +173,7 @@ def conv(
 # ResNet
 # ------------------------------------------------------------------------------------------------
 
+
 def _resnet_conv(features: int, kernel: int, stride: int, dtype: Dtype) -> nn.Conv:
     """Bias-free conv with torch's explicit symmetric padding kernel//2."""
     p = kernel // 2
@@ -210,7 +216,11 @@ class BasicBlock(nn.Module):
         ura = not train
         y = nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
         y = self.bn2(self.conv2(y), use_running_average=ura)
-        shortcut = self.downsample_1(self.downsample_0(x), use_running_average=ura) if self.downsample else x
+        shortcut = (
+            self.downsample_1(self.downsample_0(x), use_running_average=ura)
+            if self.downsample
+            else x
+        )
         return nn.relu(y + shortcut)
 
 
@@ -238,7 +248,11 @@ class Bottleneck(nn.Module):
         y = nn.relu(self.bn1(self.conv1(x), use_running_average=ura))
         y = nn.relu(self.bn2(self.conv2(y), use_running_average=ura))
         y = self.bn3(self.conv3(y), use_running_average=ura)
-        shortcut = self.downsample_1(self.downsample_0(x), use_running_average=ura) if self.downsample else x
+        shortcut = (
+            self.downsample_1(self.downsample_0(x), use_running_average=ura)
+            if self.downsample
+            else x
+        )
         return nn.relu(y + shortcut)
 
 
@@ -269,12 +283,24 @@ class ResNetEncoder(nn.Module):
         _check_num_layers(self.num_layers)
         block = Bottleneck if is_bottleneck(self.num_layers) else BasicBlock
         expansion = 4 if block is Bottleneck else 1
-        sizes = tuple(self.stage_sizes) if self.stage_sizes is not None else STAGE_SIZES[self.num_layers]
+        sizes = (
+            tuple(self.stage_sizes)
+            if self.stage_sizes is not None
+            else STAGE_SIZES[self.num_layers]
+        )
         if len(sizes) != 4 or min(sizes) < 1:
-            raise ValueError(f"ResNetEncoder: stage_sizes must be 4 positive block counts, got {sizes!r}")
+            raise ValueError(
+                f"ResNetEncoder: stage_sizes must be 4 positive block counts, got {sizes!r}"
+            )
         self.conv1 = nn.Conv(
-            self.width, (7, 7), strides=(2, 2), padding=[(3, 3), (3, 3)], use_bias=False,
-            dtype=self.dtype, param_dtype=jnp.float32, kernel_init=_resnet_kernel_init,
+            self.width,
+            (7, 7),
+            strides=(2, 2),
+            padding=[(3, 3), (3, 3)],
+            use_bias=False,
+            dtype=self.dtype,
+            param_dtype=jnp.float32,
+            kernel_init=_resnet_kernel_init,
             conv_general_dilated=conv_general_dilated,
         )
         self.bn1 = _batch_norm(self.dtype)
@@ -292,8 +318,13 @@ class ResNetEncoder(nn.Module):
         self._block_names = tuple(names)
 
     def _prepare(self, x: jax.Array, multiple: int, min_size: int) -> jax.Array:
-        check_images(x, channels=3 * self.num_input_images, multiple=multiple, min_size=min_size,
-                     who=f"ResNetEncoder(num_layers={self.num_layers}, num_input_images={self.num_input_images})")
+        check_images(
+            x,
+            channels=3 * self.num_input_images,
+            multiple=multiple,
+            min_size=min_size,
+            who=f"ResNetEncoder(num_layers={self.num_layers}, num_input_images={self.num_input_images})",
+        )
         x = x.astype(jnp.float32)
         if self.normalize_input:
             x = (x - INPUT_MEAN) / INPUT_STD

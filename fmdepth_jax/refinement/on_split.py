@@ -22,12 +22,14 @@ import ml_collections
 import numpy as np
 import optax
 
-from fmdepth_jax.runtime import logs, parallel
 from fmdepth_jax import system
+from fmdepth_jax.runtime import logs, parallel
 from fmdepth_jax.train import training
 
 
-def refinement_schedule_config(config: ml_collections.ConfigDict, epochs: int) -> ml_collections.ConfigDict:
+def refinement_schedule_config(
+    config: ml_collections.ConfigDict, epochs: int
+) -> ml_collections.ConfigDict:
     """``config`` with the optimiser of the refinement: no warm-up, the base lr halved at ``epochs / 2``."""
     refine = config.copy_and_resolve_references()
     refine.train.warmup_steps = 0
@@ -39,15 +41,25 @@ def refinement_schedule_config(config: ml_collections.ConfigDict, epochs: int) -
 def with_resumed_adam(fresh: optax.OptState, resumed: optax.OptState) -> optax.OptState:
     """``fresh`` (``tx.init``) with every Adam state (moments and step count) taken from
     ``resumed``; the other states (the schedule's count) stay fresh."""
+
     def is_adam(x):
         return isinstance(x, optax.ScaleByAdamState)
 
-    return jax.tree.map(lambda new, old: old if is_adam(new) else new, fresh, resumed, is_leaf=is_adam)
+    return jax.tree.map(
+        lambda new, old: old if is_adam(new) else new, fresh, resumed, is_leaf=is_adam
+    )
 
 
-def continue_training(config: ml_collections.ConfigDict, nets: system.Networks, params: dict,
-                      batch_stats: dict, *, epochs: int, opt_state: optax.OptState | None = None,
-                      progress: bool = True) -> tuple[dict, dict, dict]:
+def continue_training(
+    config: ml_collections.ConfigDict,
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    *,
+    epochs: int,
+    opt_state: optax.OptState | None = None,
+    progress: bool = True,
+) -> tuple[dict, dict, dict]:
     """Trains ``params`` on the config's test split for ``epochs`` epochs (module docstring).
 
     Args:
@@ -61,7 +73,9 @@ def continue_training(config: ml_collections.ConfigDict, nets: system.Networks, 
     """
     from fmdepth_jax.data import make_source
 
-    source = make_source(config.data, "test")  # images and neighbours only: wherever depth is does not matter
+    source = make_source(
+        config.data, "test"
+    )  # images and neighbours only: wherever depth is does not matter
     mesh = training.data_mesh(config)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
     spe = training.steps_per_epoch(len(source), config.train.batch_size)
@@ -69,10 +83,13 @@ def continue_training(config: ml_collections.ConfigDict, nets: system.Networks, 
     tx, schedule = training.make_optimizer(refinement_schedule_config(config, epochs), spe)
     # Host copies: the train step donates its state, and the caller's arrays must outlive it.
     params, batch_stats = jax.tree.map(np.array, jax.device_get((params, batch_stats)))
-    state = training.create_state(params, batch_stats, tx, jax.random.PRNGKey(config.seed + 1),
-                                  nets.feature_mode)
+    state = training.create_state(
+        params, batch_stats, tx, jax.random.PRNGKey(config.seed + 1), nets.feature_mode
+    )
     if opt_state is not None:
-        state["opt_state"] = with_resumed_adam(state["opt_state"], jax.tree.map(np.array, jax.device_get(opt_state)))
+        state["opt_state"] = with_resumed_adam(
+            state["opt_state"], jax.tree.map(np.array, jax.device_get(opt_state))
+        )
     state = jax.device_put(state, parallel.replicated(mesh))
     train_step = training.jit_train_step(training.make_train_step(nets, tx, schedule), mesh)
     data_iter = iter(training.training_dataset(config, source, local_batch, config.seed + 1))
@@ -80,19 +97,29 @@ def continue_training(config: ml_collections.ConfigDict, nets: system.Networks, 
     start = time.time()
     for step in range(steps):
         batch = next(data_iter)
-        state, metrics = train_step(state, parallel.to_global(system.model_inputs(batch, nets), mesh))
+        state, metrics = train_step(
+            state, parallel.to_global(system.model_inputs(batch, nets), mesh)
+        )
         rates.append(float(jax.device_get(metrics["lr"])))
         if progress:
-            logs.print_progress(f"refining on the test split ({epochs} epochs)", step + 1, steps, start,
-                                "steps")
-    info = {"steps": steps, "epochs": int(epochs), "samples": len(source), "lr": np.asarray(rates),
-            "resumed_optimizer": opt_state is not None, "seconds": time.time() - start,
-            "opt_state": jax.device_get(state["opt_state"])}
+            logs.print_progress(
+                f"refining on the test split ({epochs} epochs)", step + 1, steps, start, "steps"
+            )
+    info = {
+        "steps": steps,
+        "epochs": int(epochs),
+        "samples": len(source),
+        "lr": np.asarray(rates),
+        "resumed_optimizer": opt_state is not None,
+        "seconds": time.time() - start,
+        "opt_state": jax.device_get(state["opt_state"]),
+    }
     return jax.device_get(state["params"]), jax.device_get(state["batch_stats"]), info
 
 
-def saved_optimizer_state(config: ml_collections.ConfigDict, nets: system.Networks, params: dict,
-                          batch_stats: dict, path) -> optax.OptState | None:
+def saved_optimizer_state(
+    config: ml_collections.ConfigDict, nets: system.Networks, params: dict, batch_stats: dict, path
+) -> optax.OptState | None:
     """The optimiser state of a run folder's (or its checkpoints/ folder's) newest readable
     checkpoint, restored into the structure the config's optimiser has; None for other forms of
     weights (a converted or PyTorch file holds none)."""
@@ -105,16 +132,23 @@ def saved_optimizer_state(config: ml_collections.ConfigDict, nets: system.Networ
     if path.name.isdigit() and (path / "state").is_dir():  # one step folder: checkpoints/<step>
         path, step = path.parent, int(path.name)
     directory = path / "checkpoints" if (path / "checkpoints").is_dir() else path
-    if not directory.is_dir() or not any(c.is_dir() and c.name.isdigit() for c in directory.iterdir()):
+    if not directory.is_dir() or not any(
+        c.is_dir() and c.name.isdigit() for c in directory.iterdir()
+    ):
         return None
     tx, _ = training.make_optimizer(config, 1)
-    template = training.create_state(params, batch_stats, tx, jax.random.PRNGKey(0), nets.feature_mode)
+    template = training.create_state(
+        params, batch_stats, tx, jax.random.PRNGKey(0), nets.feature_mode
+    )
     reader = checkpointing.Checkpointer(directory, read_only=True)
     try:
         state, _, _ = reader.restore(template, step)
     except checkpointing.CheckpointError as error:  # e.g. saved by another feature_mode's optimiser
-        print(f"split refinement: the optimiser state of {directory} does not fit this config "
-              f"({str(error)[:200]}); Adam starts fresh", flush=True)
+        print(
+            f"split refinement: the optimiser state of {directory} does not fit this config "
+            f"({str(error)[:200]}); Adam starts fresh",
+            flush=True,
+        )
         return None
     finally:
         reader.close()

@@ -47,15 +47,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fmdepth_jax.runtime import compiler, logs
 from fmdepth_jax import system
+from fmdepth_jax.runtime import compiler, logs
 
 # The networks refinement updates; FeatureNet stays frozen.
 TRAINABLE = ("depth", "pose")
@@ -70,8 +71,10 @@ def select_inputs(samples: dict, nets: system.Networks) -> dict:
     keys = _input_keys(nets)
     missing = [k for k in keys if k not in samples]
     if missing:
-        raise KeyError(f"refinement input lacks {missing}; it has {sorted(samples)}. Pass a pipeline batch "
-                       f"(or run.collect_test_set output) for frame_ids {nets.frame_ids}.")
+        raise KeyError(
+            f"refinement input lacks {missing}; it has {sorted(samples)}. Pass a pipeline batch "
+            f"(or run.collect_test_set output) for frame_ids {nets.frame_ids}."
+        )
     return {k: samples[k] for k in keys}
 
 
@@ -83,8 +86,10 @@ def _check_one(sample: dict, nets: system.Networks) -> dict:
     sample = select_inputs(sample, nets)
     lead = {k: v.shape[0] for k, v in sample.items()}
     if any(n != 1 for n in lead.values()):
-        raise ValueError(f"refine works on one sample (leading batch 1); got leading sizes {lead}. "
-                         "Use refine_batch / refine_split for many samples.")
+        raise ValueError(
+            f"refine works on one sample (leading batch 1); got leading sizes {lead}. "
+            "Use refine_batch / refine_split for many samples."
+        )
     return sample
 
 
@@ -110,14 +115,16 @@ def make_refine_step(nets: system.Networks, *, lr: float = 1e-4, train: bool = F
     tx = optax.adam(lr)
 
     def loss(trainable, feature_params, batch_stats, sample, key):
-        total, _ = system.batch_objective(nets_r, dict(trainable, feature=feature_params), batch_stats,
-                                            sample, key, train=train)
+        total, _ = system.batch_objective(
+            nets_r, dict(trainable, feature=feature_params), batch_stats, sample, key, train=train
+        )
         return total.astype(jnp.float32)
 
     def update(trainable, opt_state, feature_params, batch_stats, sample, key):
         value, grads = jax.value_and_grad(loss)(trainable, feature_params, batch_stats, sample, key)
-        finite = jnp.isfinite(value) & jnp.all(jnp.stack(
-            [jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)]))
+        finite = jnp.isfinite(value) & jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves(grads)])
+        )
         grads = jax.tree.map(lambda g: jnp.where(finite, g, 0.0), grads)
         updates, new_opt = tx.update(grads, opt_state, trainable)
         new = optax.apply_updates(trainable, updates)
@@ -127,9 +134,17 @@ def make_refine_step(nets: system.Networks, *, lr: float = 1e-4, train: bool = F
     return RefineStep(tx.init, loss, update)
 
 
-def refine_with_losses(nets: system.Networks, params: dict, batch_stats: dict, sample: dict, *,
-                       steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False
-                       ) -> tuple[dict, jax.Array]:
+def refine_with_losses(
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    sample: dict,
+    *,
+    steps: int = 20,
+    lr: float = 1e-4,
+    rng: jax.Array,
+    train: bool = False,
+) -> tuple[dict, jax.Array]:
     """``refine`` that also returns the objective along the way, losses [steps + 1] float32.
 
     losses[k] is the objective at the parameters before update k: losses[0] at the trained model,
@@ -143,21 +158,34 @@ def refine_with_losses(nets: system.Networks, params: dict, batch_stats: dict, s
 
     def body(carry, k):
         p, opt_state = carry
-        p, opt_state, value = fns.update(p, opt_state, feature_params, batch_stats, sample,
-                                         jax.random.fold_in(rng, k))
+        p, opt_state, value = fns.update(
+            p, opt_state, feature_params, batch_stats, sample, jax.random.fold_in(rng, k)
+        )
         return (p, opt_state), value
 
     if int(steps) > 0:
-        (trainable, _), losses = jax.lax.scan(body, (trainable, fns.init(trainable)),
-                                              jnp.arange(int(steps)))
+        (trainable, _), losses = jax.lax.scan(
+            body, (trainable, fns.init(trainable)), jnp.arange(int(steps))
+        )
     else:
         losses = jnp.zeros((0,), jnp.float32)
-    final = fns.loss(trainable, feature_params, batch_stats, sample, jax.random.fold_in(rng, int(steps)))
+    final = fns.loss(
+        trainable, feature_params, batch_stats, sample, jax.random.fold_in(rng, int(steps))
+    )
     return dict(trainable, feature=feature_params), jnp.concatenate([losses, final[None]])
 
 
-def refine(nets: system.Networks, params: dict, batch_stats: dict, sample: dict, *,
-           steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False) -> dict:
+def refine(
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    sample: dict,
+    *,
+    steps: int = 20,
+    lr: float = 1e-4,
+    rng: jax.Array,
+    train: bool = False,
+) -> dict:
     """Refined parameters of one test sample (pure, jit-able; see the module docstring).
 
     Args:
@@ -174,8 +202,9 @@ def refine(nets: system.Networks, params: dict, batch_stats: dict, sample: dict,
     if int(steps) == 0:
         _check_one(sample, nets)  # same input checks as with steps
         return params
-    return refine_with_losses(nets, params, batch_stats, sample, steps=steps, lr=lr, rng=rng,
-                              train=train)[0]
+    return refine_with_losses(
+        nets, params, batch_stats, sample, steps=steps, lr=lr, rng=rng, train=train
+    )[0]
 
 
 def sample_keys(rng: jax.Array, indices: jax.Array) -> jax.Array:
@@ -187,8 +216,17 @@ def _add_batch_axis(samples: dict) -> dict:
     return {k: v[:, None] for k, v in samples.items()}
 
 
-def _refine_each(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, keys: jax.Array,
-                 *, steps: int, lr: float | jax.Array, train: bool) -> tuple[dict, jax.Array]:
+def _refine_each(
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    samples: dict,
+    keys: jax.Array,
+    *,
+    steps: int,
+    lr: float | jax.Array,
+    train: bool,
+) -> tuple[dict, jax.Array]:
     """``refine_with_losses`` of N samples at once (vmap), sample i with key ``keys[i]``.
 
     ``samples``: model inputs with leading axis N. Returns (trainable: ``depth`` and ``pose`` with
@@ -197,15 +235,25 @@ def _refine_each(nets: system.Networks, params: dict, batch_stats: dict, samples
     """
 
     def one(sample, key):
-        refined, losses = refine_with_losses(nets, params, batch_stats, sample, steps=steps, lr=lr,
-                                             rng=key, train=train)
+        refined, losses = refine_with_losses(
+            nets, params, batch_stats, sample, steps=steps, lr=lr, rng=key, train=train
+        )
         return {k: refined[k] for k in TRAINABLE}, losses
 
     return jax.vmap(one)(_add_batch_axis(samples), keys)
 
 
-def refine_batch(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, *,
-                 steps: int = 20, lr: float = 1e-4, rng: jax.Array, train: bool = False) -> dict:
+def refine_batch(
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    samples: dict,
+    *,
+    steps: int = 20,
+    lr: float = 1e-4,
+    rng: jax.Array,
+    train: bool = False,
+) -> dict:
     """``refine`` of N samples at once with ``jax.vmap``, each with its own parameter copy.
 
     Args:
@@ -219,18 +267,29 @@ def refine_batch(nets: system.Networks, params: dict, batch_stats: dict, samples
     samples = select_inputs(samples, nets)
     n = jax.tree.leaves(samples)[0].shape[0]
     if int(steps) == 0:  # as refine: nothing to compute, the given networks for every sample
-        trainable = {k: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params[k])
-                     for k in TRAINABLE}
+        trainable = {
+            k: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), params[k])
+            for k in TRAINABLE
+        }
     else:  # the losses go unused: under jit, XLA drops their last forward pass
-        trainable, _ = _refine_each(nets, params, batch_stats, samples, sample_keys(rng, jnp.arange(n)),
-                                    steps=steps, lr=lr, train=train)
+        trainable, _ = _refine_each(
+            nets,
+            params,
+            batch_stats,
+            samples,
+            sample_keys(rng, jnp.arange(n)),
+            steps=steps,
+            lr=lr,
+            train=train,
+        )
     return dict(trainable, feature=params["feature"])
 
 
 def sample_params(batched: dict, i: int) -> dict:
     """Sample i's parameters out of ``refine_batch``'s result (feature shared)."""
-    return dict({k: jax.tree.map(lambda x: x[i], batched[k]) for k in TRAINABLE},
-                feature=batched["feature"])
+    return dict(
+        {k: jax.tree.map(lambda x: x[i], batched[k]) for k in TRAINABLE}, feature=batched["feature"]
+    )
 
 
 def _without_final_loss(losses: jax.Array) -> jax.Array:
@@ -239,23 +298,44 @@ def _without_final_loss(losses: jax.Array) -> jax.Array:
     return jnp.concatenate([losses[..., :-1], jnp.full_like(losses[..., -1:], jnp.nan)], axis=-1)
 
 
-def _refine_and_predict(nets: system.Networks, params: dict, batch_stats: dict, sample: dict,
-                        key: jax.Array, *, steps: int, lr: float, train: bool, final_loss: bool
-                        ) -> tuple[jax.Array, jax.Array]:
+def _refine_and_predict(
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    sample: dict,
+    key: jax.Array,
+    *,
+    steps: int,
+    lr: float,
+    train: bool,
+    final_loss: bool,
+) -> tuple[jax.Array, jax.Array]:
     """One sample (batch 1): (depth [H,W] after refinement, losses [steps + 1])."""
-    refined, losses = refine_with_losses(nets, params, batch_stats, sample, steps=steps, lr=lr,
-                                         rng=key, train=train)
+    refined, losses = refine_with_losses(
+        nets, params, batch_stats, sample, steps=steps, lr=lr, rng=key, train=train
+    )
     if not final_loss:
         losses = _without_final_loss(losses)
     depth = system.predict_depth(nets, refined, batch_stats, sample["images_aug"][:, 0])
     return depth[0], losses
 
 
-@functools.partial(compiler.jit, static_argnames=("nets", "steps", "train", "vmap_width", "final_loss"))
-def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, lr: float | jax.Array,
-                 *, nets: system.Networks, steps: int, train: bool = False,
-                 vmap_width: int | None = None, final_loss: bool = True
-                 ) -> tuple[jax.Array, jax.Array]:
+@functools.partial(
+    compiler.jit, static_argnames=("nets", "steps", "train", "vmap_width", "final_loss")
+)
+def refine_chunk(
+    params: dict,
+    batch_stats: dict,
+    chunk: dict,
+    keys: jax.Array,
+    lr: float | jax.Array,
+    *,
+    nets: system.Networks,
+    steps: int,
+    train: bool = False,
+    vmap_width: int | None = None,
+    final_loss: bool = True,
+) -> tuple[jax.Array, jax.Array]:
     """Refines and predicts C samples in one compiled call: (depths [C,H,W], losses [C,steps+1]).
 
     ``chunk``: model inputs with leading axis C; ``keys`` [C] per-sample keys. The C samples are
@@ -269,15 +349,18 @@ def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, 
     """
     chunk = select_inputs(chunk, nets)
     if vmap_width is None:  # refine_batch's program, then the predictions
-        trainable, losses = _refine_each(nets, params, batch_stats, chunk, keys, steps=steps, lr=lr,
-                                         train=train)
+        trainable, losses = _refine_each(
+            nets, params, batch_stats, chunk, keys, steps=steps, lr=lr, train=train
+        )
         if not final_loss:
             losses = _without_final_loss(losses)
-        predict = lambda p, image: system.predict_depth(nets, dict(p, feature=params["feature"]),
-                                                        batch_stats, image[None])[0]
+        predict = lambda p, image: system.predict_depth(
+            nets, dict(p, feature=params["feature"]), batch_stats, image[None]
+        )[0]
         return jax.vmap(predict)(trainable, chunk["images_aug"][:, 0]), losses
-    body = functools.partial(_refine_and_predict, nets, steps=steps, lr=lr, train=train,
-                             final_loss=final_loss)
+    body = functools.partial(
+        _refine_and_predict, nets, steps=steps, lr=lr, train=train, final_loss=final_loss
+    )
     one = lambda args: body(params, batch_stats, args[0], args[1])
     xs = (_add_batch_axis(chunk), keys)
     if vmap_width == 1:  # a plain loop inside the call: unbatched convolutions
@@ -288,8 +371,9 @@ def refine_chunk(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array, 
 # ``refine`` / ``refine_with_losses`` jitted with the networks, ``steps`` and ``train`` static
 # (``lr`` is traced: changing it does not recompile).
 refine_jit = compiler.jit(refine, static_argnums=0, static_argnames=("steps", "train"))
-refine_with_losses_jit = compiler.jit(refine_with_losses, static_argnums=0,
-                                      static_argnames=("steps", "train"))
+refine_with_losses_jit = compiler.jit(
+    refine_with_losses, static_argnums=0, static_argnames=("steps", "train")
+)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -321,32 +405,51 @@ def _host_init(trainable: dict, *, width: int) -> tuple[dict, optax.OptState]:
 # Not donating the parameters and Adam state: on XLA:CPU donation made this call ~10 % slower
 # (0.133 against 0.117 s per sample and step, default synthetic model, 4 samples vmapped).
 @functools.partial(compiler.jit, static_argnames=("nets", "train"))
-def _host_update(trainable, opt_state, feature_params, batch_stats, group, keys, step, lr, *,
-                 nets, train):
+def _host_update(
+    trainable, opt_state, feature_params, batch_stats, group, keys, step, lr, *, nets, train
+):
     fns = make_refine_step(nets, lr=lr, train=train)
     step_keys = jax.vmap(lambda key: jax.random.fold_in(key, step))(keys)
-    return _map_samples(lambda p, o, s, k, fp, bs: fns.update(p, o, fp, bs, s, k),
-                        (trainable, opt_state, _add_batch_axis(group), step_keys),
-                        (feature_params, batch_stats))
+    return _map_samples(
+        lambda p, o, s, k, fp, bs: fns.update(p, o, fp, bs, s, k),
+        (trainable, opt_state, _add_batch_axis(group), step_keys),
+        (feature_params, batch_stats),
+    )
 
 
 @functools.partial(compiler.jit, static_argnames=("nets", "train", "final_loss"))
-def _host_finish(trainable, feature_params, batch_stats, group, keys, step, *, nets, train, final_loss):
+def _host_finish(
+    trainable, feature_params, batch_stats, group, keys, step, *, nets, train, final_loss
+):
     fns = make_refine_step(nets, train=train)
 
     def one(p, s, key, fp, bs):
-        value = (fns.loss(p, fp, bs, s, jax.random.fold_in(key, step)) if final_loss
-                 else jnp.float32(jnp.nan))
+        value = (
+            fns.loss(p, fp, bs, s, jax.random.fold_in(key, step))
+            if final_loss
+            else jnp.float32(jnp.nan)
+        )
         depth = system.predict_depth(nets, dict(p, feature=fp), bs, s["images_aug"][:, 0])
         return depth[0], value
 
-    return _map_samples(one, (trainable, _add_batch_axis(group), keys), (feature_params, batch_stats))
+    return _map_samples(
+        one, (trainable, _add_batch_axis(group), keys), (feature_params, batch_stats)
+    )
 
 
-def refine_chunk_host(params: dict, batch_stats: dict, chunk: dict, keys: jax.Array,
-                      lr: float | jax.Array, *, nets: system.Networks, steps: int,
-                      train: bool = False, vmap_width: int | None = None, final_loss: bool = True
-                      ) -> tuple[jax.Array, jax.Array]:
+def refine_chunk_host(
+    params: dict,
+    batch_stats: dict,
+    chunk: dict,
+    keys: jax.Array,
+    lr: float | jax.Array,
+    *,
+    nets: system.Networks,
+    steps: int,
+    train: bool = False,
+    vmap_width: int | None = None,
+    final_loss: bool = True,
+) -> tuple[jax.Array, jax.Array]:
     """``refine_chunk`` with the loop over steps in Python: same inputs, outputs and math.
 
     The chunk is split into groups of ``vmap_width`` samples (None: one group); each group costs
@@ -361,16 +464,35 @@ def refine_chunk_host(params: dict, batch_stats: dict, chunk: dict, keys: jax.Ar
     lr = jnp.float32(lr)
     depths, losses = [], []
     for lo in range(0, c, width):
-        group = {k: v[lo:lo + width] for k, v in chunk.items()}
-        group_keys = keys[lo:lo + width]
+        group = {k: v[lo : lo + width] for k, v in chunk.items()}
+        group_keys = keys[lo : lo + width]
         trainable, opt_state = _host_init(start_params, width=width)
         values = []
         for k in range(int(steps)):
-            trainable, opt_state, value = _host_update(trainable, opt_state, feature, batch_stats, group,
-                                                       group_keys, k, lr, nets=nets, train=train)
+            trainable, opt_state, value = _host_update(
+                trainable,
+                opt_state,
+                feature,
+                batch_stats,
+                group,
+                group_keys,
+                k,
+                lr,
+                nets=nets,
+                train=train,
+            )
             values.append(value)
-        depth, final = _host_finish(trainable, feature, batch_stats, group, group_keys, int(steps),
-                                    nets=nets, train=train, final_loss=final_loss)
+        depth, final = _host_finish(
+            trainable,
+            feature,
+            batch_stats,
+            group,
+            group_keys,
+            int(steps),
+            nets=nets,
+            train=train,
+            final_loss=final_loss,
+        )
         depths.append(depth)
         losses.append(jnp.stack(values + [final], axis=1))
     return jnp.concatenate(depths), jnp.concatenate(losses)
@@ -392,11 +514,22 @@ def default_strategy(backend: str | None = None) -> tuple[str, int | None]:
     return ("host", 1) if backend == "cpu" else ("scan", None)
 
 
-def refine_split(nets: system.Networks, params: dict, batch_stats: dict, samples: dict, *,
-                 chunk_size: int = 8, steps: int = 20, lr: float = 1e-4,
-                 rng: jax.Array | None = None, train: bool = False, loop: str = "auto",
-                 vmap_width: int | str | None = "auto", progress: bool = False,
-                 with_losses: bool = False):
+def refine_split(
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    samples: dict,
+    *,
+    chunk_size: int = 8,
+    steps: int = 20,
+    lr: float = 1e-4,
+    rng: jax.Array | None = None,
+    train: bool = False,
+    loop: str = "auto",
+    vmap_width: int | str | None = "auto",
+    progress: bool = False,
+    with_losses: bool = False,
+):
     """Refines every sample of a split (each from the trained parameters) and predicts its depth.
 
     Args:
@@ -426,8 +559,9 @@ def refine_split(nets: system.Networks, params: dict, batch_stats: dict, samples
     if loop not in ("scan", "host"):
         raise ValueError(f"refine_split: loop={loop!r}; use 'scan', 'host' or 'auto'")
     if vmap_width is not None and chunk_size % vmap_width:
-        raise ValueError(f"refine_split: chunk_size={chunk_size} must be a multiple of "
-                         f"vmap_width={vmap_width}")
+        raise ValueError(
+            f"refine_split: chunk_size={chunk_size} must be a multiple of vmap_width={vmap_width}"
+        )
     chunk_fn = refine_chunk if loop == "scan" else refine_chunk_host
     rng = jax.random.PRNGKey(0) if rng is None else rng
     depths, losses = [], []
@@ -437,11 +571,20 @@ def refine_split(nets: system.Networks, params: dict, batch_stats: dict, samples
         pad = chunk_size - idx.size
         take = np.concatenate([idx, np.full(pad, idx[-1])]) if pad else idx
         chunk = {k: v[take] for k, v in samples.items()}
-        d, l = chunk_fn(params, batch_stats, chunk, sample_keys(rng, take), jnp.float32(lr),
-                        nets=nets, steps=int(steps), train=bool(train), vmap_width=vmap_width,
-                        final_loss=bool(with_losses))
-        depths.append(np.asarray(d)[:idx.size])
-        losses.append(np.asarray(l)[:idx.size])
+        d, l = chunk_fn(
+            params,
+            batch_stats,
+            chunk,
+            sample_keys(rng, take),
+            jnp.float32(lr),
+            nets=nets,
+            steps=int(steps),
+            train=bool(train),
+            vmap_width=vmap_width,
+            final_loss=bool(with_losses),
+        )
+        depths.append(np.asarray(d)[: idx.size])
+        losses.append(np.asarray(l)[: idx.size])
         if progress:
             logs.print_progress("refining", int(idx[-1]) + 1, n, start, "samples")
     depths = np.concatenate(depths)
@@ -450,6 +593,9 @@ def refine_split(nets: system.Networks, params: dict, batch_stats: dict, samples
 
 def estimated_chunk_bytes(params: dict, chunk_size: int) -> int:
     """Rough memory of a chunk's parameter copies: params, gradients and Adam's two moments (x4)."""
-    size = sum(int(np.prod(x.shape)) * x.dtype.itemsize
-               for k in TRAINABLE for x in jax.tree.leaves(params[k]))
+    size = sum(
+        int(np.prod(x.shape)) * x.dtype.itemsize
+        for k in TRAINABLE
+        for x in jax.tree.leaves(params[k])
+    )
     return 4 * size * chunk_size

@@ -17,7 +17,7 @@ import os
 import pathlib
 import signal
 import sys
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 from absl import app, flags
 
@@ -26,9 +26,13 @@ from fmdepth_jax.runtime import errors
 EXIT_ERROR = 1
 EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130, as a shell reports a process that Ctrl-C ended
 
-_DEBUG = flags.DEFINE_bool("debug", False, "Show the Python traceback of a user error (a bad flag, "
-                           "config, file or checkpoint) instead of the one-line message; also "
-                           "FMDEPTH_DEBUG=1.")
+_DEBUG = flags.DEFINE_bool(
+    "debug",
+    False,
+    "Show the Python traceback of a user error (a bad flag, "
+    "config, file or checkpoint) instead of the one-line message; also "
+    "FMDEPTH_DEBUG=1.",
+)
 
 
 def exit_status_for_signal(signal_name: str) -> int:
@@ -37,8 +41,16 @@ def exit_status_for_signal(signal_name: str) -> int:
 
 
 def debug_requested(argv: Sequence[str]) -> bool:
-    return os.environ.get("FMDEPTH_DEBUG", "").strip().lower() not in ("", "0", "false", "no", "off") or any(
-        a.lstrip("-") in ("debug", "debug=true", "debug=True", "debug=1", "debug=t", "debug=yes") for a in argv)
+    return os.environ.get("FMDEPTH_DEBUG", "").strip().lower() not in (
+        "",
+        "0",
+        "false",
+        "no",
+        "off",
+    ) or any(
+        a.lstrip("-") in ("debug", "debug=true", "debug=True", "debug=1", "debug=t", "debug=yes")
+        for a in argv
+    )
 
 
 def define_model_flags():
@@ -47,10 +59,18 @@ def define_model_flags():
     from ml_collections import config_flags
 
     config = config_flags.DEFINE_config_file(
-        "config", None, "Model config file[:variant]; default: the run folder's config.json.", lock_config=True)
-    checkpoint = flags.DEFINE_string("checkpoint", None, "The model: a run folder, its checkpoints/ folder, a "
-                                     "checkpoints/<step> folder, a converted .msgpack, or the authors' / "
-                                     "Monodepth2's PyTorch weights (fmdepth_jax.weights).")
+        "config",
+        None,
+        "Model config file[:variant]; default: the run folder's config.json.",
+        lock_config=True,
+    )
+    checkpoint = flags.DEFINE_string(
+        "checkpoint",
+        None,
+        "The model: a run folder, its checkpoints/ folder, a "
+        "checkpoints/<step> folder, a converted .msgpack, or the authors' / "
+        "Monodepth2's PyTorch weights (fmdepth_jax.weights).",
+    )
     return config, checkpoint
 
 
@@ -66,8 +86,11 @@ def run(main: Callable[[list[str]], None], argv: Sequence[str] | None = None) ->
     except KeyboardInterrupt:
         if debug:
             raise
-        fail("interrupted (Ctrl-C); a training run resumes from its last checkpoint when the same "
-             "command is run again", EXIT_INTERRUPTED)
+        fail(
+            "interrupted (Ctrl-C); a training run resumes from its last checkpoint when the same "
+            "command is run again",
+            EXIT_INTERRUPTED,
+        )
     except errors.USER_ERRORS as error:
         if debug:
             raise
@@ -127,7 +150,7 @@ def config_flag_problem(argv: Sequence[str]) -> str | None:
     for key, _ in _flag_values(argv, "config"):
         if key == "config":
             continue
-        problem = _missing_field(config, key[len("config."):])
+        problem = _missing_field(config, key[len("config.") :])
         if problem:
             return f"--{key}: {problem} (in {spec})"
     return None

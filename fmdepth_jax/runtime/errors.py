@@ -26,8 +26,13 @@ class DataError(UserError, ValueError):
 
 
 #: Built-in errors that, raised by our code, are about the user's files (the message names them).
-FILE_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
-               FileExistsError)
+FILE_ERRORS = (
+    FileNotFoundError,
+    NotADirectoryError,
+    IsADirectoryError,
+    PermissionError,
+    FileExistsError,
+)
 
 #: What the entry points print as a message rather than a traceback.
 USER_ERRORS = (UserError, *FILE_ERRORS)
@@ -38,5 +43,5 @@ def first_line(error: BaseException, limit: int = 300) -> str:
     whole JSON specs into their messages."""
     text = str(error).strip().splitlines()[0] if str(error).strip() else ""
     if len(text) > limit:
-        text = text[:limit - 3] + "..."
+        text = text[: limit - 3] + "..."
     return f"{type(error).__name__}: {text}" if text else type(error).__name__

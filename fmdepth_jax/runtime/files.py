@@ -6,7 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import pathlib
-from typing import Iterator
+from collections.abc import Iterator
 
 
 @contextlib.contextmanager
@@ -42,6 +42,8 @@ def check_run_folder(path: str | os.PathLike, flag: str) -> None:
     for candidate in (path, *path.parents):
         if candidate.exists():
             if not candidate.is_dir():
-                raise UserError(f"{flag} {path}: {candidate} is a file, not a folder; pass a folder "
-                                f"(it is created when missing)")
+                raise UserError(
+                    f"{flag} {path}: {candidate} is a file, not a folder; pass a folder "
+                    f"(it is created when missing)"
+                )
             return

@@ -97,7 +97,6 @@ def reexec_with_huge_pages() -> None:
         raise
 
 
-
 def _deliver_held_signals() -> None:
     """Unblocks the stop signals held across the exec; a Ctrl-C that waited there ends the run as
     the entry points report one (one line, exit status 130)."""

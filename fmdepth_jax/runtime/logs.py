@@ -11,7 +11,7 @@ import json
 import pathlib
 import sys
 import time
-from typing import Mapping
+from collections.abc import Mapping
 
 import jax
 import numpy as np
@@ -25,7 +25,9 @@ class MetricWriter:
     per step and kind however often a run is resumed.
     """
 
-    def __init__(self, workdir: str | pathlib.Path, *, tensorboard: bool = True, resume_step: int = 0):
+    def __init__(
+        self, workdir: str | pathlib.Path, *, tensorboard: bool = True, resume_step: int = 0
+    ):
         self.active = jax.process_index() == 0
         self._tb = None
         self._jsonl = None
@@ -101,5 +103,9 @@ def print_progress(what: str, done: int, total: int, start: float, unit: str) ->
     """
     elapsed = time.time() - start
     eta = elapsed / max(done, 1) * (total - done)
-    print(f"\r{what}: {done}/{total} {unit}, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
-          end="" if done < total else "\n", file=sys.stderr, flush=True)
+    print(
+        f"\r{what}: {done}/{total} {unit}, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
+        end="" if done < total else "\n",
+        file=sys.stderr,
+        flush=True,
+    )

@@ -14,12 +14,18 @@ from typing import Any
 import jax
 import numpy as np
 from absl import logging
-from jax.sharding import NamedSharding, PartitionSpec as P
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 DATA_AXIS = "data"
 
 # Environment variables that mean "this process is one of several launched by a cluster manager".
-_CLUSTER_ENV_VARS = ("JAX_COORDINATOR_ADDRESS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_ID")
+_CLUSTER_ENV_VARS = (
+    "JAX_COORDINATOR_ADDRESS",
+    "SLURM_NTASKS",
+    "OMPI_COMM_WORLD_SIZE",
+    "TPU_WORKER_ID",
+)
 
 
 def maybe_initialize_distributed(enabled: bool | None = None, **kwargs: Any) -> bool:
@@ -37,13 +43,19 @@ def maybe_initialize_distributed(enabled: bool | None = None, **kwargs: Any) -> 
         enabled = any(os.environ.get(name) for name in _CLUSTER_ENV_VARS)
     if not enabled:
         return False
-    if jax.config.jax_platforms in (None, "", "cpu") or os.environ.get("JAX_PLATFORMS", "") == "cpu":
+    if (
+        jax.config.jax_platforms in (None, "", "cpu")
+        or os.environ.get("JAX_PLATFORMS", "") == "cpu"
+    ):
         # CPU processes exchange gradients through gloo; without it a cross-process all-reduce fails.
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(**kwargs)
     logging.info(
         "jax.distributed: process %d of %d, %d local / %d global devices",
-        jax.process_index(), jax.process_count(), jax.local_device_count(), jax.device_count(),
+        jax.process_index(),
+        jax.process_count(),
+        jax.local_device_count(),
+        jax.device_count(),
     )
     return True
 
@@ -96,7 +108,9 @@ def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
     """Places a host pytree (identical on every process) replicated on the mesh."""
     sharding = replicated(mesh)
     return jax.tree.map(
-        lambda x: jax.make_array_from_callback(np.shape(x), sharding, lambda idx: np.asarray(x)[idx]),
+        lambda x: jax.make_array_from_callback(
+            np.shape(x), sharding, lambda idx: np.asarray(x)[idx]
+        ),
         tree,
     )
 
@@ -116,8 +130,10 @@ def compile_then_sync(jitted: Any, name: str) -> Any:
     compiled: dict[Any, Any] = {}
 
     def call(*args):
-        key = jax.tree.structure(args), tuple(
-            (np.shape(x), str(getattr(x, "dtype", type(x)))) for x in jax.tree.leaves(args))
+        key = (
+            jax.tree.structure(args),
+            tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in jax.tree.leaves(args)),
+        )
         if key not in compiled:
             compiled[key] = jitted.lower(*args).compile()
             multihost_utils.sync_global_devices(f"{name} compiled")

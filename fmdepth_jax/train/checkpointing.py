@@ -43,8 +43,15 @@ class Checkpointer:
         exist, and nothing in it is created, cleaned up or written.
     """
 
-    def __init__(self, directory: str | pathlib.Path, *, keep: int = 3, keep_best: int = 1,
-                 async_save: bool = True, read_only: bool = False):
+    def __init__(
+        self,
+        directory: str | pathlib.Path,
+        *,
+        keep: int = 3,
+        keep_best: int = 1,
+        async_save: bool = True,
+        read_only: bool = False,
+    ):
         self.directory = pathlib.Path(directory).absolute()
         self.unreadable_steps: list[int] = []  # what the last restore passed over
         self.restored_step: int | None = None  # the step the last restore read
@@ -52,11 +59,15 @@ class Checkpointer:
             raise CheckpointError(f"no checkpoint folder {self.directory}")
         policies = [checkpoint_managers.LatestN(n=keep)]
         if keep_best:
-            policies.append(checkpoint_managers.BestN(
-                # Ascending sort keeps the last n; reversing keeps the lowest losses.
-                get_metric_fn=lambda metrics: metrics["val_loss"], reverse=True, n=keep_best,
-                keep_checkpoints_without_metrics=False,
-            ))
+            policies.append(
+                checkpoint_managers.BestN(
+                    # Ascending sort keeps the last n; reversing keeps the lowest losses.
+                    get_metric_fn=lambda metrics: metrics["val_loss"],
+                    reverse=True,
+                    n=keep_best,
+                    keep_checkpoints_without_metrics=False,
+                )
+            )
         options = ocp.CheckpointManagerOptions(
             preservation_policy=checkpoint_managers.AnyPreservationPolicy(policies),
             enable_async_checkpointing=async_save and not read_only,
@@ -66,7 +77,9 @@ class Checkpointer:
             read_only=read_only,
         )
         with _quiet_orbax(read_only):  # it warns that a read-only manager will not save
-            self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=_ITEMS)
+            self._manager = ocp.CheckpointManager(
+                self.directory, options=options, item_names=_ITEMS
+            )
 
     def latest_step(self) -> int | None:
         """The step of the newest complete checkpoint, or None when there is none."""
@@ -75,8 +88,16 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
 
-    def save(self, step: int, state: Any, data_state: dict | None = None, *,
-             val_loss: float | None = None, meta: dict | None = None, force: bool = False) -> bool:
+    def save(
+        self,
+        step: int,
+        state: Any,
+        data_state: dict | None = None,
+        *,
+        val_loss: float | None = None,
+        meta: dict | None = None,
+        force: bool = False,
+    ) -> bool:
         """Saves (asynchronously unless disabled) and returns whether a save was started."""
         meta = dict(meta or {}, step=int(step))
         if val_loss is not None:
@@ -100,15 +121,20 @@ class Checkpointer:
           CheckpointError: naming the folder and step, when no checkpoint can be restored.
         """
         abstract = jax.tree.map(_abstract, state_template)
-        args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore(),
-                                  meta=ocp.args.JsonRestore())
+        args = ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract),
+            data=ocp.args.JsonRestore(),
+            meta=ocp.args.JsonRestore(),
+        )
         restored = self._restore_newest(step, args, "restored")
         return restored["state"], dict(restored["data"] or {}), dict(restored["meta"] or {})
 
     def restore_raw(self, step: int | None = None) -> dict:
         """The saved state as host arrays without a template (to take params from another run);
         falls back to older steps as ``restore`` does."""
-        return self._restore_newest(step, ocp.args.Composite(state=ocp.args.StandardRestore()), "read")["state"]
+        return self._restore_newest(
+            step, ocp.args.Composite(state=ocp.args.StandardRestore()), "read"
+        )["state"]
 
     def _restore_newest(self, step: int | None, args: Any, verb: str) -> Any:
         steps = [int(step)] if step is not None else sorted(self.all_steps(), reverse=True)
@@ -128,8 +154,11 @@ class Checkpointer:
             self.restored_step = candidate
             if failures:
                 bad = ", ".join(f"{self.directory / str(s)} ({_reason(e)})" for s, e in failures)
-                print(f"checkpoint {bad} could not be {verb}; using step {candidate}, the newest that could.",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"checkpoint {bad} could not be {verb}; using step {candidate}, the newest that could.",
+                    file=sys.stderr,
+                    flush=True,
+                )
             return restored
         newest, error = failures[0]
         others = "" if len(failures) == 1 else f" (nor could the {len(failures) - 1} older step(s))"
@@ -171,9 +200,13 @@ def _drop_failed_read_aftermath() -> None:
     previous = sys.unraisablehook
 
     def hook(unraisable):
-        closed_loop = (isinstance(unraisable.exc_value, RuntimeError)
-                       and str(unraisable.exc_value) == "Event loop is closed")
-        code = getattr(unraisable.object, "cr_code", None)  # an orbax read coroutine left unfinished
+        closed_loop = (
+            isinstance(unraisable.exc_value, RuntimeError)
+            and str(unraisable.exc_value) == "Event loop is closed"
+        )
+        code = getattr(
+            unraisable.object, "cr_code", None
+        )  # an orbax read coroutine left unfinished
         if closed_loop or (code is not None and "orbax" in code.co_filename):
             return
         previous(unraisable)
@@ -181,7 +214,9 @@ def _drop_failed_read_aftermath() -> None:
     sys.unraisablehook = hook
     logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     # The read coroutines that the failure left behind, when they are collected.
-    warnings.filterwarnings("ignore", message=r"coroutine '.*' was never awaited", category=RuntimeWarning)
+    warnings.filterwarnings(
+        "ignore", message=r"coroutine '.*' was never awaited", category=RuntimeWarning
+    )
 
 
 @contextlib.contextmanager

@@ -27,8 +27,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             return result
         print(f"{results_file} is missing: evaluating the final checkpoint.", flush=True)
     if config.eval.at_end and not result["stopped_by"] and _nothing_held_out(config):
-        print(f"No evaluation: data.val_fraction=0 and no data.val_sequences hold out frames of "
-              f"{config.data.root}; the model is in {workdir}. predict.py shows its depth.", flush=True)
+        print(
+            f"No evaluation: data.val_fraction=0 and no data.val_sequences hold out frames of "
+            f"{config.data.root}; the model is in {workdir}. predict.py shows its depth.",
+            flush=True,
+        )
         return result
     if config.eval.at_end and not result["stopped_by"]:
         from fmdepth_jax.data import video
@@ -37,7 +40,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         try:
             result["eval"] = eval_run.evaluate_checkpoint(config, workdir)
         except video.NoHeldOutTargets as error:  # own footage too short to hold frames out
-            print(f"No evaluation: {error}. The model is in {workdir}; predict.py shows its depth.", flush=True)
+            print(
+                f"No evaluation: {error}. The model is in {workdir}; predict.py shows its depth.",
+                flush=True,
+            )
     return result
 
 

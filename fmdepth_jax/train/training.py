@@ -20,7 +20,8 @@ import pathlib
 import shutil
 import signal
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.flatten_util
@@ -32,19 +33,20 @@ from absl import logging
 
 from fmdepth_jax.runtime import compiler, files, parallel
 from fmdepth_jax.runtime.errors import ConfigError, DataError, UserError
+
 # The system's names stay importable from here (DESIGN.md's public API and older notebooks).
 from fmdepth_jax.system import (  # noqa: F401
+    MODEL_INPUT_KEYS,
     Batch,
     Networks,
     batch_objective,
     build_networks,
     feature_maps,
     init_variables,
+    model_inputs,
     predict_depth,
     predict_poses,
     variable_shapes,
-    MODEL_INPUT_KEYS,
-    model_inputs,
 )
 
 State = dict[str, Any]
@@ -53,13 +55,21 @@ State = dict[str, Any]
 # ----------------------------------------------------------------------------------------------
 # Optimiser and schedule.
 # ----------------------------------------------------------------------------------------------
-def learning_rate_schedule(base_lr: float, steps_per_epoch: int, *, warmup_steps: int = 500,
-                           decay_epochs: tuple[int, ...] = (20, 30), decay_factor: float = 0.5
-                           ) -> optax.Schedule:
+def learning_rate_schedule(
+    base_lr: float,
+    steps_per_epoch: int,
+    *,
+    warmup_steps: int = 500,
+    decay_epochs: tuple[int, ...] = (20, 30),
+    decay_factor: float = 0.5,
+) -> optax.Schedule:
     """SPEC §4: linear warm-up from lr/3 over ``warmup_steps``, then halved at each decay epoch."""
     # Boundaries past int32 can never be reached (and would overflow the step counter's dtype).
-    boundaries = {int(e * steps_per_epoch): decay_factor for e in decay_epochs
-                  if e * steps_per_epoch < 2**31 - 1}
+    boundaries = {
+        int(e * steps_per_epoch): decay_factor
+        for e in decay_epochs
+        if e * steps_per_epoch < 2**31 - 1
+    }
     decay = optax.piecewise_constant_schedule(base_lr, boundaries)
     if warmup_steps <= 0:
         return decay
@@ -73,7 +83,9 @@ FROZEN_NETWORKS = {"frozen": ("feature",), "joint": (), "autoencoder": ("depth",
 def trainable_names(feature_mode: str) -> tuple[str, ...]:
     """The networks that the optimiser updates in a feature mode (the others stay fixed)."""
     if feature_mode not in FROZEN_NETWORKS:
-        raise ConfigError(f"train.feature_mode={feature_mode!r}; use one of {sorted(FROZEN_NETWORKS)}")
+        raise ConfigError(
+            f"train.feature_mode={feature_mode!r}; use one of {sorted(FROZEN_NETWORKS)}"
+        )
     return tuple(n for n in ("depth", "pose", "feature") if n not in FROZEN_NETWORKS[feature_mode])
 
 
@@ -82,13 +94,19 @@ def _flatten(tree: Any) -> tuple[jax.Array, Callable]:
     return flat, unravel
 
 
-def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int, params: dict | None = None
-                   ) -> tuple[optax.GradientTransformation, optax.Schedule]:
+def make_optimizer(
+    config: ml_collections.ConfigDict, steps_per_epoch: int, params: dict | None = None
+) -> tuple[optax.GradientTransformation, optax.Schedule]:
     """Adam (no weight decay) with global-norm clipping, acting on the trainable parameters
     flattened into one vector (see ``make_train_step``)."""
     lr, warmup_steps, decay_epochs, decay_factor, grad_clip = _optimizer_settings(config)
-    schedule = learning_rate_schedule(lr, steps_per_epoch, warmup_steps=warmup_steps,
-                                      decay_epochs=decay_epochs, decay_factor=decay_factor)
+    schedule = learning_rate_schedule(
+        lr,
+        steps_per_epoch,
+        warmup_steps=warmup_steps,
+        decay_epochs=decay_epochs,
+        decay_factor=decay_factor,
+    )
     tx = optax.chain(optax.clip_by_global_norm(grad_clip), optax.adam(schedule))
     return tx, schedule
 
@@ -96,26 +114,39 @@ def make_optimizer(config: ml_collections.ConfigDict, steps_per_epoch: int, para
 def _optimizer_settings(config: ml_collections.ConfigDict) -> tuple:
     """Every config value ``make_optimizer`` reads (hashable: ``train_functions`` keys on it)."""
     t = config.train
-    return (float(t.lr), int(t.warmup_steps), tuple(float(e) for e in t.lr_decay_epochs),
-            float(t.lr_decay_factor), float(t.grad_clip))
+    return (
+        float(t.lr),
+        int(t.warmup_steps),
+        tuple(float(e) for e in t.lr_decay_epochs),
+        float(t.lr_decay_factor),
+        float(t.grad_clip),
+    )
 
 
-def create_state(params: dict, batch_stats: dict, tx: optax.GradientTransformation, rng: jax.Array,
-                 feature_mode: str = "joint") -> State:
+def create_state(
+    params: dict,
+    batch_stats: dict,
+    tx: optax.GradientTransformation,
+    rng: jax.Array,
+    feature_mode: str = "joint",
+) -> State:
     trainable = {n: params[n] for n in trainable_names(feature_mode)}
     return {
         "step": jnp.zeros((), jnp.int32),
         "params": params,
         "batch_stats": batch_stats,
         "opt_state": tx.init(_flatten(trainable)[0]),
-        "rng": jnp.asarray(jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key)
-                           else rng, jnp.uint32),
+        "rng": jnp.asarray(
+            jax.random.key_data(rng) if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) else rng,
+            jnp.uint32,
+        ),
         "nonfinite": jnp.zeros((), jnp.int32),
     }
 
 
-def make_train_step(nets: Networks, tx: optax.GradientTransformation, schedule: optax.Schedule
-                    ) -> Callable[[State, Batch], tuple[State, dict]]:
+def make_train_step(
+    nets: Networks, tx: optax.GradientTransformation, schedule: optax.Schedule
+) -> Callable[[State, Batch], tuple[State, dict]]:
     """The pure train step. A non-finite loss or gradient leaves the state as it was (but the step
     advances) and adds one to ``state["nonfinite"]``; metrics report ``skipped``.
 
@@ -149,7 +180,9 @@ def make_train_step(nets: Networks, tx: optax.GradientTransformation, schedule: 
             "step": state["step"] + 1,
             "params": dict(params, **unravel(new_flat)),
             "batch_stats": unravel_stats(new_flat_stats),
-            "opt_state": jax.tree.map(lambda a, b: jnp.where(finite, a, b), new_opt, state["opt_state"]),
+            "opt_state": jax.tree.map(
+                lambda a, b: jnp.where(finite, a, b), new_opt, state["opt_state"]
+            ),
             "rng": state["rng"],
             "nonfinite": state["nonfinite"] + jnp.where(finite, 0, 1).astype(jnp.int32),
         }
@@ -167,8 +200,9 @@ def make_eval_step(nets: Networks) -> Callable[[State, Batch], dict]:
 
     def eval_step(state: State, batch: Batch) -> dict:
         rng = jax.random.fold_in(state["rng"], 2**31 - 1)  # a stream no train step uses
-        _, (terms, _) = batch_objective(nets, state["params"], state["batch_stats"], batch, rng,
-                                        train=False)
+        _, (terms, _) = batch_objective(
+            nets, state["params"], state["batch_stats"], batch, rng, train=False
+        )
         return {k: v for k, v in terms.items() if jnp.ndim(v) == 0}
 
     return eval_step
@@ -203,8 +237,9 @@ def _kept(key: tuple, build: Callable[[], Any]) -> Any:
     return value
 
 
-def train_functions(config: ml_collections.ConfigDict, nets: Networks, steps_per_epoch: int,
-                    mesh: jax.sharding.Mesh) -> tuple[optax.GradientTransformation, Callable, Callable]:
+def train_functions(
+    config: ml_collections.ConfigDict, nets: Networks, steps_per_epoch: int, mesh: jax.sharding.Mesh
+) -> tuple[optax.GradientTransformation, Callable, Callable]:
     """``(tx, train_step, eval_step)`` as train() runs them: the optimiser, the jitted train step
     (``jit_train_step``) and the jitted validation step, the same objects for the same networks,
     optimiser settings and mesh within a process (see above)."""
@@ -221,9 +256,12 @@ def train_functions(config: ml_collections.ConfigDict, nets: Networks, steps_per
 
 def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh) -> Callable:
     """Jits the train step once: state replicated and donated, batch sharded over ``data``."""
-    jitted = compiler.jit(train_step, in_shardings=(parallel.replicated(mesh), parallel.batch_sharded(mesh)),
-                     out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
-                     donate_argnums=(0,))
+    jitted = compiler.jit(
+        train_step,
+        in_shardings=(parallel.replicated(mesh), parallel.batch_sharded(mesh)),
+        out_shardings=(parallel.replicated(mesh), parallel.replicated(mesh)),
+        donate_argnums=(0,),
+    )
     return parallel.compile_then_sync(jitted, "train step")
 
 
@@ -263,15 +301,18 @@ class StopRequested:
         return self.signal_name is not None
 
 
-def format_progress(step: int, num_steps: int, metrics: dict, steps_per_s: float,
-                    images_per_s: float) -> str:
+def format_progress(
+    step: int, num_steps: int, metrics: dict, steps_per_s: float, images_per_s: float
+) -> str:
     """One progress line: step, loss terms, lr, speed and ETA."""
     remaining = (num_steps - step) / steps_per_s if steps_per_s > 0 else float("inf")
     eta = time.strftime("%H:%M:%S", time.gmtime(remaining)) if math.isfinite(remaining) else "?"
     keys = ["total", "photometric", "smoothness", "feature_metric", "feature_rec"]
     terms = " ".join(f"{k}={metrics[k]:.4g}" for k in keys if k in metrics)
-    return (f"step {step}/{num_steps} {terms} lr={metrics.get('lr', float('nan')):.2e} "
-            f"{steps_per_s:.2f} steps/s {images_per_s:.1f} img/s ETA {eta}")
+    return (
+        f"step {step}/{num_steps} {terms} lr={metrics.get('lr', float('nan')):.2e} "
+        f"{steps_per_s:.2f} steps/s {images_per_s:.1f} img/s ETA {eta}"
+    )
 
 
 def mean_metrics(history: list[dict]) -> dict:
@@ -283,21 +324,46 @@ def mean_metrics(history: list[dict]) -> dict:
 # ----------------------------------------------------------------------------------------------
 def steps_per_epoch(num_samples: int, global_batch_size: int) -> int:
     if num_samples < global_batch_size:
-        raise ConfigError(f"the training split has {num_samples} samples, fewer than one batch of "
-                          f"{global_batch_size}; lower train.batch_size or add data.")
+        raise ConfigError(
+            f"the training split has {num_samples} samples, fewer than one batch of "
+            f"{global_batch_size}; lower train.batch_size or add data."
+        )
     return num_samples // global_batch_size
 
 
 #: Config fields that may differ when a run is resumed: how long and how often, where the data
 #: lives, what is evaluated, how many devices, and the starting weights (only read by a fresh run).
 #: Not data.num_workers: the saved data-iterator state has the shape of the worker count.
-RESUMABLE_CHANGES = ("train.num_steps", "train.log_every", "train.image_every", "train.checkpoint_every",
-                     "train.val_every", "train.val_batches", "train.keep_checkpoints", "train.keep_best",
-                     "train.async_checkpoints", "train.max_consecutive_nonfinite",
-                     "train.allow_config_change", "train.feature_init", "init_from", "init.", "eval.",
-                     "data.root", "data.split_dir", "data.skip_unreadable", "data.cache_dir", "data.stereo_root",
-                     "data.num_val", "data.num_test", "data.val_split", "data.val_lines",
-                     "data.test_split", "data.test_lines", "num_devices", "distributed")
+RESUMABLE_CHANGES = (
+    "train.num_steps",
+    "train.log_every",
+    "train.image_every",
+    "train.checkpoint_every",
+    "train.val_every",
+    "train.val_batches",
+    "train.keep_checkpoints",
+    "train.keep_best",
+    "train.async_checkpoints",
+    "train.max_consecutive_nonfinite",
+    "train.allow_config_change",
+    "train.feature_init",
+    "init_from",
+    "init.",
+    "eval.",
+    "data.root",
+    "data.split_dir",
+    "data.skip_unreadable",
+    "data.cache_dir",
+    "data.stereo_root",
+    "data.num_val",
+    "data.num_test",
+    "data.val_split",
+    "data.val_lines",
+    "data.test_split",
+    "data.test_lines",
+    "num_devices",
+    "distributed",
+)
 
 
 def _flat_json(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -317,13 +383,18 @@ def config_changes(saved: dict, config: ml_collections.ConfigDict) -> list[tuple
 
     old = _flat_json(saved)
     new = _flat_json(json.loads(config.to_json_best_effort()))
-    return [(key, old[key], value) for key, value in sorted(new.items())
-            if key in old and old[key] != value
-            and not any(key == f or (f.endswith(".") and key.startswith(f)) for f in RESUMABLE_CHANGES)]
+    return [
+        (key, old[key], value)
+        for key, value in sorted(new.items())
+        if key in old
+        and old[key] != value
+        and not any(key == f or (f.endswith(".") and key.startswith(f)) for f in RESUMABLE_CHANGES)
+    ]
 
 
-def _check_resume(config: ml_collections.ConfigDict, workdir: pathlib.Path, step: int
-                  ) -> list[tuple[str, Any, Any]]:
+def _check_resume(
+    config: ml_collections.ConfigDict, workdir: pathlib.Path, step: int
+) -> list[tuple[str, Any, Any]]:
     """Stops before anything is written when the run in ``workdir`` was made with another config;
     returns the changes that ``train.allow_config_change`` lets through (``config_changes``)."""
     import json
@@ -336,22 +407,31 @@ def _check_resume(config: ml_collections.ConfigDict, workdir: pathlib.Path, step
     except (OSError, ValueError) as error:
         if config.train.allow_config_change:
             return [("config.json", "unreadable", "replaced")]
-        raise ConfigError(f"{saved_file} cannot be read ({error}); it describes the checkpoints of "
-                          f"this run: restore it, or pass --config.train.allow_config_change=True to "
-                          f"replace it with this config") from error
+        raise ConfigError(
+            f"{saved_file} cannot be read ({error}); it describes the checkpoints of "
+            f"this run: restore it, or pass --config.train.allow_config_change=True to "
+            f"replace it with this config"
+        ) from error
     changes = config_changes(saved, config)
     if changes and not config.train.allow_config_change:
-        shown = "; ".join(f"{k}: {v_old!r} there, {v_new!r} here" for k, v_old, v_new in changes[:6])
+        shown = "; ".join(
+            f"{k}: {v_old!r} there, {v_new!r} here" for k, v_old, v_new in changes[:6]
+        )
         more = f"; and {len(changes) - 6} more" if len(changes) > 6 else ""
         raise ConfigError(
             f"--workdir {workdir} holds a run (checkpoint at step {step}) made with another config: "
             f"{shown}{more}. Nothing was changed. Start a fresh run with another --workdir, or resume "
-            f"with the new values on purpose with --config.train.allow_config_change=True.")
+            f"with the new values on purpose with --config.train.allow_config_change=True."
+        )
     return changes
 
 
-def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path, resumed_step: int | None,
-                 changed: bool) -> None:
+def _save_config(
+    config: ml_collections.ConfigDict,
+    workdir: pathlib.Path,
+    resumed_step: int | None,
+    changed: bool,
+) -> None:
     """Writes ``config.json`` atomically; a resumed run that ``changed`` fields outside
     ``RESUMABLE_CHANGES`` (``train.allow_config_change``) keeps the old one beside it."""
     if jax.process_index() != 0:
@@ -364,24 +444,32 @@ def _save_config(config: ml_collections.ConfigDict, workdir: pathlib.Path, resum
         while kept.exists():  # a second change at the same step keeps the first copy too
             kept, suffix = workdir / f"config.before_step_{resumed_step}_{suffix}.json", suffix + 1
         shutil.copy2(target, kept)
-        print(f"config.json replaced (train.allow_config_change); the previous one is {kept}", flush=True)
+        print(
+            f"config.json replaced (train.allow_config_change); the previous one is {kept}",
+            flush=True,
+        )
     files.write_text(target, text)
 
 
-def initial_weight_sources(config: ml_collections.ConfigDict) -> list[tuple[str, str, list | None, tuple]]:
+def initial_weight_sources(
+    config: ml_collections.ConfigDict,
+) -> list[tuple[str, str, list | None, tuple]]:
     """``(field, path, targets, encoder_only_ok)`` of every configured weight source, in the order
     they are applied (later ones overwrite earlier ones): the ImageNet encoders (``init.*``), the
     pre-trained FeatureNet (``train.feature_init``), then ``init_from`` (every network it holds)."""
     frozen = ("feature",) if config.train.feature_mode == "frozen" else ()
-    sources = [(f"init.{net}_encoder", config.init.get(f"{net}_encoder", ""), [(net, "encoder")], ())
-               for net in ("depth", "pose", "feature")]
+    sources = [
+        (f"init.{net}_encoder", config.init.get(f"{net}_encoder", ""), [(net, "encoder")], ())
+        for net in ("depth", "pose", "feature")
+    ]
     sources.append(("train.feature_init", config.train.feature_init, [("feature",)], frozen))
     sources.append(("init_from", config.init_from, None, frozen))
     return [s for s in sources if s[1]]
 
 
-def initial_variables(config: ml_collections.ConfigDict, nets: Networks, *, sources: bool = True
-                      ) -> tuple[dict, dict]:
+def initial_variables(
+    config: ml_collections.ConfigDict, nets: Networks, *, sources: bool = True
+) -> tuple[dict, dict]:
     """The starting ``(params, batch_stats)`` of a fresh run: random (from ``config.seed``), then
     every configured source (``sources=False``: random only, the template a resumed run restores into).
 
@@ -400,41 +488,64 @@ def initial_variables(config: ml_collections.ConfigDict, nets: Networks, *, sour
     params, batch_stats = _kept(("shapes", nets) + sizes, lambda: variable_shapes(nets, d))
     lines = []
     for field, path, targets, encoder_only_ok in initial_weight_sources(config) if sources else ():
-        params, batch_stats, line = weights_lib.fill(params, batch_stats, weights_lib.read(path), targets,
-                                                     what=field, encoder_only_ok=encoder_only_ok,
-                                                     announce=False)
+        params, batch_stats, line = weights_lib.fill(
+            params,
+            batch_stats,
+            weights_lib.read(path),
+            targets,
+            what=field,
+            encoder_only_ok=encoder_only_ok,
+            announce=False,
+        )
         lines.append(line)
     if sources:
         _warn_about_the_start(config, params)
     for line in lines:
         print(line, flush=True)
-    if not any(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves((params, batch_stats))):
+    if not any(
+        isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves((params, batch_stats))
+    ):
         return params, batch_stats
-    fresh = _kept(("init", nets) + sizes, lambda: compiler.jit(init))(jax.random.PRNGKey(config.seed))
-    return jax.tree.map(lambda mine, new: new if isinstance(mine, jax.ShapeDtypeStruct) else mine,
-                        (params, batch_stats), fresh)
+    fresh = _kept(("init", nets) + sizes, lambda: compiler.jit(init))(
+        jax.random.PRNGKey(config.seed)
+    )
+    return jax.tree.map(
+        lambda mine, new: new if isinstance(mine, jax.ShapeDtypeStruct) else mine,
+        (params, batch_stats),
+        fresh,
+    )
 
 
 def _warn_about_the_start(config: ml_collections.ConfigDict, params: dict) -> None:
     """One warning line for a start that is allowed but rarely meant: KITTI from scratch, or a frozen
     FeatureNet that nothing initialised (the feature-metric term would measure random features)."""
+
     def random_leaves(tree):
         return any(isinstance(leaf, jax.ShapeDtypeStruct) for leaf in jax.tree.leaves(tree))
 
     if config.data.name.startswith("kitti") and config.train.feature_mode != "autoencoder":
         scratch = [n for n in ("depth", "pose") if random_leaves(params[n]["encoder"])]
         if scratch:
-            logging.warning("%s encoder(s) start from random weights (no init.*_encoder or init_from): the "
-                            "paper starts from ImageNet ResNets (docs/data.md says where to get them).",
-                            " and ".join(scratch))
+            logging.warning(
+                "%s encoder(s) start from random weights (no init.*_encoder or init_from): the "
+                "paper starts from ImageNet ResNets (docs/data.md says where to get them).",
+                " and ".join(scratch),
+            )
     elif config.data.name.startswith("kitti") and random_leaves(params["feature"]["encoder"]):
-        logging.warning("FeatureNet's encoder starts from random weights (init.feature_encoder is empty): "
-                        "the paper starts it from an ImageNet ResNet-50 (docs/data.md).")
-    if (config.train.feature_mode == "frozen" and config.loss.use_feature_metric
-            and random_leaves(params["feature"]["encoder"])):
-        logging.warning("FeatureNet is frozen at its random initialisation (train.feature_init and init_from "
-                        "give none): the feature-metric term will compare random features. Pass a stage-1 "
-                        "run as --config.train.feature_init (README: 'The two stages').")
+        logging.warning(
+            "FeatureNet's encoder starts from random weights (init.feature_encoder is empty): "
+            "the paper starts it from an ImageNet ResNet-50 (docs/data.md)."
+        )
+    if (
+        config.train.feature_mode == "frozen"
+        and config.loss.use_feature_metric
+        and random_leaves(params["feature"]["encoder"])
+    ):
+        logging.warning(
+            "FeatureNet is frozen at its random initialisation (train.feature_init and init_from "
+            "give none): the feature-metric term will compare random features. Pass a stage-1 "
+            "run as --config.train.feature_init (README: 'The two stages')."
+        )
 
 
 def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
@@ -447,10 +558,10 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     checkpoint has been restored; a signal at any moment leaves a run that the same call finishes.
     The evaluation on the test split after training is ``experiment.train_and_evaluate``'s.
     """
-    from fmdepth_jax.train import checkpointing
     from fmdepth_jax import config_base
-    from fmdepth_jax.runtime import logs
     from fmdepth_jax.data import check_files, make_source
+    from fmdepth_jax.runtime import logs
+    from fmdepth_jax.train import checkpointing
 
     workdir = pathlib.Path(workdir)
     files.check_run_folder(workdir, "--workdir")
@@ -479,17 +590,23 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
 
     # --- State: fresh, or restored from the workdir ------------------------------------------
     tx, train_step, eval_step = train_functions(config, nets, spe, mesh)
-    state = jax.device_put(create_state(params, batch_stats, tx, rng, config.train.feature_mode),
-                           parallel.replicated(mesh))
+    state = jax.device_put(
+        create_state(params, batch_stats, tx, rng, config.train.feature_mode),
+        parallel.replicated(mesh),
+    )
     history: list[dict] = []
     resumed_step = None
     if saved_step is not None:
         state, data_state, meta, unreadable = _restore(checkpointing, workdir, state)
         resumed_step = int(state["step"])
-        if resumed_step >= num_steps:  # the newest *readable* checkpoint: an unreadable last one trains on
-            print(f"The run in {workdir} is already trained: its latest checkpoint is step {resumed_step} "
-                  f"and train.num_steps={num_steps}; nothing to train (raise train.num_steps to go on).",
-                  flush=True)
+        if (
+            resumed_step >= num_steps
+        ):  # the newest *readable* checkpoint: an unreadable last one trains on
+            print(
+                f"The run in {workdir} is already trained: its latest checkpoint is step {resumed_step} "
+                f"and train.num_steps={num_steps}; nothing to train (raise train.num_steps to go on).",
+                flush=True,
+            )
             return {"step": resumed_step, "stopped_by": None, "val": None, "finished_before": True}
         history = list(meta.get("partial_history") or [])  # the steps since the last progress line
         if data_state:
@@ -499,9 +616,12 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     _save_config(config, workdir, resumed_step, changed=bool(changes))
 
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
-    print(f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "
-          f"global batch {config.train.batch_size} on {mesh.devices.size} device(s), "
-          f"{n_params / 1e6:.1f} M parameters; workdir {workdir}", flush=True)
+    print(
+        f"Training {num_steps} steps ({num_steps / spe:.2f} epochs of {len(source)} samples), "
+        f"global batch {config.train.batch_size} on {mesh.devices.size} device(s), "
+        f"{n_params / 1e6:.1f} M parameters; workdir {workdir}",
+        flush=True,
+    )
 
     # --- Loop -------------------------------------------------------------------------------
     start_step = int(state["step"])
@@ -513,14 +633,23 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     def save(step: int, data_state: dict, force: bool = False) -> None:
         nonlocal last_saved
         meta = {"partial_history": [{k: float(v) for k, v in h.items()} for h in history]}
-        if ckpt.save(step, state, data_state, val_loss=last_val["total"] if last_val else None, meta=meta,
-                     force=force):
+        if ckpt.save(
+            step,
+            state,
+            data_state,
+            val_loss=last_val["total"] if last_val else None,
+            meta=meta,
+            force=force,
+        ):
             last_saved = step
 
     with StopRequested() as stop:  # from here a signal saves a checkpoint and stops the loop
-        ckpt = checkpointing.Checkpointer(workdir / "checkpoints", keep=config.train.keep_checkpoints,
-                                          keep_best=config.train.keep_best,
-                                          async_save=config.train.async_checkpoints)
+        ckpt = checkpointing.Checkpointer(
+            workdir / "checkpoints",
+            keep=config.train.keep_checkpoints,
+            keep_best=config.train.keep_best,
+            async_save=config.train.async_checkpoints,
+        )
         writer = logs.MetricWriter(workdir, resume_step=resumed_step or 0)
         try:
             for step in range(start_step, num_steps):
@@ -533,8 +662,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                     raise DataError(
                         f"reading the batch of step {step + 1} failed: {error}. A checkpoint of step "
                         f"{step} is saved: fix or remove that file (or set data.skip_unreadable=True) "
-                        f"and run the same command to go on.") from error
-                state, metrics = train_step(state, parallel.to_global(model_inputs(batch, nets), mesh))
+                        f"and run the same command to go on."
+                    ) from error
+                state, metrics = train_step(
+                    state, parallel.to_global(model_inputs(batch, nets), mesh)
+                )
                 metrics = jax.device_get(metrics)
                 history.append(metrics)
                 consecutive_nonfinite = consecutive_nonfinite + 1 if metrics["skipped"] else 0
@@ -543,15 +675,20 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                         f"{consecutive_nonfinite} consecutive steps (up to step {step + 1}) had a "
                         f"non-finite loss or gradient; the updates were skipped "
                         f"({int(state['nonfinite'])} in all). Lower train.lr, check the data for "
-                        f"NaNs, or raise train.max_consecutive_nonfinite.")
+                        f"NaNs, or raise train.max_consecutive_nonfinite."
+                    )
                 done = step + 1
                 if done % config.train.log_every == 0 or done == num_steps:
                     now = time.time()
                     rate = (done - step_last) / max(now - t_last, 1e-9)
                     means = mean_metrics(history)
                     means["nonfinite_total"] = float(int(state["nonfinite"]))
-                    print(format_progress(done, num_steps, means, rate, rate * config.train.batch_size),
-                          flush=True)
+                    print(
+                        format_progress(
+                            done, num_steps, means, rate, rate * config.train.batch_size
+                        ),
+                        flush=True,
+                    )
                     writer.scalars(done, means)
                     history, t_last, step_last = [], now, done
                 if val_batches and (done % config.train.val_every == 0 or done == num_steps):
@@ -562,8 +699,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                 if done % config.train.checkpoint_every == 0 and done != num_steps:
                     save(done, data_iter.get_state())
                 if stop:
-                    print(f"{stop.signal_name} received: saving a checkpoint at step {done} and "
-                          f"stopping; run the same command to go on.", flush=True)
+                    print(
+                        f"{stop.signal_name} received: saving a checkpoint at step {done} and "
+                        f"stopping; run the same command to go on.",
+                        flush=True,
+                    )
                     break
             done = int(state["step"])
             if last_saved != done:  # a signal during the periodic save of this step: it is saved
@@ -577,9 +717,13 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
 def data_mesh(config: ml_collections.ConfigDict) -> jax.sharding.Mesh:
     """The ``('data',)`` mesh over ``config.num_devices`` devices (0: all of them)."""
     if config.num_devices > len(jax.devices()):
-        raise ConfigError(f"num_devices={config.num_devices}, but there are {len(jax.devices())} "
-                          f"device(s); use 0 (all of them) or at most {len(jax.devices())}")
-    return parallel.make_data_mesh(jax.devices()[:config.num_devices] if config.num_devices else None)
+        raise ConfigError(
+            f"num_devices={config.num_devices}, but there are {len(jax.devices())} "
+            f"device(s); use 0 (all of them) or at most {len(jax.devices())}"
+        )
+    return parallel.make_data_mesh(
+        jax.devices()[: config.num_devices] if config.num_devices else None
+    )
 
 
 def training_dataset(config: ml_collections.ConfigDict, source, local_batch: int, seed: int):
@@ -589,10 +733,21 @@ def training_dataset(config: ml_collections.ConfigDict, source, local_batch: int
 
     d = config.data
     return pipeline.make_dataset(
-        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=local_batch, seed=seed, shuffle=True, repeat=True, augment=d.augment,
-        process_index=jax.process_index(), process_count=jax.process_count(),
-        num_workers=d.num_workers, skip_unreadable=d.skip_unreadable)
+        source,
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=local_batch,
+        seed=seed,
+        shuffle=True,
+        repeat=True,
+        augment=d.augment,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+        num_workers=d.num_workers,
+        skip_unreadable=d.skip_unreadable,
+    )
 
 
 def latest_saved_step(workdir: pathlib.Path) -> int | None:
@@ -609,7 +764,9 @@ def latest_saved_step(workdir: pathlib.Path) -> int | None:
         reader.close()
 
 
-def _restore(checkpointing, workdir: pathlib.Path, state: State) -> tuple[State, dict, dict, list[int]]:
+def _restore(
+    checkpointing, workdir: pathlib.Path, state: State
+) -> tuple[State, dict, dict, list[int]]:
     """The run's newest readable checkpoint (``Checkpointer.restore``), read without writing."""
     reader = checkpointing.Checkpointer(workdir / "checkpoints", read_only=True)
     try:
@@ -658,9 +815,18 @@ def _validation_batches(config: ml_collections.ConfigDict, nets: Networks, sourc
     d = config.data
     bs = min(config.train.batch_size, len(source))
     dataset = pipeline.make_dataset(
-        source, height=d.height, width=d.width, pose_height=d.pose_height, pose_width=d.pose_width,
-        batch_size=bs, seed=config.seed, shuffle=False, repeat=False, augment=False,
-        skip_unreadable=d.skip_unreadable)
+        source,
+        height=d.height,
+        width=d.width,
+        pose_height=d.pose_height,
+        pose_width=d.pose_width,
+        batch_size=bs,
+        seed=config.seed,
+        shuffle=False,
+        repeat=False,
+        augment=False,
+        skip_unreadable=d.skip_unreadable,
+    )
     batches = []
     for batch in dataset:
         batches.append(model_inputs(batch, nets))
@@ -683,7 +849,10 @@ def _picture_row(nets: Networks, state: State, batch: dict) -> dict:
     depth = np.asarray(predict_depth(nets, params, stats, jnp.asarray(image)))[0]
     pictures = {"target": image[0], "disparity": viz.colorize_disparity(1.0 / depth)}
     if nets.feature_mode == "joint":
-        _, recs = nets.feature.apply({"params": params["feature"], "batch_stats": stats["feature"]},
-                                     jnp.asarray(image), train=False)
+        _, recs = nets.feature.apply(
+            {"params": params["feature"], "batch_stats": stats["feature"]},
+            jnp.asarray(image),
+            train=False,
+        )
         pictures["reconstruction"] = np.asarray(recs[0][0])
     return pictures

@@ -28,16 +28,18 @@ from typing import Any
 
 import numpy as np
 
-from fmdepth_jax.train import checkpointing
 from fmdepth_jax.runtime import errors
+from fmdepth_jax.train import checkpointing
 from fmdepth_jax.weights import convert
 
 NETWORKS = ("depth", "pose", "feature")
 TORCH_FILE_SUFFIXES = convert.TORCH_SUFFIXES + (".safetensors", ".npz")
-ACCEPTED = ("pass a run folder (train.py's --workdir), an orbax checkpoint folder or step folder, a "
-            ".msgpack written by `python -m fmdepth_jax.weights.convert`, a PyTorch checkpoint (FeatDepth, "
-            "its auto-encoder or a torchvision ResNet: " + "/".join(TORCH_FILE_SUFFIXES) + ") or a "
-            "Monodepth2 weights folder (encoder.pth + depth.pth)")
+ACCEPTED = (
+    "pass a run folder (train.py's --workdir), an orbax checkpoint folder or step folder, a "
+    ".msgpack written by `python -m fmdepth_jax.weights.convert`, a PyTorch checkpoint (FeatDepth, "
+    "its auto-encoder or a torchvision ResNet: " + "/".join(TORCH_FILE_SUFFIXES) + ") or a "
+    "Monodepth2 weights folder (encoder.pth + depth.pth)"
+)
 
 Variables = dict[str, Any]  # {"params": tree, "batch_stats": tree}
 Target = tuple[str, ...]  # ("depth",), ("pose", "encoder"), ...
@@ -115,28 +117,46 @@ def _read_folder(p: pathlib.Path) -> Weights:
         return _read_orbax(p, None, p.parent, "orbax checkpoint folder")
     if (p / "encoder.pth").is_file() and (p / "depth.pth").is_file():
         return _read_monodepth2_folder(p)
-    raise WeightsError(f"{p}: a folder with no checkpoints/, no numbered step folders and no Monodepth2 "
-                       f"encoder.pth + depth.pth; {ACCEPTED}.")
+    raise WeightsError(
+        f"{p}: a folder with no checkpoints/, no numbered step folders and no Monodepth2 "
+        f"encoder.pth + depth.pth; {ACCEPTED}."
+    )
 
 
-def _read_orbax(directory: pathlib.Path, step: int | None, run_dir: pathlib.Path, form: str) -> Weights:
+def _read_orbax(
+    directory: pathlib.Path, step: int | None, run_dir: pathlib.Path, form: str
+) -> Weights:
     ckpt = checkpointing.Checkpointer(directory, async_save=False, read_only=True)
     try:
         if ckpt.latest_step() is None:
-            raise WeightsError(f"{directory}: no complete checkpoint in it (an interrupted first save "
-                               f"leaves none); train longer, or pass another run.")
+            raise WeightsError(
+                f"{directory}: no complete checkpoint in it (an interrupted first save "
+                f"leaves none); train longer, or pass another run."
+            )
         raw = ckpt.restore_raw(step)  # without a step: the newest that can be read
         step = ckpt.restored_step
     finally:
         ckpt.close()
     params, stats = raw.get("params"), raw.get("batch_stats", {}) or {}
     if not isinstance(params, Mapping) or not set(params) & set(NETWORKS):
-        raise WeightsError(f"{directory}/{step}: holds no network parameters (state keys {sorted(raw)}); "
-                           f"is it a training checkpoint of this project?")
-    networks = {n: {"params": params[n], "batch_stats": stats.get(n, {})} for n in NETWORKS if n in params}
-    config_file = next((c for c in (run_dir / "config.json", directory / "config.json") if c.is_file()), None)
+        raise WeightsError(
+            f"{directory}/{step}: holds no network parameters (state keys {sorted(raw)}); "
+            f"is it a training checkpoint of this project?"
+        )
+    networks = {
+        n: {"params": params[n], "batch_stats": stats.get(n, {})} for n in NETWORKS if n in params
+    }
+    config_file = next(
+        (c for c in (run_dir / "config.json", directory / "config.json") if c.is_file()), None
+    )
     config = config_from_json(config_file) if config_file else None
-    return Weights(directory if form != "run folder" else run_dir, form, networks, config=config, step=int(step))
+    return Weights(
+        directory if form != "run folder" else run_dir,
+        form,
+        networks,
+        config=config,
+        step=int(step),
+    )
 
 
 def _from_featdepth(converted: Mapping[str, Any]) -> dict[str, Variables]:
@@ -156,16 +176,21 @@ def _read_torch_file(p: pathlib.Path) -> Weights:
         encoder = convert.torchvision_resnet_to_flax(state_dict, source=str(p))
         return Weights(p, "torchvision ResNet (PyTorch)", encoder=encoder)
     if kind == "autoencoder":
-        return Weights(p, "FeatDepth auto-encoder checkpoint (PyTorch)",
-                       {"feature": convert.autoencoder_checkpoint_to_flax(state_dict, source=str(p))})
+        return Weights(
+            p,
+            "FeatDepth auto-encoder checkpoint (PyTorch)",
+            {"feature": convert.autoencoder_checkpoint_to_flax(state_dict, source=str(p))},
+        )
     converted = convert.featdepth_checkpoint_to_flax(state_dict, source=str(p))
     return Weights(p, "FeatDepth checkpoint (PyTorch)", _from_featdepth(converted))
 
 
 def _read_monodepth2_folder(p: pathlib.Path) -> Weights:
     depth = convert.monodepth2_depth_to_flax(
-        convert.read_state_dict(p / "encoder.pth"), convert.read_state_dict(p / "depth.pth"),
-        source=f"{p}/encoder.pth + depth.pth")
+        convert.read_state_dict(p / "encoder.pth"),
+        convert.read_state_dict(p / "depth.pth"),
+        source=f"{p}/encoder.pth + depth.pth",
+    )
     # Monodepth2's pose decoder predicts two frames per pair; ours one: its pose files are not read.
     return Weights(p, "Monodepth2 weights folder (depth only)", {"depth": depth})
 
@@ -176,9 +201,11 @@ def _read_msgpack(p: pathlib.Path) -> Weights:
     form = f"converted .msgpack ({kind})"
     if kind == "torchvision":
         if int(meta.get("num_input_images", 1)) != 1:
-            raise WeightsError(f"{p}: a ResNet converted with --num_input_images="
-                               f"{meta['num_input_images']}; convert it with the default (1): the pose "
-                               f"encoder's tiled kernel is made when it is loaded.")
+            raise WeightsError(
+                f"{p}: a ResNet converted with --num_input_images="
+                f"{meta['num_input_images']}; convert it with the default (1): the pose "
+                f"encoder's tiled kernel is made when it is loaded."
+            )
         return Weights(p, form, encoder=variables)
     if kind == "autoencoder":
         return Weights(p, form, {"feature": variables})
@@ -198,8 +225,10 @@ def _guess_kind(variables: Mapping[str, Any], p: pathlib.Path) -> str:
         return "autoencoder"
     if "decoder" in params and "encoder" in params:
         return "monodepth2" if "dispconv_0" in params["decoder"] else "depth"
-    raise WeightsError(f"{p}: cannot tell which network these variables belong to (top-level keys "
-                       f"{sorted(variables)}); write the file with `python -m fmdepth_jax.weights.convert`.")
+    raise WeightsError(
+        f"{p}: cannot tell which network these variables belong to (top-level keys "
+        f"{sorted(variables)}); write the file with `python -m fmdepth_jax.weights.convert`."
+    )
 
 
 def config_from_json(path: str | pathlib.Path):
@@ -210,8 +239,10 @@ def config_from_json(path: str | pathlib.Path):
     try:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as error:
-        raise WeightsError(f"cannot read the run config {path} ({error}); pass --config=configs/<file>.py"
-                           f"[:variant] instead.") from error
+        raise WeightsError(
+            f"cannot read the run config {path} ({error}); pass --config=configs/<file>.py"
+            f"[:variant] instead."
+        ) from error
     return ml_collections.ConfigDict(_tuples(data))
 
 
@@ -240,9 +271,12 @@ def encoder_layout(encoder_params: Mapping[str, Any]) -> convert.ResNetLayout:
             blocks[int(m.group(1))] = blocks.get(int(m.group(1)), 0) + 1
             bottleneck |= "conv3" in sub
     kernel_shape = tuple(encoder_params["conv1"]["kernel"].shape)  # [7,7,in,width]
-    return convert.ResNetLayout("bottleneck" if bottleneck else "basic",
-                                tuple(blocks.get(i, 0) for i in range(1, 5)),
-                                int(kernel_shape[2]), int(kernel_shape[3]))
+    return convert.ResNetLayout(
+        "bottleneck" if bottleneck else "basic",
+        tuple(blocks.get(i, 0) for i in range(1, 5)),
+        int(kernel_shape[2]),
+        int(kernel_shape[3]),
+    )
 
 
 def describe_encoder(encoder_params: Mapping[str, Any]) -> str:
@@ -260,7 +294,13 @@ def describe_network(name: str, variables: Variables) -> str:
     if decoder is None:
         return f"encoder only: {encoder}"
     if name == "depth":
-        kind = "featdepth" if "crp4" in decoder else "monodepth2" if "dispconv_0" in decoder else "unknown"
+        kind = (
+            "featdepth"
+            if "crp4" in decoder
+            else "monodepth2"
+            if "dispconv_0" in decoder
+            else "unknown"
+        )
         return f"{encoder} + {kind} decoder"
     return f"{encoder} + decoder"
 
@@ -275,11 +315,15 @@ def architecture(weights: Weights) -> dict[str, Any]:
             continue
         layout = encoder_layout(params["encoder"])
         if layout.num_layers is None:
-            raise WeightsError(f"{weights.source}: the {name} encoder is {layout.describe()}; pass a "
-                               f"--config that builds it.")
+            raise WeightsError(
+                f"{weights.source}: the {name} encoder is {layout.describe()}; pass a "
+                f"--config that builds it."
+            )
         fields[f"model.{name}_layers"] = layout.num_layers
         if name == "depth" and "decoder" in params:
-            fields["model.depth_decoder"] = "monodepth2" if "dispconv_0" in params["decoder"] else "featdepth"
+            fields["model.depth_decoder"] = (
+                "monodepth2" if "dispconv_0" in params["decoder"] else "featdepth"
+            )
     return fields
 
 
@@ -304,7 +348,9 @@ def _tile_input_channels(encoder: Variables, num_input_images: int) -> Variables
     n identical frames give the ImageNet response)."""
     kernel = np.asarray(encoder["params"]["conv1"]["kernel"])
     tiled = np.concatenate([kernel] * num_input_images, axis=2) / np.float32(num_input_images)
-    params = dict(encoder["params"], conv1=dict(encoder["params"]["conv1"], kernel=tiled.astype(kernel.dtype)))
+    params = dict(
+        encoder["params"], conv1=dict(encoder["params"]["conv1"], kernel=tiled.astype(kernel.dtype))
+    )
     return dict(encoder, params=params)
 
 
@@ -317,8 +363,13 @@ def _source_for(weights: Weights, target: Target, template_params: Mapping[str, 
             return source
         part = target[1]
         if part not in source.get("params", {}):
-            raise WeightsError(f"{weights.source}: has no {_path(target)} (it holds {weights.describe()}).")
-        return {"params": source["params"][part], "batch_stats": source.get("batch_stats", {}).get(part, {})}
+            raise WeightsError(
+                f"{weights.source}: has no {_path(target)} (it holds {weights.describe()})."
+            )
+        return {
+            "params": source["params"][part],
+            "batch_stats": source.get("batch_stats", {}).get(part, {}),
+        }
     if weights.encoder is not None and target[1:] == ("encoder",):
         in_channels = int(template_params["conv1"]["kernel"].shape[2])
         have = int(np.shape(weights.encoder["params"]["conv1"]["kernel"])[2])
@@ -326,16 +377,29 @@ def _source_for(weights: Weights, target: Target, template_params: Mapping[str, 
             return _tile_input_channels(weights.encoder, in_channels // have)
         return weights.encoder
     if weights.encoder is not None:
-        raise WeightsError(f"{weights.source}: is a bare ResNet encoder ({describe_encoder(weights.encoder['params'])}), "
-                           f"which fills an encoder, not {_path(target)}: pass it as init.depth_encoder, "
-                           f"init.pose_encoder or init.feature_encoder.")
+        raise WeightsError(
+            f"{weights.source}: is a bare ResNet encoder ({describe_encoder(weights.encoder['params'])}), "
+            f"which fills an encoder, not {_path(target)}: pass it as init.depth_encoder, "
+            f"init.pose_encoder or init.feature_encoder."
+        )
     raise WeightsError(f"{weights.source}: has no {net} network (it holds {weights.describe()}).")
 
 
-def _mismatch(weights: Weights, target: Target, source: Variables, template: Variables, what: str) -> str | None:
+def _mismatch(
+    weights: Weights, target: Target, source: Variables, template: Variables, what: str
+) -> str | None:
     """None when ``source`` has exactly the leaves and shapes of ``template``, else the message."""
-    have = {(c,) + k: np.shape(v) for c in ("params", "batch_stats") for k, v in _flat(source.get(c, {})).items()}
-    want = {(c,) + k: tuple(v.shape) for c in ("params", "batch_stats") for k, v in _flat(template.get(c, {})).items()}
+    have = {
+        (c,) + k: np.shape(v)
+        for c in ("params", "batch_stats")
+        for k, v in _flat(source.get(c, {})).items()
+    }
+    want = {
+        (c,) + k: tuple(v.shape)
+        for c in ("params", "batch_stats")
+        for k, v in _flat(template.get(c, {})).items()
+    }
+
     def params_first(paths):  # a kernel's shape says more than a BatchNorm mean's
         return sorted(paths, key=lambda k: (k[0] != "params", k))
 
@@ -346,8 +410,10 @@ def _mismatch(weights: Weights, target: Target, source: Variables, template: Var
         return None
     problems = []
     if shapes:
-        problems.append(f"{len(shapes)} shapes differ (e.g. {_path(shapes[0])}: the config builds "
-                        f"{want[shapes[0]]}, the file has {tuple(have[shapes[0]])})")
+        problems.append(
+            f"{len(shapes)} shapes differ (e.g. {_path(shapes[0])}: the config builds "
+            f"{want[shapes[0]]}, the file has {tuple(have[shapes[0]])})"
+        )
     if missing:
         problems.append(f"{len(missing)} tensors missing from the file (e.g. {_path(missing[0])})")
     if extra:
@@ -357,15 +423,25 @@ def _mismatch(weights: Weights, target: Target, source: Variables, template: Var
         built, held = describe_network(name, template), describe_network(name, source)
     else:
         built, held = describe_encoder(template["params"]), describe_encoder(source["params"])
-    return (f"{what}={weights.source}: its {_path(target)} does not fit the network the config builds: "
-            f"{'; '.join(problems)}. The file holds {held}; the config builds {built}. Set the config's "
-            f"model.{name}_layers / model.{name}_kwargs" + (" / model.depth_decoder" if name == "depth" else "")
-            + " to match the file, or use weights of that architecture.")
+    return (
+        f"{what}={weights.source}: its {_path(target)} does not fit the network the config builds: "
+        f"{'; '.join(problems)}. The file holds {held}; the config builds {built}. Set the config's "
+        f"model.{name}_layers / model.{name}_kwargs"
+        + (" / model.depth_decoder" if name == "depth" else "")
+        + " to match the file, or use weights of that architecture."
+    )
 
 
-def fill(params: Mapping[str, Any], batch_stats: Mapping[str, Any], weights: Weights,
-         targets: Sequence[Target] | None, *, what: str, encoder_only_ok: Sequence[str] = (),
-         announce: bool = True) -> tuple[dict, dict, str]:
+def fill(
+    params: Mapping[str, Any],
+    batch_stats: Mapping[str, Any],
+    weights: Weights,
+    targets: Sequence[Target] | None,
+    *,
+    what: str,
+    encoder_only_ok: Sequence[str] = (),
+    announce: bool = True,
+) -> tuple[dict, dict, str]:
     """Puts ``weights`` into the ``targets`` sub-trees of a run's variables.
 
     Args:
@@ -384,10 +460,14 @@ def fill(params: Mapping[str, Any], batch_stats: Mapping[str, Any], weights: Wei
     if targets is None:
         targets = [(n,) for n in NETWORKS if n in weights.networks and n in params]
         if not targets and weights.encoder is not None:
-            _source_for(weights, ("depth",), {})  # raises: a bare encoder fills init.*, not a network
+            _source_for(
+                weights, ("depth",), {}
+            )  # raises: a bare encoder fills init.*, not a network
         if not targets:
-            raise WeightsError(f"{what}={weights.source}: holds none of this run's networks "
-                               f"({weights.describe()}).")
+            raise WeightsError(
+                f"{what}={weights.source}: holds none of this run's networks "
+                f"({weights.describe()})."
+            )
     new_params = {k: dict(v) if isinstance(v, Mapping) else v for k, v in params.items()}
     new_stats = {k: dict(v) if isinstance(v, Mapping) else v for k, v in batch_stats.items()}
     filled = []
@@ -400,14 +480,28 @@ def fill(params: Mapping[str, Any], batch_stats: Mapping[str, Any], weights: Wei
         source = _source_for(weights, target, template_params)
         if len(target) == 1 and "decoder" not in source["params"] and "decoder" in params[net]:
             if net not in encoder_only_ok:
-                raise WeightsError(f"{what}={weights.source}: holds only the {net} encoder "
-                                   f"({describe_network(net, source)}); this run needs the whole {net} network.")
+                raise WeightsError(
+                    f"{what}={weights.source}: holds only the {net} encoder "
+                    f"({describe_network(net, source)}); this run needs the whole {net} network."
+                )
             target = (net, "encoder")
             template_params = params[net]["encoder"]
-            source = {"params": source["params"].get("encoder", {}),
-                      "batch_stats": source.get("batch_stats", {}).get("encoder", {})}
-        template_stats = batch_stats.get(net, {}) if len(target) == 1 else batch_stats.get(net, {}).get(target[1], {})
-        message = _mismatch(weights, target, source, {"params": template_params, "batch_stats": template_stats}, what)
+            source = {
+                "params": source["params"].get("encoder", {}),
+                "batch_stats": source.get("batch_stats", {}).get("encoder", {}),
+            }
+        template_stats = (
+            batch_stats.get(net, {})
+            if len(target) == 1
+            else batch_stats.get(net, {}).get(target[1], {})
+        )
+        message = _mismatch(
+            weights,
+            target,
+            source,
+            {"params": template_params, "batch_stats": template_stats},
+            what,
+        )
         if message:
             raise WeightsError(message)
         values = {c: _numpy(source.get(c, {})) for c in ("params", "batch_stats")}
@@ -432,13 +526,20 @@ def _numpy(tree: Any) -> Any:
     return np.asarray(tree)
 
 
-def load(params: Mapping[str, Any], batch_stats: Mapping[str, Any], path: str | pathlib.Path,
-         targets: Sequence[Target] | None, *, what: str, encoder_only_ok: Sequence[str] = ()
-         ) -> tuple[dict, dict, Weights]:
+def load(
+    params: Mapping[str, Any],
+    batch_stats: Mapping[str, Any],
+    path: str | pathlib.Path,
+    targets: Sequence[Target] | None,
+    *,
+    what: str,
+    encoder_only_ok: Sequence[str] = (),
+) -> tuple[dict, dict, Weights]:
     """``read`` then ``fill``."""
     weights = read(path)
-    params, batch_stats, _ = fill(params, batch_stats, weights, targets, what=what,
-                                  encoder_only_ok=encoder_only_ok)
+    params, batch_stats, _ = fill(
+        params, batch_stats, weights, targets, what=what, encoder_only_ok=encoder_only_ok
+    )
     return params, batch_stats, weights
 
 
@@ -463,8 +564,13 @@ def config_for(weights: Weights, config=None):
     return config
 
 
-def load_for_inference(path: str | pathlib.Path, config=None, *, needs: Sequence[str] = ("depth",),
-                       what: str = "--checkpoint"):
+def load_for_inference(
+    path: str | pathlib.Path,
+    config=None,
+    *,
+    needs: Sequence[str] = ("depth",),
+    what: str = "--checkpoint",
+):
     """``(config, nets, params, batch_stats, weights)`` of a trained model in any accepted form.
 
     ``needs``: the networks that will run (each must be in the file, whole, except FeatureNet, of
@@ -478,8 +584,11 @@ def load_for_inference(path: str | pathlib.Path, config=None, *, needs: Sequence
     config = config_for(weights, config)
     nets = system.build_networks(config)
     params, batch_stats = system.variable_shapes(nets, config.data)
-    params, batch_stats, _ = fill(params, batch_stats, weights, [(n,) for n in needs], what=what,
-                                  encoder_only_ok=("feature",))
+    params, batch_stats, _ = fill(
+        params, batch_stats, weights, [(n,) for n in needs], what=what, encoder_only_ok=("feature",)
+    )
     params, batch_stats = jax.tree.map(
-        lambda x: np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x, (params, batch_stats))
+        lambda x: np.zeros(x.shape, x.dtype) if isinstance(x, jax.ShapeDtypeStruct) else x,
+        (params, batch_stats),
+    )
     return config, nets, params, batch_stats, weights

@@ -44,7 +44,9 @@ from fmdepth_jax.runtime import errors
 log = logging.getLogger(__name__)
 
 StateDict = dict[str, np.ndarray]
-FlaxPath = tuple[str, ...]  # (collection, module, ..., leaf), e.g. ('params', 'encoder', 'conv1', 'kernel')
+FlaxPath = tuple[
+    str, ...
+]  # (collection, module, ..., leaf), e.g. ('params', 'encoder', 'conv1', 'kernel')
 
 TORCH_SUFFIXES = (".pth", ".pt", ".ckpt", ".bin", ".tar")
 #: Top-level keys of training checkpoints that hold the weights (mmcv: 'state_dict'; others 'model').
@@ -64,8 +66,13 @@ class ConversionError(errors.UserError, ValueError):
 # Reading and writing state dicts
 # ================================================================================================
 
+
 def _is_torch_tensor(value: Any) -> bool:
-    return type(value).__module__.startswith("torch") and hasattr(value, "detach") and hasattr(value, "numpy")
+    return (
+        type(value).__module__.startswith("torch")
+        and hasattr(value, "detach")
+        and hasattr(value, "numpy")
+    )
 
 
 def _tensor_to_numpy(value: Any) -> np.ndarray:
@@ -109,14 +116,20 @@ def unwrap_state_dict(obj: Any, *, source: str = "<state dict>") -> StateDict:
             skipped.append(key)
             continue
         if key.startswith("module."):
-            key = key[len("module."):]
+            key = key[len("module.") :]
         if key in out:
-            raise ConversionError(f"{source}: key {key!r} occurs both with and without the 'module.' prefix")
+            raise ConversionError(
+                f"{source}: key {key!r} occurs both with and without the 'module.' prefix"
+            )
         out[key] = array
     if skipped:
-        log.info("%s: ignored %d non-tensor entries: %s", source, len(skipped), ", ".join(skipped[:10]))
+        log.info(
+            "%s: ignored %d non-tensor entries: %s", source, len(skipped), ", ".join(skipped[:10])
+        )
     if not out:
-        raise ConversionError(f"{source}: no tensors found" + (f" under {'/'.join(seen)}" if seen else ""))
+        raise ConversionError(
+            f"{source}: no tensors found" + (f" under {'/'.join(seen)}" if seen else "")
+        )
     return out
 
 
@@ -169,8 +182,10 @@ def read_state_dict(path: str | pathlib.Path) -> StateDict:
 def write_state_dict(state_dict: Mapping[str, Any], path: str | pathlib.Path) -> None:
     """Writes a flat state dict as .safetensors or .npz (torch-free formats `read_state_dict` reads)."""
     path = pathlib.Path(path)
-    arrays = {k: np.ascontiguousarray(_tensor_to_numpy(v) if _is_torch_tensor(v) else np.asarray(v))
-              for k, v in state_dict.items()}
+    arrays = {
+        k: np.ascontiguousarray(_tensor_to_numpy(v) if _is_torch_tensor(v) else np.asarray(v))
+        for k, v in state_dict.items()
+    }
     suffix = path.suffix.lower()
     if suffix == ".safetensors":
         from safetensors.numpy import save_file
@@ -179,12 +194,15 @@ def write_state_dict(state_dict: Mapping[str, Any], path: str | pathlib.Path) ->
     elif suffix == ".npz":
         np.savez(path, **arrays)
     else:
-        raise ConversionError(f"{path}: write_state_dict writes .safetensors or .npz, not {path.suffix!r}")
+        raise ConversionError(
+            f"{path}: write_state_dict writes .safetensors or .npz, not {path.suffix!r}"
+        )
 
 
 # ================================================================================================
 # Generic loading: a mapping torch key -> flax leaf, checked against a variables template
 # ================================================================================================
+
 
 @dataclasses.dataclass(frozen=True)
 class Target:
@@ -279,7 +297,9 @@ def load_into(
             parts.append(_problem_list("flax leaves with no torch key", uncovered))
         if unknown_targets:
             parts.append(_problem_list("mapping targets absent from the model", unknown_targets))
-        raise ConversionError("internal: the torch->flax mapping does not match the Flax model\n" + "\n".join(parts))
+        raise ConversionError(
+            "internal: the torch->flax mapping does not match the Flax model\n" + "\n".join(parts)
+        )
 
     bn_modules = {k[: -len("running_mean")] for k in mapping if k.endswith("running_mean")}
     missing, mismatched, extras, dropped = [], [], [], []
@@ -287,14 +307,18 @@ def load_into(
     for key, target in mapping.items():
         leaf = template[target.path]
         if key not in state_dict:
-            missing.append(f"{key}  (expected torch shape {_torch_shape(tuple(leaf.shape), target.transform)}, "
-                           f"for flax {_fmt(target.path)})")
+            missing.append(
+                f"{key}  (expected torch shape {_torch_shape(tuple(leaf.shape), target.transform)}, "
+                f"for flax {_fmt(target.path)})"
+            )
             continue
         array = _apply_transform(np.asarray(state_dict[key]), target.transform)
         if tuple(array.shape) != tuple(leaf.shape):
             expected = _torch_shape(tuple(leaf.shape), target.transform)
-            mismatched.append(f"{key}: expected torch shape {expected} (flax {_fmt(target.path)} "
-                              f"{tuple(leaf.shape)}), got {tuple(np.shape(state_dict[key]))}")
+            mismatched.append(
+                f"{key}: expected torch shape {expected} (flax {_fmt(target.path)} "
+                f"{tuple(leaf.shape)}), got {tuple(np.shape(state_dict[key]))}"
+            )
             continue
         out[target.path] = np.asarray(array, dtype=getattr(leaf, "dtype", np.float32))
     for key in state_dict:
@@ -307,37 +331,62 @@ def load_into(
         else:
             extras.append(f"{key} {tuple(np.shape(state_dict[key]))}")
     if dropped:
-        log.info("%s: dropped %d tensors unused by design: %s", source, len(dropped), ", ".join(dropped[:8]))
+        log.info(
+            "%s: dropped %d tensors unused by design: %s",
+            source,
+            len(dropped),
+            ", ".join(dropped[:8]),
+        )
     if extras and ignore_extras:
-        log.warning("%s: ignored %d unexpected tensors (ignore_extras=True): %s",
-                    source, len(extras), ", ".join(extras[:8]))
+        log.warning(
+            "%s: ignored %d unexpected tensors (ignore_extras=True): %s",
+            source,
+            len(extras),
+            ", ".join(extras[:8]),
+        )
     problems = []
     if missing:
         problems.append(_problem_list("missing keys", missing))
     if mismatched:
         problems.append(_problem_list("shape mismatches", mismatched))
     if extras and not ignore_extras:
-        problems.append(_problem_list("unexpected keys", extras,
-                                      note="; pass ignore_extras=True / --ignore_extras to skip them"))
+        problems.append(
+            _problem_list(
+                "unexpected keys",
+                extras,
+                note="; pass ignore_extras=True / --ignore_extras to skip them",
+            )
+        )
     if problems:
         hint = _architecture_hint(state_dict, mapping, template)
-        raise ConversionError(f"{source}: checkpoint does not fit the model{hint}\n" + "\n".join(problems))
+        raise ConversionError(
+            f"{source}: checkpoint does not fit the model{hint}\n" + "\n".join(problems)
+        )
     return _unflatten(out)
 
 
-def _architecture_hint(state_dict: Mapping[str, Any], mapping: Mapping[str, Target],
-                       template: Mapping[FlaxPath, Any]) -> str:
+def _architecture_hint(
+    state_dict: Mapping[str, Any], mapping: Mapping[str, Target], template: Mapping[FlaxPath, Any]
+) -> str:
     """' (it looks like ResNet-18 ..., the model is ResNet-50 ...)' when a ResNet of the wrong depth
     or input width is the reason for a flood of missing/mismatched keys; '' otherwise."""
-    expected_sd = {k: _ShapeOnly(_torch_shape(tuple(template[t.path].shape), t.transform)) for k, t in mapping.items()}
+    expected_sd = {
+        k: _ShapeOnly(_torch_shape(tuple(template[t.path].shape), t.transform))
+        for k, t in mapping.items()
+    }
     hints = []
     for key in mapping:
-        if not key.endswith("conv1.weight") or (key[: -len("conv1.weight")] + "layer1.0.conv1.weight") not in mapping:
+        if (
+            not key.endswith("conv1.weight")
+            or (key[: -len("conv1.weight")] + "layer1.0.conv1.weight") not in mapping
+        ):
             continue
         prefix = key[: -len("conv1.weight")]
         want, got = resnet_layout(expected_sd, prefix), resnet_layout(state_dict, prefix)
         if got is not None and got != want:
-            hints.append(f"{prefix or 'the ResNet'} looks like {got.describe()}, the model has {want.describe()}")
+            hints.append(
+                f"{prefix or 'the ResNet'} looks like {got.describe()}, the model has {want.describe()}"
+            )
     return f" ({'; '.join(hints)})" if hints else ""
 
 
@@ -348,6 +397,7 @@ class _ShapeOnly:
 
 # ------------------------------------------------------------------------------------------------
 # Naming rules: flax module path -> torch module name
+
 
 def _leaf_rule(collection: str, leaf: str, ndim: int) -> tuple[str, str]:
     """(torch leaf name, transform) for one flax leaf."""
@@ -448,7 +498,9 @@ def mapping_for(
         torch_leaf, transform = _leaf_rule(collection, leaf_name, len(leaf.shape))
         key = f"{prefix}{rule(inner)}.{torch_leaf}"
         if key in mapping:
-            raise ConversionError(f"internal: torch key {key} maps to both {_fmt(mapping[key].path)} and {_fmt(path)}")
+            raise ConversionError(
+                f"internal: torch key {key} maps to both {_fmt(mapping[key].path)} and {_fmt(path)}"
+            )
         mapping[key] = Target(path, transform)
     return mapping
 
@@ -481,8 +533,10 @@ class ResNetLayout:
 
     def describe(self) -> str:
         name = f"ResNet-{self.num_layers}" if self.num_layers else "a non-standard ResNet"
-        return (f"{name} ({self.block} blocks {'-'.join(map(str, self.stage_sizes))}, width {self.width}, "
-                f"{self.in_channels} input channels)")
+        return (
+            f"{name} ({self.block} blocks {'-'.join(map(str, self.stage_sizes))}, width {self.width}, "
+            f"{self.in_channels} input channels)"
+        )
 
 
 def resnet_layout(state_dict: Mapping[str, Any], prefix: str = "") -> ResNetLayout | None:
@@ -498,9 +552,11 @@ def resnet_layout(state_dict: Mapping[str, Any], prefix: str = "") -> ResNetLayo
         m = pattern.match(key)
         if m:
             blocks.setdefault(int(m.group(1)), set()).add(int(m.group(2)))
-            bottleneck |= key[m.end():].startswith("conv3.")
+            bottleneck |= key[m.end() :].startswith("conv3.")
     sizes = tuple(len(blocks.get(i, ())) for i in range(1, 5))
-    return ResNetLayout("bottleneck" if bottleneck else "basic", sizes, int(shape[1]), int(shape[0]))
+    return ResNetLayout(
+        "bottleneck" if bottleneck else "basic", sizes, int(shape[1]), int(shape[0])
+    )
 
 
 def _encoder_prefix(state_dict: Mapping[str, Any], base: str) -> str | None:
@@ -511,16 +567,25 @@ def _encoder_prefix(state_dict: Mapping[str, Any], base: str) -> str | None:
     return None
 
 
-def _find_resnet(state_dict: Mapping[str, Any], module: str, source: str) -> tuple[str, ResNetLayout]:
+def _find_resnet(
+    state_dict: Mapping[str, Any], module: str, source: str
+) -> tuple[str, ResNetLayout]:
     """(key prefix, layout) of the ResNet inside reference module `module` (e.g. 'DepthEncoder')."""
     prefix = _encoder_prefix(state_dict, module + ".")
     if prefix is None:
-        raise ConversionError(f"{source}: {module} has no ResNet (expected the key {module}.encoder.conv1.weight)")
+        raise ConversionError(
+            f"{source}: {module} has no ResNet (expected the key {module}.encoder.conv1.weight)"
+        )
     return prefix, resnet_layout(state_dict, prefix)
 
 
-def _check_layout(layout: ResNetLayout, num_layers: int | None, in_channels: tuple[int, ...],
-                  where: str, source: str) -> int:
+def _check_layout(
+    layout: ResNetLayout,
+    num_layers: int | None,
+    in_channels: tuple[int, ...],
+    where: str,
+    source: str,
+) -> int:
     """Returns the depth to build; raises when the checkpoint is another architecture."""
     found = layout.num_layers
     if found is None or layout.width != 64:
@@ -535,8 +600,10 @@ def _check_layout(layout: ResNetLayout, num_layers: int | None, in_channels: tup
     from fmdepth_jax.models.resnet import STAGE_SIZES
 
     if found not in STAGE_SIZES:
-        raise ConversionError(f"{source}: {where} is {layout.describe()}; we build only ResNet-"
-                              f"{'/'.join(map(str, sorted(STAGE_SIZES)))}")
+        raise ConversionError(
+            f"{source}: {where} is {layout.describe()}; we build only ResNet-"
+            f"{'/'.join(map(str, sorted(STAGE_SIZES)))}"
+        )
     if layout.in_channels not in in_channels:
         raise ConversionError(
             f"{source}: {where} conv1 takes {layout.in_channels} input channels, expected "
@@ -556,6 +623,7 @@ def _decoder_kind(state_dict: Mapping[str, Any], prefix: str) -> str | None:
 # ================================================================================================
 # Templates (parameter shapes of our models, traced without computing anything)
 # ================================================================================================
+
 
 def _template(model, channels: int) -> dict[str, Any]:
     import jax
@@ -581,7 +649,9 @@ def depth_template(num_layers: int, decoder: str) -> dict[str, Any]:
 def pose_template(num_layers: int, num_input_images: int) -> dict[str, Any]:
     from fmdepth_jax.models.pose_net import PoseNet
 
-    return _template(PoseNet(num_layers=num_layers, num_input_images=num_input_images), 3 * num_input_images)
+    return _template(
+        PoseNet(num_layers=num_layers, num_input_images=num_input_images), 3 * num_input_images
+    )
 
 
 def feature_template(num_layers: int) -> dict[str, Any]:
@@ -599,14 +669,20 @@ def _tile_conv1(state_dict: StateDict, key: str, num_input_images: int) -> State
     identical images give the ImageNet response (the reference pose encoder's initialisation)."""
     out = dict(state_dict)
     out[key] = np.concatenate([state_dict[key]] * num_input_images, axis=1) / num_input_images
-    log.info("tiled %s %s along input channels x%d and divided by %d",
-             key, tuple(state_dict[key].shape), num_input_images, num_input_images)
+    log.info(
+        "tiled %s %s along input channels x%d and divided by %d",
+        key,
+        tuple(state_dict[key].shape),
+        num_input_images,
+        num_input_images,
+    )
     return out
 
 
 # ================================================================================================
 # Converters
 # ================================================================================================
+
 
 def torchvision_resnet_to_flax(
     state_dict: Mapping[str, np.ndarray],
@@ -630,17 +706,28 @@ def torchvision_resnet_to_flax(
         prefix = _encoder_prefix(state_dict, "") or ""
     layout = resnet_layout(state_dict, prefix)
     if layout is None:
-        raise ConversionError(f"{source}: no ResNet found (no key {prefix}conv1.weight); first keys: "
-                              f"{', '.join(list(state_dict)[:6])}")
+        raise ConversionError(
+            f"{source}: no ResNet found (no key {prefix}conv1.weight); first keys: "
+            f"{', '.join(list(state_dict)[:6])}"
+        )
     depth = _check_layout(layout, num_layers, (3, 3 * num_input_images), "the ResNet", source)
     if num_input_images > 1 and layout.in_channels == 3:
         state_dict = _tile_conv1(state_dict, prefix + "conv1.weight", num_input_images)
     template = encoder_template(depth, num_input_images)
     mapping = mapping_for(template, {"": (prefix, resnet_module_name)})
-    return load_into(template, state_dict, mapping, ignore_extras=ignore_extras, drop=_is_fc(prefix), source=source)
+    return load_into(
+        template,
+        state_dict,
+        mapping,
+        ignore_extras=ignore_extras,
+        drop=_is_fc(prefix),
+        source=source,
+    )
 
 
-def _split_groups(state_dict: Mapping[str, np.ndarray], groups: Iterable[str]) -> tuple[dict[str, StateDict], StateDict]:
+def _split_groups(
+    state_dict: Mapping[str, np.ndarray], groups: Iterable[str]
+) -> tuple[dict[str, StateDict], StateDict]:
     """Keys by top-level module name ('DepthEncoder.x' -> group 'DepthEncoder'); rest separately."""
     groups = tuple(groups)
     out: dict[str, StateDict] = {g: {} for g in groups}
@@ -660,8 +747,14 @@ def _convert_net(
     ignore_extras: bool,
     source: str,
 ) -> dict[str, Any]:
-    return load_into(template, group_sd, mapping_for(template, rules), ignore_extras=ignore_extras,
-                     drop=_is_fc(fc_prefix), source=source)
+    return load_into(
+        template,
+        group_sd,
+        mapping_for(template, rules),
+        ignore_extras=ignore_extras,
+        drop=_is_fc(fc_prefix),
+        source=source,
+    )
 
 
 def featdepth_checkpoint_to_flax(
@@ -685,14 +778,29 @@ def featdepth_checkpoint_to_flax(
       'feature': full FeatureNet variables (mono_fm_joint).
     depth_num_layers / pose_num_layers: None = from the checkpoint; a different value is an error.
     """
-    groups, rest = _split_groups(state_dict, ("DepthEncoder", "DepthDecoder", "PoseEncoder", "PoseDecoder",
-                                              "extractor", "Encoder", "Decoder"))
+    groups, rest = _split_groups(
+        state_dict,
+        (
+            "DepthEncoder",
+            "DepthDecoder",
+            "PoseEncoder",
+            "PoseDecoder",
+            "extractor",
+            "Encoder",
+            "Decoder",
+        ),
+    )
     if "DepthEncoder" not in groups or "DepthDecoder" not in groups:
         heads = sorted({k.split(".", 1)[0] for k in state_dict})
-        hint = (" It looks like an auto-encoder checkpoint: use autoencoder_checkpoint_to_flax (--kind=autoencoder)."
-                if {"Encoder", "Decoder"} <= set(heads) else "")
-        raise ConversionError(f"{source}: not a FeatDepth training checkpoint: expected DepthEncoder.* and "
-                              f"DepthDecoder.* keys, found top-level modules {heads}.{hint}")
+        hint = (
+            " It looks like an auto-encoder checkpoint: use autoencoder_checkpoint_to_flax (--kind=autoencoder)."
+            if {"Encoder", "Decoder"} <= set(heads)
+            else ""
+        )
+        raise ConversionError(
+            f"{source}: not a FeatDepth training checkpoint: expected DepthEncoder.* and "
+            f"DepthDecoder.* keys, found top-level modules {heads}.{hint}"
+        )
     if rest:
         extras = sorted(rest)
         msg = f"{source}: {len(extras)} tensors outside the known FeatDepth modules: {', '.join(extras[:8])}"
@@ -705,13 +813,20 @@ def featdepth_checkpoint_to_flax(
     depth = _check_layout(layout, depth_num_layers, (3,), "DepthEncoder", source)
     decoder = _decoder_kind(groups["DepthDecoder"], "DepthDecoder.")
     if decoder is None:
-        raise ConversionError(f"{source}: DepthDecoder is neither FeatDepth's (DepthDecoder.reduce4.conv.weight) "
-                              "nor Monodepth2's (DepthDecoder.decoder.0.conv.conv.weight)")
-    dec_rule = featdepth_decoder_module_name if decoder == "featdepth" else monodepth2_decoder_module_name
+        raise ConversionError(
+            f"{source}: DepthDecoder is neither FeatDepth's (DepthDecoder.reduce4.conv.weight) "
+            "nor Monodepth2's (DepthDecoder.decoder.0.conv.conv.weight)"
+        )
+    dec_rule = (
+        featdepth_decoder_module_name if decoder == "featdepth" else monodepth2_decoder_module_name
+    )
     out["depth"] = _convert_net(
-        {**groups["DepthEncoder"], **groups["DepthDecoder"]}, depth_template(depth, decoder),
+        {**groups["DepthEncoder"], **groups["DepthDecoder"]},
+        depth_template(depth, decoder),
         {"encoder": (enc_prefix, resnet_module_name), "decoder": ("DepthDecoder.", dec_rule)},
-        fc_prefix=enc_prefix, ignore_extras=ignore_extras, source=f"{source} [depth]",
+        fc_prefix=enc_prefix,
+        ignore_extras=ignore_extras,
+        source=f"{source} [depth]",
     )
     log.info("%s: depth net ResNet-%d + %s decoder", source, depth, decoder)
 
@@ -719,13 +834,21 @@ def featdepth_checkpoint_to_flax(
         pose_sd = {**groups.get("PoseEncoder", {}), **groups.get("PoseDecoder", {})}
         pose_prefix, layout = _find_resnet(pose_sd, "PoseEncoder", source)
         if layout.in_channels % 3:
-            raise ConversionError(f"{source}: PoseEncoder conv1 takes {layout.in_channels} channels, not a multiple of 3")
+            raise ConversionError(
+                f"{source}: PoseEncoder conv1 takes {layout.in_channels} channels, not a multiple of 3"
+            )
         n_images = layout.in_channels // 3
         pose_depth = _check_layout(layout, pose_num_layers, (3 * n_images,), "PoseEncoder", source)
         out["pose"] = _convert_net(
-            pose_sd, pose_template(pose_depth, n_images),
-            {"encoder": (pose_prefix, resnet_module_name), "decoder": ("PoseDecoder.", pose_decoder_module_name)},
-            fc_prefix=pose_prefix, ignore_extras=ignore_extras, source=f"{source} [pose]",
+            pose_sd,
+            pose_template(pose_depth, n_images),
+            {
+                "encoder": (pose_prefix, resnet_module_name),
+                "decoder": ("PoseDecoder.", pose_decoder_module_name),
+            },
+            fc_prefix=pose_prefix,
+            ignore_extras=ignore_extras,
+            source=f"{source} [pose]",
         )
         log.info("%s: pose net ResNet-%d on %d images", source, pose_depth, n_images)
 
@@ -734,13 +857,20 @@ def featdepth_checkpoint_to_flax(
         ex_depth = _check_layout(layout, None, (3,), "extractor", source)
         template = feature_template(ex_depth)
         template = {c: {"encoder": v["encoder"]} for c, v in template.items() if "encoder" in v}
-        out["extractor"] = _convert_net(groups["extractor"], template, {"encoder": (ex_prefix, resnet_module_name)},
-                                        fc_prefix=ex_prefix, ignore_extras=ignore_extras,
-                                        source=f"{source} [extractor]")
+        out["extractor"] = _convert_net(
+            groups["extractor"],
+            template,
+            {"encoder": (ex_prefix, resnet_module_name)},
+            fc_prefix=ex_prefix,
+            ignore_extras=ignore_extras,
+            source=f"{source} [extractor]",
+        )
     if "Encoder" in groups or "Decoder" in groups:
         out["feature"] = autoencoder_checkpoint_to_flax(
-            {**groups.get("Encoder", {}), **groups.get("Decoder", {})}, ignore_extras=ignore_extras,
-            source=f"{source} [feature]")
+            {**groups.get("Encoder", {}), **groups.get("Decoder", {})},
+            ignore_extras=ignore_extras,
+            source=f"{source} [feature]",
+        )
     return out
 
 
@@ -755,21 +885,34 @@ def autoencoder_checkpoint_to_flax(
     groups, rest = _split_groups(state_dict, ("Encoder", "Decoder"))
     if "Encoder" not in groups or "Decoder" not in groups:
         heads = sorted({k.split(".", 1)[0] for k in state_dict})
-        hint = (" It looks like a FeatDepth training checkpoint: use featdepth_checkpoint_to_flax (--kind=featdepth)."
-                if "DepthEncoder" in heads else "")
-        raise ConversionError(f"{source}: not an auto-encoder checkpoint: expected Encoder.* and Decoder.* keys, "
-                              f"found top-level modules {heads}.{hint}")
+        hint = (
+            " It looks like a FeatDepth training checkpoint: use featdepth_checkpoint_to_flax (--kind=featdepth)."
+            if "DepthEncoder" in heads
+            else ""
+        )
+        raise ConversionError(
+            f"{source}: not an auto-encoder checkpoint: expected Encoder.* and Decoder.* keys, "
+            f"found top-level modules {heads}.{hint}"
+        )
     if rest:
-        msg = f"{source}: {len(rest)} tensors outside Encoder/Decoder: {', '.join(sorted(rest)[:8])}"
+        msg = (
+            f"{source}: {len(rest)} tensors outside Encoder/Decoder: {', '.join(sorted(rest)[:8])}"
+        )
         if not ignore_extras:
             raise ConversionError(msg + " (pass ignore_extras=True / --ignore_extras to skip them)")
         log.warning("%s (ignored)", msg)
     enc_prefix, layout = _find_resnet(groups["Encoder"], "Encoder", source)
     depth = _check_layout(layout, num_layers, (3,), "Encoder", source)
     return _convert_net(
-        {**groups["Encoder"], **groups["Decoder"]}, feature_template(depth),
-        {"encoder": (enc_prefix, resnet_module_name), "decoder": ("Decoder.", autoencoder_decoder_module_name)},
-        fc_prefix=enc_prefix, ignore_extras=ignore_extras, source=source,
+        {**groups["Encoder"], **groups["Decoder"]},
+        feature_template(depth),
+        {
+            "encoder": (enc_prefix, resnet_module_name),
+            "decoder": ("Decoder.", autoencoder_decoder_module_name),
+        },
+        fc_prefix=enc_prefix,
+        ignore_extras=ignore_extras,
+        source=source,
     )
 
 
@@ -791,10 +934,13 @@ def monodepth2_depth_to_flax(
     merged = {f"DepthEncoder.{k}": v for k, v in encoder_state_dict.items()}
     merged.update({f"DepthDecoder.{k}": v for k, v in decoder_state_dict.items()})
     if _decoder_kind(merged, "DepthDecoder.") != "monodepth2":
-        raise ConversionError(f"{source}: the decoder file has no Monodepth2 depth decoder "
-                              "(expected the key decoder.0.conv.conv.weight)")
-    return featdepth_checkpoint_to_flax(merged, depth_num_layers=num_layers, ignore_extras=ignore_extras,
-                                        source=source)["depth"]
+        raise ConversionError(
+            f"{source}: the decoder file has no Monodepth2 depth decoder "
+            "(expected the key decoder.0.conv.conv.weight)"
+        )
+    return featdepth_checkpoint_to_flax(
+        merged, depth_num_layers=num_layers, ignore_extras=ignore_extras, source=source
+    )["depth"]
 
 
 KINDS = ("auto", "torchvision", "featdepth", "autoencoder", "monodepth2")
@@ -809,9 +955,11 @@ def detect_kind(state_dict: Mapping[str, Any], source: str = "<state dict>") -> 
         return "autoencoder"
     if _encoder_prefix(state_dict, "") is not None:
         return "torchvision"
-    raise ConversionError(f"{source}: cannot tell what this checkpoint is (top-level modules {sorted(heads)[:10]}); "
-                          "expected a FeatDepth training checkpoint (DepthEncoder.*), an auto-encoder one "
-                          "(Encoder.*, Decoder.*) or a torchvision ResNet (conv1.weight, layer1.0...)")
+    raise ConversionError(
+        f"{source}: cannot tell what this checkpoint is (top-level modules {sorted(heads)[:10]}); "
+        "expected a FeatDepth training checkpoint (DepthEncoder.*), an auto-encoder one "
+        "(Encoder.*, Decoder.*) or a torchvision ResNet (conv1.weight, layer1.0...)"
+    )
 
 
 def convert_state_dict(
@@ -830,29 +978,49 @@ def convert_state_dict(
     if kind == "auto":
         kind = detect_kind(state_dict, source)
     if kind == "featdepth":
-        return kind, featdepth_checkpoint_to_flax(state_dict, depth_num_layers=num_layers,
-                                                  pose_num_layers=pose_num_layers, ignore_extras=ignore_extras,
-                                                  source=source)
+        return kind, featdepth_checkpoint_to_flax(
+            state_dict,
+            depth_num_layers=num_layers,
+            pose_num_layers=pose_num_layers,
+            ignore_extras=ignore_extras,
+            source=source,
+        )
     if kind == "monodepth2":
-        raise ConversionError("kind 'monodepth2' takes two files: use monodepth2_depth_to_flax(encoder_sd, decoder_sd) "
-                              "or the CLI with --depth_decoder=depth.pth")
+        raise ConversionError(
+            "kind 'monodepth2' takes two files: use monodepth2_depth_to_flax(encoder_sd, decoder_sd) "
+            "or the CLI with --depth_decoder=depth.pth"
+        )
     if kind == "autoencoder":
-        return kind, autoencoder_checkpoint_to_flax(state_dict, num_layers=num_layers, ignore_extras=ignore_extras,
-                                                    source=source)
-    return kind, torchvision_resnet_to_flax(state_dict, num_layers=num_layers, num_input_images=num_input_images,
-                                            ignore_extras=ignore_extras, source=source)
+        return kind, autoencoder_checkpoint_to_flax(
+            state_dict, num_layers=num_layers, ignore_extras=ignore_extras, source=source
+        )
+    return kind, torchvision_resnet_to_flax(
+        state_dict,
+        num_layers=num_layers,
+        num_input_images=num_input_images,
+        ignore_extras=ignore_extras,
+        source=source,
+    )
 
 
 # ================================================================================================
 # Converted files
 # ================================================================================================
 
-def save_variables(path: str | pathlib.Path, variables: Mapping[str, Any], *, meta: Mapping[str, Any] | None = None) -> None:
+
+def save_variables(
+    path: str | pathlib.Path, variables: Mapping[str, Any], *, meta: Mapping[str, Any] | None = None
+) -> None:
     """Writes variables (nested dicts of arrays) as a flax msgpack file with a small header."""
     from flax import serialization
 
     tree = _numpy_tree(variables)
-    payload = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "meta": dict(meta or {}), "variables": tree}
+    payload = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "meta": dict(meta or {}),
+        "variables": tree,
+    }
     pathlib.Path(path).write_bytes(serialization.msgpack_serialize(payload))
 
 
@@ -863,10 +1031,14 @@ def load_variables(path: str | pathlib.Path, *, with_meta: bool = False):
     path = pathlib.Path(path)
     payload = serialization.msgpack_restore(path.read_bytes())
     if not isinstance(payload, dict) or payload.get("format") != FORMAT_NAME:
-        raise ConversionError(f"{path}: not a {FORMAT_NAME} file (write it with "
-                              "`python -m fmdepth_jax.weights.convert IN OUT`)")
+        raise ConversionError(
+            f"{path}: not a {FORMAT_NAME} file (write it with "
+            "`python -m fmdepth_jax.weights.convert IN OUT`)"
+        )
     if payload.get("version") != FORMAT_VERSION:
-        raise ConversionError(f"{path}: format version {payload.get('version')}, this code reads {FORMAT_VERSION}")
+        raise ConversionError(
+            f"{path}: format version {payload.get('version')}, this code reads {FORMAT_VERSION}"
+        )
     variables = payload["variables"]
     return (variables, payload.get("meta", {})) if with_meta else variables
 
@@ -880,10 +1052,14 @@ def _numpy_tree(tree: Any) -> Any:
 
 def summarize(variables: Mapping[str, Any]) -> dict[str, dict[str, int]]:
     """Per network (or for one variables tree): tensor and scalar counts per collection."""
+
     def counts(tree):
         flat = _flatten(tree)
-        return {"tensors": len(flat), "params": int(sum(np.size(v) for p, v in flat.items() if p[0] == "params")),
-                "batch_stats": int(sum(np.size(v) for p, v in flat.items() if p[0] == "batch_stats"))}
+        return {
+            "tensors": len(flat),
+            "params": int(sum(np.size(v) for p, v in flat.items() if p[0] == "params")),
+            "batch_stats": int(sum(np.size(v) for p, v in flat.items() if p[0] == "batch_stats")),
+        }
 
     if "params" in variables:
         return {"variables": counts(variables)}
@@ -894,38 +1070,70 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m fmdepth_jax.weights.convert",
         description="Convert a PyTorch checkpoint (.pth/.pt via torch, .safetensors/.npz without) into a flax "
-                    "msgpack variables file (read it with fmdepth_jax.weights.convert.load_variables).",
+        "msgpack variables file (read it with fmdepth_jax.weights.convert.load_variables).",
     )
     parser.add_argument("input", type=pathlib.Path)
     parser.add_argument("output", type=pathlib.Path)
-    parser.add_argument("--kind", choices=KINDS, default="auto",
-                        help="torchvision: a ResNet -> encoder variables; featdepth: training checkpoint -> "
-                             "depth/pose(/extractor/feature); autoencoder: -> FeatureNet; monodepth2: "
-                             "encoder.pth (+ --depth_decoder=depth.pth) -> DepthNet(decoder='monodepth2')")
-    parser.add_argument("--num_layers", type=int, default=None,
-                        help="expected ResNet depth (depth net / auto-encoder / torchvision); default: from the file")
-    parser.add_argument("--pose_num_layers", type=int, default=None, help="expected pose ResNet depth")
-    parser.add_argument("--num_input_images", type=int, default=1,
-                        help="torchvision kind: images stacked along channels (2 for a pose encoder)")
-    parser.add_argument("--depth_decoder", type=pathlib.Path, default=None,
-                        help="monodepth2 kind: the depth.pth that goes with INPUT = encoder.pth")
-    parser.add_argument("--ignore_extras", action="store_true", help="log and skip unexpected tensors")
+    parser.add_argument(
+        "--kind",
+        choices=KINDS,
+        default="auto",
+        help="torchvision: a ResNet -> encoder variables; featdepth: training checkpoint -> "
+        "depth/pose(/extractor/feature); autoencoder: -> FeatureNet; monodepth2: "
+        "encoder.pth (+ --depth_decoder=depth.pth) -> DepthNet(decoder='monodepth2')",
+    )
+    parser.add_argument(
+        "--num_layers",
+        type=int,
+        default=None,
+        help="expected ResNet depth (depth net / auto-encoder / torchvision); default: from the file",
+    )
+    parser.add_argument(
+        "--pose_num_layers", type=int, default=None, help="expected pose ResNet depth"
+    )
+    parser.add_argument(
+        "--num_input_images",
+        type=int,
+        default=1,
+        help="torchvision kind: images stacked along channels (2 for a pose encoder)",
+    )
+    parser.add_argument(
+        "--depth_decoder",
+        type=pathlib.Path,
+        default=None,
+        help="monodepth2 kind: the depth.pth that goes with INPUT = encoder.pth",
+    )
+    parser.add_argument(
+        "--ignore_extras", action="store_true", help="log and skip unexpected tensors"
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     try:
         state_dict = read_state_dict(args.input)
         if args.depth_decoder is not None or args.kind == "monodepth2":
             if args.kind not in ("auto", "monodepth2") or args.depth_decoder is None:
-                raise ConversionError("--depth_decoder=depth.pth together with --kind=monodepth2 (or auto) "
-                                      "converts a Monodepth2 encoder.pth + depth.pth pair")
+                raise ConversionError(
+                    "--depth_decoder=depth.pth together with --kind=monodepth2 (or auto) "
+                    "converts a Monodepth2 encoder.pth + depth.pth pair"
+                )
             kind = "monodepth2"
             variables = monodepth2_depth_to_flax(
-                state_dict, read_state_dict(args.depth_decoder), num_layers=args.num_layers,
-                ignore_extras=args.ignore_extras, source=f"{args.input} + {args.depth_decoder}")
+                state_dict,
+                read_state_dict(args.depth_decoder),
+                num_layers=args.num_layers,
+                ignore_extras=args.ignore_extras,
+                source=f"{args.input} + {args.depth_decoder}",
+            )
         else:
             kind, variables = convert_state_dict(
-                state_dict, kind=args.kind, num_layers=args.num_layers, pose_num_layers=args.pose_num_layers,
-                num_input_images=args.num_input_images, ignore_extras=args.ignore_extras, source=str(args.input))
+                state_dict,
+                kind=args.kind,
+                num_layers=args.num_layers,
+                pose_num_layers=args.pose_num_layers,
+                num_input_images=args.num_input_images,
+                ignore_extras=args.ignore_extras,
+                source=str(args.input),
+            )
     except ConversionError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -933,7 +1141,9 @@ def main(argv: list[str] | None = None) -> int:
     save_variables(args.output, variables, meta=meta)
     print(f"{args.input} ({len(state_dict)} tensors, kind={kind}) -> {args.output}")
     for name, c in summarize(variables).items():
-        print(f"  {name}: {c['tensors']} tensors, {c['params']:,} params, {c['batch_stats']:,} batch-stat values")
+        print(
+            f"  {name}: {c['tensors']} tensors, {c['params']:,} params, {c['batch_stats']:,} batch-stat values"
+        )
     return 0
 
 

@@ -1,13 +1,12 @@
 """Saves step 1 of a large state, then starts saving step 2 and waits to be killed.
 
-    python save_then_hang.py CHECKPOINT_DIR
+python save_then_hang.py CHECKPOINT_DIR
 """
 
 import sys
 import time
 
 import jax.numpy as jnp
-import numpy as np
 
 from fmdepth_jax.train import checkpointing
 

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -70,8 +70,9 @@ def xla_convolutions():
         _use_fast_paths = previous
 
 
-def _pads(padding, window: Sequence[int], x_hw: Sequence[int], strides: Sequence[int]
-          ) -> tuple[tuple[int, int], ...]:
+def _pads(
+    padding, window: Sequence[int], x_hw: Sequence[int], strides: Sequence[int]
+) -> tuple[tuple[int, int], ...]:
     if isinstance(padding, str):
         return tuple(lax.padtype_to_pads(tuple(x_hw), tuple(window), tuple(strides), padding))
     return tuple((int(lo), int(hi)) for lo, hi in padding)
@@ -81,30 +82,56 @@ def _is_plain_nhwc(x, w, dimension_numbers) -> bool:
     expected = lax.conv_dimension_numbers(x.shape, w.shape, _LAYOUT)
     if dimension_numbers is None:
         return False
-    given = (dimension_numbers if isinstance(dimension_numbers, lax.ConvDimensionNumbers)
-             else lax.conv_dimension_numbers(x.shape, w.shape, dimension_numbers))
+    given = (
+        dimension_numbers
+        if isinstance(dimension_numbers, lax.ConvDimensionNumbers)
+        else lax.conv_dimension_numbers(x.shape, w.shape, dimension_numbers)
+    )
     return tuple(given) == tuple(expected)
 
 
-def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
-                         dimension_numbers=None, feature_group_count: int = 1,
-                         batch_group_count: int = 1, precision=None, preferred_element_type=None):
+def conv_general_dilated(
+    lhs,
+    rhs,
+    window_strides,
+    padding,
+    lhs_dilation=None,
+    rhs_dilation=None,
+    dimension_numbers=None,
+    feature_group_count: int = 1,
+    batch_group_count: int = 1,
+    precision=None,
+    preferred_element_type=None,
+):
     """``lax.conv_general_dilated`` (same arguments and result), faster on CPU (module docstring).
 
     The fast paths take NHWC inputs [N,H,W,Cin] and HWIO kernels [kh,kw,Cin,Cout] without
     dilation or groups and return [N,Ho,Wo,Cout]; anything else is passed to lax unchanged.
     """
-    plain = (_use_fast_paths and lhs.ndim == 4 and _is_plain_nhwc(lhs, rhs, dimension_numbers)
-             and all(d == 1 for d in (lhs_dilation or (1, 1)))
-             and all(d == 1 for d in (rhs_dilation or (1, 1)))
-             and feature_group_count == 1 and batch_group_count == 1
-             and preferred_element_type is None)
+    plain = (
+        _use_fast_paths
+        and lhs.ndim == 4
+        and _is_plain_nhwc(lhs, rhs, dimension_numbers)
+        and all(d == 1 for d in (lhs_dilation or (1, 1)))
+        and all(d == 1 for d in (rhs_dilation or (1, 1)))
+        and feature_group_count == 1
+        and batch_group_count == 1
+        and preferred_element_type is None
+    )
     if not plain:
-        return lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
-                                        rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
-                                        feature_group_count=feature_group_count,
-                                        batch_group_count=batch_group_count, precision=precision,
-                                        preferred_element_type=preferred_element_type)
+        return lax.conv_general_dilated(
+            lhs,
+            rhs,
+            window_strides,
+            padding,
+            lhs_dilation=lhs_dilation,
+            rhs_dilation=rhs_dilation,
+            dimension_numbers=dimension_numbers,
+            feature_group_count=feature_group_count,
+            batch_group_count=batch_group_count,
+            precision=precision,
+            preferred_element_type=preferred_element_type,
+        )
     strides = tuple(int(s) for s in window_strides)
     pads = _pads(padding, rhs.shape[:2], lhs.shape[1:3], strides)
     if rhs.shape[:2] == (1, 1):
@@ -117,7 +144,7 @@ def pointwise_conv(x, w, strides: tuple[int, int], pads, precision=None):
     if any(p != (0, 0) for p in pads):
         x = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
     if strides != (1, 1):
-        x = x[:, ::strides[0], ::strides[1]]
+        x = x[:, :: strides[0], :: strides[1]]
     return channel_matmul(x, w[0, 0], precision)
 
 
@@ -142,12 +169,16 @@ def _apply(spec, x, w):
         rows = x.reshape(-1, x.shape[-1])
         out = lax.dot_general(rows, w, (((1,), (0,)), ((), ())), precision=precision)
         return out.reshape(x.shape[:-1] + (w.shape[-1],))
-    return lax.conv_general_dilated(x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision)
+    return lax.conv_general_dilated(
+        x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision
+    )
 
 
 def _per_sample(op, axis_size: int, in_batched: Sequence[bool], *args):
     """custom_vmap rule body: op applied per sample, unrolled on CPU, XLA's batching elsewhere."""
-    args = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)]
+    args = [
+        a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(args, in_batched)
+    ]
 
     def unrolled(*batched):
         return jnp.stack([op(*(a[i] for a in batched)) for i in range(axis_size)])

@@ -43,8 +43,12 @@ def channel_sum(x: jax.Array, groups: int = 32) -> jax.Array:
         groups //= 2
     wide = x.reshape(rows // groups, groups * c)
     ones = jnp.ones((1, wide.shape[0]), x.dtype)
-    partial = lax.dot_general(ones, wide, (((1,), (0,)), ((), ())),
-                              preferred_element_type=jnp.promote_types(x.dtype, jnp.float32))[0]
+    partial = lax.dot_general(
+        ones,
+        wide,
+        (((1,), (0,)), ((), ())),
+        preferred_element_type=jnp.promote_types(x.dtype, jnp.float32),
+    )[0]
     return partial.reshape(groups, c).sum(0)
 
 
@@ -67,8 +71,12 @@ def _normalize_bwd(residuals, g):
     x, mean, a, bias = residuals
     g_sum = channel_sum(g)
     da = channel_sum(g * (x - mean.astype(x.dtype)))
-    return ((g * a.astype(g.dtype)).astype(x.dtype), (-a * g_sum).astype(mean.dtype),
-            da.astype(a.dtype), g_sum.astype(bias.dtype))
+    return (
+        (g * a.astype(g.dtype)).astype(x.dtype),
+        (-a * g_sum).astype(mean.dtype),
+        da.astype(a.dtype),
+        g_sum.astype(bias.dtype),
+    )
 
 
 normalize.defvjp(_normalize_fwd, _normalize_bwd)
@@ -105,8 +113,12 @@ class BatchNorm(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, use_running_average: bool = False) -> jax.Array:
         features = x.shape[-1]
-        ra_mean = self.variable("batch_stats", "mean", lambda s: jnp.zeros(s, jnp.float32), (features,))
-        ra_var = self.variable("batch_stats", "var", lambda s: jnp.ones(s, jnp.float32), (features,))
+        ra_mean = self.variable(
+            "batch_stats", "mean", lambda s: jnp.zeros(s, jnp.float32), (features,)
+        )
+        ra_var = self.variable(
+            "batch_stats", "var", lambda s: jnp.ones(s, jnp.float32), (features,)
+        )
         scale = self.param("scale", nn.initializers.ones, (features,), self.param_dtype)
         bias = self.param("bias", nn.initializers.zeros, (features,), self.param_dtype)
         if use_running_average:

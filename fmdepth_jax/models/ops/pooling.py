@@ -46,8 +46,10 @@ def _candidates(x: jax.Array, axis: int, window: int, stride: int, padding: int)
     """The ``window`` strided views of the padded map whose elementwise max is the 1-D pool."""
     xp = _padded(x, axis, padding)
     n_out = _output_size(x.shape[axis], window, stride, padding)
-    return [lax.slice_in_dim(xp, i, i + (n_out - 1) * stride + 1, stride=stride, axis=axis)
-            for i in range(window)]
+    return [
+        lax.slice_in_dim(xp, i, i + (n_out - 1) * stride + 1, stride=stride, axis=axis)
+        for i in range(window)
+    ]
 
 
 def _max_and_argmax(x, axis, window, stride, padding):
@@ -107,13 +109,17 @@ def max_pool(x: jax.Array, window: int, stride: int, padding: int) -> jax.Array:
     if x.ndim != 4:
         raise ValueError(f"max_pool expects an NHWC map [B,H,W,C], got shape {tuple(x.shape)}")
     if not (window >= 1 and stride >= 1 and 0 <= padding <= window // 2):
-        raise ValueError(f"max_pool: window={window}, stride={stride}, padding={padding}; need window >= 1, "
-                         f"stride >= 1 and 0 <= padding <= window // 2")
+        raise ValueError(
+            f"max_pool: window={window}, stride={stride}, padding={padding}; need window >= 1, "
+            f"stride >= 1 and 0 <= padding <= window // 2"
+        )
     if window > 127:
         raise ValueError(f"max_pool: window={window} exceeds the int8 argmax offsets (at most 127)")
     if min(x.shape[1:3]) + 2 * padding < window:
-        raise ValueError(f"max_pool: a {window}x{window} window does not fit the map {tuple(x.shape)} "
-                         f"padded by {padding}")
+        raise ValueError(
+            f"max_pool: a {window}x{window} window does not fit the map {tuple(x.shape)} "
+            f"padded by {padding}"
+        )
     if not conv.fast_paths_enabled():
         pads = ((padding, padding), (padding, padding))
         return nn.max_pool(x, (window, window), strides=(stride, stride), padding=pads)

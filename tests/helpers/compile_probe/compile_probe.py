@@ -158,11 +158,15 @@ def write_totals_at_exit() -> None:
     """For a process a test started: its totals, tagged with that test, when it exits."""
 
     def write():
-        if "_pytest" in sys.modules:  # a pytest process: tests/conftest.py writes its lines per test
+        if (
+            "_pytest" in sys.modules
+        ):  # a pytest process: tests/conftest.py writes its lines per test
             return
         totals = snapshot()
         if totals:
-            write_line(f"child-{os.getpid()}.jsonl", {"test": os.environ.get(TEST_ENV, ""),
-                                                      "argv": sys.argv[:2], **totals})
+            write_line(
+                f"child-{os.getpid()}.jsonl",
+                {"test": os.environ.get(TEST_ENV, ""), "argv": sys.argv[:2], **totals},
+            )
 
     atexit.register(write)
