@@ -164,6 +164,9 @@ def base_config() -> ml_collections.ConfigDict:
     e.refine_mode = "sample"
     e.refine_epochs = 20
     # Odometry (SPEC §6): KITTI sequence names ("09", "10") or synthetic drive numbers ("0").
+    # KITTI raw: PoseNet's 5-frame ATE on the test split's window of each drive against its OXTS
+    # trajectory, beside a constant-velocity baseline (evaluation.drive_poses).
+    e.drive_poses = False
     e.odometry_sequences = ()
     e.odometry_root = ""  # folder with sequences/NN/ (or NN/) image folders; default data.root
     e.odometry_poses = ""  # folder with the devkit's NN.txt poses; default <root>/poses

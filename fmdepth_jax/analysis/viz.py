@@ -15,12 +15,18 @@ import numpy as np
 
 
 def colorize_disparity(
-    disp: np.ndarray, *, vmax_percentile: float = 95.0, cmap: str = "magma"
+    disp: np.ndarray,
+    *,
+    vmax_percentile: float = 95.0,
+    cmap: str = "magma",
+    vmin: float | None = None,
+    vmax: float | None = None,
 ) -> np.ndarray:
     """Colour-maps a disparity map [H,W] to RGB float [H,W,3] in [0,1] (magma, as the field does).
 
-    Normalised to the ``vmax_percentile`` percentile of the map so that a few near pixels do not
-    wash out the rest; zeros (no data) stay dark.
+    Normalised to [vmin, vmax] when given (several maps on one scale), else from the map's smallest
+    positive value to its ``vmax_percentile`` percentile, so that a few near pixels do not wash out
+    the rest; zeros (no data) stay dark.
     """
     from matplotlib import colormaps
 
@@ -28,11 +34,31 @@ def colorize_disparity(
     if disp.ndim != 2:
         raise ValueError(f"colorize_disparity expects a [H,W] map, got shape {disp.shape}")
     finite = disp[np.isfinite(disp) & (disp > 0)]
-    vmax = float(np.percentile(finite, vmax_percentile)) if finite.size else 1.0
-    vmin = float(finite.min()) if finite.size else 0.0
+    if vmax is None:
+        vmax = float(np.percentile(finite, vmax_percentile)) if finite.size else 1.0
+    if vmin is None:
+        vmin = float(finite.min()) if finite.size else 0.0
     scaled = np.clip((disp - vmin) / max(vmax - vmin, 1e-12), 0.0, 1.0)
     scaled = np.where(np.isfinite(disp), scaled, 0.0)
     return colormaps[cmap](scaled)[..., :3].astype(np.float32)
+
+
+def splat_points(values: np.ndarray, shape: tuple[int, int], radius: int = 1) -> np.ndarray:
+    """Sparse map [H,W] (0 = no data) onto a grid of ``shape`` (h, w): each value lands on the pixel
+    its position maps to, the largest winning (the nearest point, for disparity), then grown by
+    ``radius`` pixels so that points stay visible. -> [h,w] float32, 0 where no point fell."""
+    import cv2
+
+    values = np.asarray(values, np.float32)
+    height, width = values.shape
+    v, u = np.nonzero(values > 0)
+    out = np.zeros(shape, np.float32)
+    rows = np.minimum((v * shape[0]) // height, shape[0] - 1)
+    cols = np.minimum((u * shape[1]) // width, shape[1] - 1)
+    np.maximum.at(out, (rows, cols), values[v, u])
+    if radius > 0:
+        out = cv2.dilate(out, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

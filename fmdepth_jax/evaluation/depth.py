@@ -296,12 +296,38 @@ def format_depth_table(
     return "\n".join(lines)
 
 
+def row_prior(
+    gts: np.ndarray | Sequence[np.ndarray], *, min_depth: float = 1e-3, max_depth: float = 80.0
+) -> np.ndarray:
+    """Each image row's median ground-truth depth over all the given frames, as a map [H,W].
+
+    gts: [N,H,W] metres, invalid outside (min_depth, max_depth). A row without any valid depth
+    takes the nearest row that has some. Scored on the same frames it is an optimistic baseline: it
+    knows the road's layout (near at the bottom, far towards the horizon) of those very frames.
+    """
+    gts = np.stack([np.asarray(g, np.float64) for g in gts])
+    if gts.ndim != 3:
+        raise ValueError(f"row_prior needs ground truth [N,H,W], got shape {gts.shape}")
+    valid = (gts > min_depth) & (gts < max_depth)
+    rows = np.full(gts.shape[1], np.nan)
+    for r in range(gts.shape[1]):
+        values = gts[:, r][valid[:, r]]
+        if values.size:
+            rows[r] = np.median(values)
+    have = np.flatnonzero(~np.isnan(rows))
+    if not have.size:
+        raise ValueError("row_prior: no valid ground-truth depth in any frame")
+    nearest = have[np.abs(np.arange(rows.size)[:, None] - have[None, :]).argmin(axis=1)]
+    return np.repeat(rows[nearest][:, None], gts.shape[2], axis=1).astype(np.float32)
+
+
 def comparison_sentence(
     results_by_setting: Mapping[str, Mapping[str, float]],
     model: str = "model (median scaling)",
     baselines: Sequence[tuple[str, str]] = (
         ("constant depth (median scaling)", "the constant map"),
         ("layout prior (median scaling)", "the layout prior"),
+        ("row prior (median scaling)", "the row prior"),
     ),
     textureless: tuple[str, str] = (
         "model, textureless pixels",

@@ -509,6 +509,13 @@ def _evaluate_depth(
                 settings["layout prior, textureless pixels"] = prior_results["median_textureless"]
         except ValueError:
             pass
+        if config.data.name == "kitti_raw":
+            # Lidar frames have no dense layout to learn from the training split; the row prior
+            # takes each row's median over the scored frames themselves (an optimistic baseline).
+            rows = np.repeat(
+                depth_eval.row_prior(gts, max_depth=MAX_EVAL_DEPTH)[None], len(gts), axis=0
+            )
+            settings["row prior (median scaling)"] = depth_results(gts, rows, crop=crop)["median"]
     table = depth_eval.format_depth_table(settings)
     truth = test["ground_truth"]
     files = ", ".join(f"{kind}: {count}" for kind, count in truth["files"].items())
@@ -525,13 +532,34 @@ def _evaluate_depth(
     if (workdir / "tensorboard").is_dir():
         where += f"; training curves: tensorboard --logdir {workdir / 'tensorboard'}"
     print(where + ".", flush=True)
+    drive_poses = {}
+    if config.eval.get("drive_poses", False) and nets.temporal_ids:
+        drive_poses = _evaluate_drive_poses(config, nets, params, batch_stats)
     return {
         "depth": settings,
         "num_test_images": int(len(gts)),
         "ground_truth": truth,
+        **({"drive_poses": drive_poses} if drive_poses else {}),
         **({"refinement": refinement} if refinement else {}),
         "num_unreadable_skipped": int(test["num_unreadable"]),
     }
+
+
+def _evaluate_drive_poses(config, nets, params, batch_stats) -> dict:
+    """PoseNet's 5-frame ATE over the test split's window of each KITTI raw drive (printed)."""
+    from fmdepth_jax.data import make_source
+    from fmdepth_jax.evaluation import drive_poses
+
+    results = drive_poses.evaluate_drive_poses(
+        config, nets, params, batch_stats, make_source(config.data, "test")
+    )
+    print(
+        f"\nPose on the scored window ({drive_poses.SNIPPET_LENGTH}-frame snippets, each aligned at its "
+        f"start and scaled by least squares; ground truth: OXTS)\n"
+        + drive_poses.format_drive_pose_table(results),
+        flush=True,
+    )
+    return results
 
 
 def _write_pictures(
@@ -542,7 +570,8 @@ def _write_pictures(
     count: int = 4,
 ) -> None:
     """A few rows of image | predicted disparity | ground-truth disparity (when ``gts``) as
-    ``depth_examples.png``."""
+    ``depth_examples.png``. With ground truth, the prediction is median-scaled to it and both share
+    one colour scale; sparse ground truth (lidar) is drawn as dilated points."""
     if jax.process_index() != 0:
         return
     import cv2
@@ -551,16 +580,30 @@ def _write_pictures(
 
     rows = []
     for i in range(min(count, len(images))):
-        pred = _resize_depth(preds[i], gts[i].shape) if gts is not None else preds[i]
         h, w = images[i].shape[:2]
-        cells = [images[i], viz.colorize_disparity(1.0 / pred)]
-        if gts is not None:
-            cells.append(
-                viz.colorize_disparity(np.where(gts[i] > 0, 1.0 / np.maximum(gts[i], 1e-3), 0.0))
-            )
+        zoom = max(1, 640 // w)  # small model inputs are drawn larger so that lidar points show
+        size = (w * zoom, h * zoom)
+        image = cv2.resize(np.asarray(images[i], np.float32), size, interpolation=cv2.INTER_LINEAR)
+        if gts is None:
+            disp = cv2.resize(1.0 / preds[i], size, interpolation=cv2.INTER_LINEAR)
+            rows.append(np.concatenate([image, viz.colorize_disparity(disp)], axis=1))
+            continue
+        gt = gts[i]
+        valid = (gt > 1e-3) & (gt < MAX_EVAL_DEPTH)
+        pred = _resize_depth(preds[i], gt.shape)
+        if valid.any():
+            pred = pred * np.median(gt[valid]) / np.median(pred[valid])
+        gt_disp = np.where(valid, 1.0 / np.maximum(gt, 1e-3), 0.0)
+        low, high = np.percentile(gt_disp[valid], [1, 99]) if valid.any() else (None, None)
+        pred_disp = cv2.resize((1.0 / pred).astype(np.float32), size, interpolation=cv2.INTER_AREA)
+        if valid.mean() < 0.3:
+            gt_disp = viz.splat_points(gt_disp, size[::-1], radius=zoom)
+        else:
+            gt_disp = cv2.resize(gt_disp.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
         cells = [
-            cv2.resize(np.asarray(c, np.float32), (w, h), interpolation=cv2.INTER_NEAREST)
-            for c in cells
+            image,
+            viz.colorize_disparity(pred_disp, vmin=low, vmax=high),
+            viz.colorize_disparity(gt_disp, vmin=low, vmax=high),
         ]
         rows.append(np.concatenate(cells, axis=1))
     picture = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
