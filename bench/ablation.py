@@ -1,4 +1,4 @@
-"""The paper's ablations (SPEC §7) on the synthetic world: loss terms and FeatureNet losses.
+"""The paper's ablations (docs/method.md §10) on the synthetic world: loss terms and FeatureNet's.
 
 Every setting trains ``configs/synthetic.py`` (MS, FeatureNet joint) with the same budget and the
 same seeds and is evaluated on the same 64 synthetic test images; only the loss switches differ:

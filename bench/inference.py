@@ -1,7 +1,7 @@
 """Benchmark of depth inference, of the deployed artefacts and of the persistent compilation cache;
 prints one JSON line.
 
-Depth prediction as ``predict.py`` and ``evaluate.py`` run it (``training.predict_depth``: DepthNet
+Depth prediction as ``predict.py`` and ``evaluate.py`` run it (``system.predict_depth``: DepthNet
 in inference mode, finest disparity upsampled to the input size, converted to depth), jitted, for
 the paper's ResNet-50 DepthNet at 192x640 and 320x1024 (random weights: speed does not depend on
 them). For each resolution: images/s at the given batch (median of timed calls after a warm-up),

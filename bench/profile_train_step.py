@@ -7,7 +7,7 @@ step, on the thread that runs them) by the instruction it ran, read from the com
 
   conv_forward / conv_input_grad / conv_kernel_grad   convolutions (alone or fused), by role
   matmul                                              dot products (the 1x1 convolutions of
-                                                      ``models.conv`` run as [N*H*W, C] products)
+                                                      ``models.ops.conv`` are [N*H*W, C] products)
                                                       (these four: FLOPs by role, time together)
   sampling                                            gathers and scatters (the bilinear sampler)
   reduce_window, reduce, copy_transpose, elementwise  the rest, by the op a fusion is built around

@@ -1,4 +1,4 @@
-"""Benchmark of online refinement (SPEC §5): vmapped chunks against a per-sample Python loop.
+"""Online refinement (docs/method.md §7): vmapped chunks against a per-sample Python loop.
 
 All forms run the same math (``per_sample.make_refine_step``: K Adam steps of the training objective
 per test sample from the same trained parameters, then a depth prediction) on the same synthetic
@@ -17,7 +17,7 @@ change of machine load hits all forms alike. Prints one JSON line: the median sa
 form over the rounds (compilation excluded and reported separately),
 their ratio to the loop, the largest relative difference of the predicted depths, and settings.
 
-    python bench/per_sample.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4 --rounds 3]
+    python bench/refine.py [--config configs/synthetic.py] [--steps 5 --samples 8 --chunk_size 4 --rounds 3]
 """
 
 from __future__ import annotations
@@ -124,7 +124,7 @@ def split_form(nets, params, stats, samples, *, steps, lr, rng, chunk_size, **st
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/synthetic.py", help="config file[:variant]")
-    parser.add_argument("--steps", type=int, default=5, help="refinement steps K (SPEC: 20)")
+    parser.add_argument("--steps", type=int, default=5, help="refinement steps K (the paper: 20)")
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--chunk_size", type=int, default=4)
     parser.add_argument(

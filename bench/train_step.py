@@ -15,9 +15,10 @@ reports its step time and images/s as ``largest_*``. The memory is the accelerat
 
 ``--conv xla`` is a direct port: the networks traced with plain XLA ops (``lax.conv_general_dilated``,
 ``reduce_window`` max pooling) and compiled with XLA's default options, instead of
-``fmdepth_jax.models.ops.conv`` / ``models.pooling`` and the options of ``fmdepth_jax.runtime.compiler``; the
-baseline of those modules' speed-up. ``--conv both`` compiles both and alternates their steps in one
-process (the figures then carry an ``xla_`` / ``fast_`` prefix); ``--conv all`` adds
+``fmdepth_jax.models.ops.conv`` / ``models.ops.pooling`` and the options of
+``fmdepth_jax.runtime.compiler``; the baseline of those modules' speed-up. ``--conv both``
+compiles both and alternates their steps in one process (the figures then carry an ``xla_`` /
+``fast_`` prefix); ``--conv all`` adds
 ``fast_xla_options`` (the library's ops with XLA's default options), which separates the two effects.
 
 Figures: compile seconds, median step seconds, images/s, compiled FLOPs per step, the FLOP/s that

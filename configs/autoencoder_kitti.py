@@ -1,7 +1,8 @@
-"""FeatureNet (auto-encoder) pre-training on KITTI raw (SPEC §3, §4): 256x800, batch 5 x 8 GPUs,
-30 epochs halved at 10 and 20; L_rec + L_dis + L_cvt.
+"""FeatureNet (auto-encoder) pre-training on KITTI raw (docs/method.md §5, §6): 256x800, batch
+5 x 8 GPUs, 30 epochs halved at 10 and 20; L_rec + L_dis + L_cvt.
 
-Variants (the FeatureNet loss ablation of SPEC §7): :all (default), :rec, :rec_dis, :rec_cvt.
+Variants (the paper's FeatureNet loss ablation, docs/method.md §10): :all (default), :rec,
+:rec_dis, :rec_cvt.
 
     python train.py --config=configs/autoencoder_kitti.py --workdir=runs/autoencoder \\
         --config.data.root=KITTI_RAW --config.data.split_dir=SPLITS/eigen_zhou

@@ -1,11 +1,11 @@
-"""FeatDepth on KITTI raw, the paper's settings (SPEC §4).
+"""FeatDepth on KITTI raw, the paper's settings (docs/method.md §6).
 
 Variants:
   :ms (default)   monocular + stereo, frames (0, -1, 1, 's'), no auto-masking
   :m              monocular only, frames (0, -1, 1), auto-masking
   :odom           trained on KITTI odometry sequences 00-08 (splits/odom) for the odometry table, MS
                   on the greyscale cameras as the authors' cfg_odom_fm.py
-  ablations of SPEC §7 (MS):
+  the paper's ablations (docs/method.md §10, MS):
   :ms_ph_smooth   photometric + first and second order smoothness, no feature-metric term
   :ms_ph_fm       photometric + feature-metric: the paper's row keeps the smoothness, so this is
                   the objective of :ms (the row reads 0.099 as :ms does)

@@ -1,11 +1,11 @@
-"""Camera geometry for view synthesis (SPEC §1): intrinsics, SE(3) poses, projection, sampling, warp.
+"""Camera geometry for view synthesis (docs/method.md §2): intrinsics, poses, projection, warp.
 
 Everything here is a pure ``jnp`` function of arrays: batched, NHWC, float32 by default (the input
 dtype is kept), jit-able and differentiable with respect to every floating-point input. Gradients
 are finite everywhere, including at zero rotation and at depth/z values that make a division
 degenerate.
 
-Conventions (one convention end to end, see SPEC §1):
+Conventions (one convention end to end, docs/method.md §2):
 - pixel coordinates are ``(u, v)`` = (column, row); pixel centres lie at integers, so the image
   covers ``[0, W-1] x [0, H-1]``;
 - ``K`` maps camera points to homogeneous pixels, ``K_inv`` the reverse; intrinsics are upper
@@ -24,6 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+# Defined in the config module (numpy only) because the KITTI and synthetic readers, which do not
+# import jax, use them too; listed here beside the functions that take them.
+from fmdepth_jax.config_base import KITTI_NORMALIZED_K, NOMINAL_STEREO_BASELINE
+
 __all__ = [
     "KITTI_NORMALIZED_K",
     "scale_intrinsics",
@@ -41,15 +45,9 @@ __all__ = [
     "disp_to_depth",
 ]
 
-# Normalised KITTI intrinsics of the reference (row 0 is later multiplied by the width, row 1 by the
-# height). The true 2011_09_26 values are 0.581 / 1.924 / 0.491 / 0.461; these are averages.
-KITTI_NORMALIZED_K = np.array(
-    [[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]], dtype=np.float32
-)
-
 # Added to (the sign of) the homogeneous z before dividing, as the reference adds 1e-7.
 _PROJECTION_EPS = 1e-7
-# Added to the rotation angle when forming the unit axis, exactly as SPEC §1 / the reference.
+# Added to the rotation angle when forming the unit axis, as the authors do (docs/method.md §2.3).
 _AXIS_EPS = 1e-7
 
 
@@ -140,7 +138,7 @@ def _scale_rows(K, row0, row1):
 
 
 def scale_intrinsics(K_norm, height, width):
-    """Pixel intrinsics of an ``height x width`` image from normalised ones (SPEC §1).
+    """Pixel intrinsics of an ``height x width`` image from normalised ones (docs/method.md §2.1).
 
     Args:
       K_norm: ``[...,3,3]`` normalised intrinsics (row 0 divided by W, row 1 by H).
@@ -155,7 +153,7 @@ def scale_intrinsics(K_norm, height, width):
 def half_resolution_intrinsics(K):
     """Intrinsics for the half-resolution feature maps: rows 0 and 1 of ``K [...,3,3]`` halved.
 
-    This is the SPEC §1 rule (the reference's 2021 fix), not the exact pixel-centre rescaling
+    This is the authors' rule (docs/method.md §2.1, §9.4), not the exact pixel-centre rescaling
     ``c' = (c + 0.5) / 2 - 0.5``; the difference is a quarter of a feature pixel.
     """
     return _scale_rows(K, 0.5, 0.5)
@@ -194,7 +192,7 @@ def pixel_grid(height: int, width: int, dtype=jnp.float32):
 
 
 def backproject(depth, K_inv):
-    """Camera points ``D(p) K^-1 [u, v, 1]^T`` of every pixel (SPEC §1).
+    """Camera points ``D(p) K^-1 [u, v, 1]^T`` of every pixel (docs/method.md §2.2).
 
     Args:
       depth: ``[B,H,W]`` depth (camera z) per pixel.
@@ -216,7 +214,7 @@ def backproject(depth, K_inv):
 
 
 def project(points, K, T):
-    """Pixel coordinates of camera points after the rigid motion ``T`` (SPEC §1).
+    """Pixel coordinates of camera points after the rigid motion ``T`` (docs/method.md §2.2).
 
     ``p' = pi(K (R X + t))``. The homogeneous z is pushed away from 0 by ``1e-7`` *with its own
     sign*, so there is never a division by zero and points behind the camera stay recognisable
@@ -266,11 +264,11 @@ def _skew(a):
 
 
 def axis_angle_to_matrix(v):
-    """Rodrigues' formula as SPEC §1: ``theta = |v|``, ``axis = v / (theta + 1e-7)``.
+    """Rodrigues' formula (docs/method.md §2.3): ``theta = |v|``, ``axis = v / (theta + 1e-7)``.
 
     ``R = cos(theta) I + sin(theta) [axis]_x + (1 - cos(theta)) axis axis^T``, the same expression
     as the reference, so R agrees with it to float precision. Gradients are finite at ``v = 0``
-    (the norm is a safe norm; the SPEC function is flat to first order inside |v| << 1e-7).
+    (the norm is a safe norm; the formula is flat to first order inside |v| << 1e-7).
 
     Args:
       v: ``[...,3]`` axis-angle vectors (radians).
@@ -328,7 +326,7 @@ def matrix_to_axis_angle(R):
 
 
 def pose_to_matrix(axis_angle, translation, invert=False):
-    """4x4 rigid transform from the pose net's 6-vector (SPEC §1).
+    """4x4 rigid transform from the pose net's 6-vector (docs/method.md §2.3).
 
     Not inverted: ``X' = R X + t``. Inverted (the source frame precedes the target): the exact
     inverse ``X' = R^T (X - t)``, i.e. ``[[R^T, -R^T t], [0, 1]]``.
@@ -358,8 +356,8 @@ def pose_to_matrix(axis_angle, translation, invert=False):
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def stereo_transform(side_sign, flip_sign, baseline=0.015):
-    """Target -> stereo-partner transform, a pure x-translation (SPEC §1).
+def stereo_transform(side_sign, flip_sign, baseline=NOMINAL_STEREO_BASELINE):
+    """Target -> stereo-partner transform, a pure x-translation (docs/method.md §2.5).
 
     ``T[0,3] = side_sign * flip_sign * baseline``; ``side_sign`` is -1 when the target is the left
     camera (a point X of the left camera is at ``X - b`` in the right one), ``flip_sign`` is -1
@@ -392,7 +390,7 @@ def stereo_transform(side_sign, flip_sign, baseline=0.015):
 
 
 def bilinear_sample(image, pix):
-    """Bilinear sample of ``image`` at pixel coordinates, border clamp (SPEC §1).
+    """Bilinear sample of ``image`` at pixel coordinates, border clamp (docs/method.md §2.2).
 
     Pixel centres are at integers; a coordinate outside ``[0, W-1] x [0, H-1]`` is clamped to the
     border (the value of PyTorch ``grid_sample(align_corners=True, padding_mode="border")``). The
@@ -451,7 +449,9 @@ def bilinear_sample(image, pix):
 
 
 def warp(source, depth, K, T):
-    """Synthesise the target view from ``source`` (SPEC §1): sample at ``pi(T pi^-1(p, D(p)))``.
+    """The target view synthesised from ``source``: sampled at ``pi(T pi^-1(p, D(p)))``.
+
+    The warp of docs/method.md §2.2.
 
     Args:
       source: ``[B,H,W,C]`` source image (or feature map).
@@ -477,7 +477,7 @@ def warp(source, depth, K, T):
 
 
 def disp_to_depth(sigmoid, min_depth=0.1, max_depth=100.0):
-    """Disparity and depth from the decoder's sigmoid output (SPEC §1).
+    """Disparity and depth from the decoder's sigmoid output (docs/method.md §2.4).
 
     ``disp = 1/max_depth + (1/min_depth - 1/max_depth) * s``, ``depth = 1/disp``.
 

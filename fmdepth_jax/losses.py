@@ -1,4 +1,4 @@
-"""Loss maps and regularisers of the feature-metric method (SPEC §3), as pure ``jnp`` functions.
+"""Loss maps and regularisers of the method (docs/method.md §4, §5), as pure ``jnp`` functions.
 
 Every function here is a plain map of arrays: no modules, no globals, jit-able and differentiable.
 Layout is NHWC float32. Per-pixel maps are returned as ``[B,H,W]`` (channel-averaged); scalar
@@ -169,7 +169,7 @@ def ssim_loss(x: jax.Array, y: jax.Array) -> jax.Array:
 def photometric_error(
     x: jax.Array, y: jax.Array, ssim_weight: float = 0.85, use_robust_l1: bool = True
 ) -> jax.Array:
-    """Photometric error pe = w * SSIMloss + (1 - w) * rho, w = 0.85 (SPEC §3).
+    """Photometric error pe = w * SSIMloss + (1 - w) * rho, w = 0.85 (docs/method.md §4.1).
 
     Args:
       x, y: [B,H,W,C] (warped source and target, or reconstruction and image).
@@ -242,7 +242,7 @@ def min_reprojection(
     identity_errors: jax.Array | None = None,
     rng: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """Per-pixel minimum over sources, with optional auto-masking (Monodepth2 / SPEC §3).
+    """Per-pixel minimum over sources, with optional auto-masking (docs/method.md §4.2).
 
     With identity errors (auto-masking), they get 1e-5 Gaussian noise from ``rng`` (to break ties
     with warps of static scenes) and are stacked *before* the warp errors; the minimum runs over
@@ -458,7 +458,7 @@ def convergent_loss(feature: jax.Array, image: jax.Array) -> jax.Array:
 def feature_regularization(
     features: Sequence[jax.Array], image: jax.Array, *, alpha: float = 1e-3, beta: float = 1e-3
 ) -> tuple[jax.Array, jax.Array]:
-    """FeatureNet regularisers summed over the encoder features (SPEC §3).
+    """FeatureNet regularisers summed over the encoder features (docs/method.md §5.1).
 
     For feature f_i (i = 0 .. n-1): (-alpha * D1(f_i) + beta * D2(f_i)) / (2^i * n).
 

@@ -1,6 +1,6 @@
 """The training objectives of the feature-metric method, assembled from ``losses`` and ``geometry``.
 
-``featdepth_objective`` is the DepthNet/PoseNet loss of SPEC §3,
+``featdepth_objective`` is the DepthNet/PoseNet loss of docs/method.md §4,
 
     L = sum_s [ L_ph(s) / n + w_sm * L_sm(s) / (2^s * n) ] + w_fm * L_fm,      n = num_scales,
 
@@ -11,9 +11,9 @@ arrays with the configuration as a static (hashable) argument:
 
 (or ``fmdepth_jax.runtime.compiler.jit``, the same with the XLA options the library compiles with).
 
-Averaging: every map is averaged over *all* pixels, as the reference does. Warps that leave the
-source image are not masked out (SPEC §1 samples with border clamping and the reference never
-applies a validity mask); the fraction of valid warps is reported as the diagnostic
+Averaging: every map is averaged over *all* pixels, as the authors do. Warps that leave the source
+image are not masked out (docs/method.md §2.2: sampling clamps at the border, and the authors never
+apply a validity mask); the fraction of valid warps is reported as the diagnostic
 ``valid_fraction`` instead.
 """
 
@@ -32,14 +32,14 @@ _SMOOTHNESS_VARIANTS = ("featdepth", "monodepth2", "none")
 
 @dataclasses.dataclass(frozen=True)
 class ObjectiveConfig:
-    """Weights and ablation switches of the objectives (defaults: FeatDepth, SPEC §3).
+    """Weights and ablation switches of the objectives (defaults: FeatDepth, docs/method.md §4.5).
 
     Attributes:
       num_scales: number of disparity scales (the decoder's outputs, finest first).
       ssim_weight: weight of the SSIM part of the photometric error (0.85).
       use_robust_l1: robust L1 (FeatDepth) or plain L1 (Monodepth2) in the photometric error.
       stereo: training includes the stereo partner (MS mode); drives the two ``None`` defaults below.
-      automask: auto-masking with identity errors; None = on for mono, off for stereo (SPEC §3).
+      automask: auto-masking by identity errors; None = on for M, off for MS (docs/method.md §4.2).
       use_photometric: include the photometric term.
       smoothness: "featdepth" (1st + 2nd order, edge coefficient 0.5), "monodepth2" (1st order,
         coefficient 1, always mean-normalised) or "none".
@@ -50,7 +50,7 @@ class ObjectiveConfig:
         (only when not stereo). "monodepth2" always normalises.
       use_feature_metric: include the feature-metric term (needs phi_target / phi_sources).
       fm_weight: w_fm (1e-3).
-      min_depth, max_depth: the disparity -> depth mapping of SPEC §1.
+      min_depth, max_depth: the disparity -> depth mapping of docs/method.md §2.4.
       alpha: weight of L_dis in the FeatureNet loss (1e-3).
       beta: weight of L_cvt in the FeatureNet loss (1e-3).
       rec_weight: weight of L_rec in the FeatureNet loss (1).
@@ -239,7 +239,7 @@ def featdepth_objective(
     config: ObjectiveConfig,
     rng: jax.Array | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """DepthNet/PoseNet training loss (SPEC §3).
+    """DepthNet/PoseNet training loss (docs/method.md §4).
 
     Per scale s: the disparity is upsampled bilinearly (half-pixel) to H,W, turned into depth, every
     source is warped at full resolution and compared with the full-resolution target; the per-pixel
@@ -361,7 +361,7 @@ def autoencoder_objective(
     *,
     config: ObjectiveConfig,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """FeatureNet training loss (SPEC §3): w_rec L_rec + L_dis + L_cvt.
+    """FeatureNet training loss (docs/method.md §5.1): w_rec L_rec + L_dis + L_cvt.
 
     L_rec = sum_s mean(pe(I_rec_s, I_s)) / 4 with bilinearly downsampled targets (resized scale by
     scale or each from the image: ``config.rec_targets``); over the

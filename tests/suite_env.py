@@ -6,8 +6,17 @@ import importlib.util
 import os
 import pathlib
 import types
+from typing import NoReturn
+
+import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# Set to 1 by .ci/run: a test that would skip for want of the real-data folder (../shared/data),
+# torch or another package of the extras, or the authors' reference code fails instead, so that a
+# CI run that lacks them cannot pass by skipping. tests/conftest.py turns pytest.importorskip's
+# skips into failures; the other skips of that kind call ``missing``.
+REQUIRE_SHARED = "FMDEPTH_REQUIRE_SHARED"
 
 # LLVM at optimisation level 1 instead of XLA's default 2. Most of the suite's time is XLA compiling
 # (bench/suite_time.py: 71 % before this), and level 1 compiled the tiny train step 1.5x faster
@@ -18,11 +27,29 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # step's compile from 45 s to 31 s of CPU time (44.7 / 30.8, one process, cache off) with the same
 # step time; the gradient norm moved by 3e-5 relative (another summation order), the loss by 1e-7.
 # They pay only at a low LLVM level: at XLA's default level they doubled the compile, which is one
-# reason the library keeps XLA's defaults (docs/performance.md, 2026-12-18 fifth session).
+# reason the library keeps XLA's defaults (docs/performance.md, 'Test suite').
 # XLA aborts at start-up ("Flag parsing failed") on a flag its jaxlib does not know: should a later
 # jaxlib drop one of these, delete it here (tests/helpers/one_step_worker.py imports LOOP_EMITTERS).
 LOOP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
 FAST_COMPILE_FLAG = f"--xla_backend_optimization_level=1 {LOOP_EMITTERS}"
+
+
+def prerequisites_required() -> bool:
+    """Whether FMDEPTH_REQUIRE_SHARED asks for missing data, packages or reference code to fail."""
+    return os.environ.get(REQUIRE_SHARED, "") not in ("", "0")
+
+
+def required_message(reason: str, remedy: str) -> str:
+    """The one-line failure of a missing prerequisite under FMDEPTH_REQUIRE_SHARED."""
+    return f"{REQUIRE_SHARED}=1 and {reason}: {remedy}, or unset {REQUIRE_SHARED} to skip instead"
+
+
+def missing(reason: str, remedy: str, *, allow_module_level: bool = False) -> NoReturn:
+    """Skips the test (or module) for want of data or code that a machine may lack, or fails it when
+    FMDEPTH_REQUIRE_SHARED is set. ``reason`` says what is absent, ``remedy`` how to provide it."""
+    if prerequisites_required():
+        pytest.fail(required_message(reason, remedy), pytrace=False)
+    pytest.skip(f"{reason} ({remedy})", allow_module_level=allow_module_level)
 
 
 def pythonpath_with(folder: str | os.PathLike) -> str:

@@ -51,7 +51,7 @@ def test_options_switches(monkeypatch):
     assert compiler.options() == compiler.OPTIONS
 
 
-def test_decorator_forms_and_explicit_options():
+def test_decorator_forms():
     @functools.partial(compiler.jit, static_argnames="power")
     def f(x, power):
         return x**power
@@ -62,6 +62,14 @@ def test_decorator_forms_and_explicit_options():
 
     assert float(f(jnp.float32(3.0), power=2)) == 9.0
     assert float(g(jnp.float32(1.0))) == 2.0
-    # an explicit option is merged with (and wins over) the library's
-    h = compiler.jit(lambda x: x * 2, compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""})
-    assert float(h(jnp.float32(2.0))) == 4.0
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="YNNPACK is XLA:CPU's")
+def test_explicit_options_are_merged_with_the_library_options_and_win(tmp_path):
+    # Another option is added to the library's: XLA dumps the program, and YNNPACK stays off.
+    merged = compiler.jit(_dot_and_reduce, compiler_options={"xla_dump_to": str(tmp_path)})
+    assert not _uses_ynn(merged)
+    assert any(tmp_path.iterdir()), "the explicit xla_dump_to option was not passed to XLA"
+    # The same option as the library's: the caller's value wins (YNNPACK's dot fusions back on).
+    override = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_DOT"}
+    assert _uses_ynn(compiler.jit(_dot_and_reduce, compiler_options=override))

@@ -1,4 +1,4 @@
-"""Eigen-split depth metrics against values worked out by hand (SPEC §6)."""
+"""Eigen-split depth metrics against values worked out by hand (docs/method.md §8.1)."""
 
 import math
 

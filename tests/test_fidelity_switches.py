@@ -108,7 +108,42 @@ def test_pose_pairs_separate_changes_only_the_training_statistics():
     (eval_b, _), (train_b, stats_b) = results["separate"]
     np.testing.assert_allclose(eval_a, eval_b, rtol=1e-6, atol=1e-7)
     assert not np.allclose(train_a, train_b, rtol=1e-4, atol=1e-6)
-    # one momentum-0.9 update from the initial running mean 0 against two: the second keeps 0.9 of
-    # the first and adds its own batch's tenth, so the two differ
-    mean_a, mean_b = (np.asarray(jax.tree.leaves(s)[0]) for s in (stats_a, stats_b))
-    assert not np.allclose(mean_a, mean_b)
+
+    # The running mean of the encoder's first BatchNorm (bn1) from the batch means of its input,
+    # conv1 of each normalised pair (the earlier frame first), computed here: stacked, one
+    # momentum-0.9 update with the mean over both pairs; separate, one update per pair in frame
+    # order, the second on top of the first. Both modes start from the same variables (seed 0).
+    images = np.asarray(batch["pose_images_aug"])
+    target, earlier, later = (images[:, nets.frame_ids.index(f)] for f in (0, -1, 1))
+    pair_means = [
+        _conv1_mean(params["pose"]["encoder"]["conv1"]["kernel"], pair)
+        for pair in (np.concatenate([earlier, target], -1), np.concatenate([target, later], -1))
+    ]
+    start = np.asarray(stats["pose"]["encoder"]["bn1"]["mean"])
+    np.testing.assert_allclose(
+        stats_a["encoder"]["bn1"]["mean"],
+        0.9 * start + 0.1 * (pair_means[0] + pair_means[1]) / 2,
+        rtol=1e-4,
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(
+        stats_b["encoder"]["bn1"]["mean"],
+        0.9 * (0.9 * start + 0.1 * pair_means[0]) + 0.1 * pair_means[1],
+        rtol=1e-4,
+        atol=1e-6,
+    )
+
+
+def _conv1_mean(kernel, pair: np.ndarray) -> np.ndarray:
+    """Mean over batch and pixels of the ResNet stem's 7x7/2 convolution (zero padding 3, no bias)
+    of a pair [B,H,W,6] in [0,1], normalised as the pose encoder does: -> [C]."""
+    x = (jnp.asarray(pair) - 0.45) / 0.225
+    y = jax.lax.conv_general_dilated(
+        x,
+        jnp.asarray(kernel),
+        (2, 2),
+        [(3, 3), (3, 3)],
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        precision=jax.lax.Precision.HIGHEST,
+    )
+    return np.asarray(jnp.mean(y, axis=(0, 1, 2)))

@@ -14,6 +14,7 @@ import pytest
 from jax.test_util import check_grads
 
 from fmdepth_jax import geometry as g
+from fmdepth_jax.data import kitti
 
 
 @pytest.fixture(scope="module")
@@ -499,18 +500,6 @@ def test_warp_gradient_wrt_image(grad_case):
 # ------------------------------------------------------------------------------------------
 
 
-def _read_calib(path):
-    """Parses a KITTI calib_cam_to_cam.txt into {key: float64 array}; non-numeric lines skipped."""
-    out = {}
-    for line in path.read_text().splitlines():
-        key, _, rest = line.partition(":")
-        try:
-            out[key.strip()] = np.array([float(x) for x in rest.split()])
-        except ValueError:
-            continue  # calib_time is a date
-    return out
-
-
 def test_stereo_warp_on_real_kitti(shared_data, fns):
     cv2 = pytest.importorskip("cv2")
     root = shared_data / "kitti_raw_tiny" / "2011_09_26"
@@ -526,7 +515,7 @@ def test_stereo_warp_on_real_kitti(shared_data, fns):
     lidar = np.load(drive / "proj_depth" / "velodyne" / "image_02" / f"{frame}.npz")[
         "velodyne_depth"
     ]
-    calib = _read_calib(root / "calib_cam_to_cam.txt")
+    calib = kitti.read_calib_file(root / "calib_cam_to_cam.txt")
     P2, P3 = calib["P_rect_02"].reshape(3, 4), calib["P_rect_03"].reshape(3, 4)
     fx = P2[0, 0]
     baseline = (P2[0, 3] - P3[0, 3]) / fx

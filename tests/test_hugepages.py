@@ -106,7 +106,7 @@ def test_no_reexec_for_stdin_scripts():
 
 def test_a_stop_signal_during_the_re_exec_reaches_the_new_process():
     """A Ctrl-C that lands while the script restarts itself is held across the exec and ends the new
-    process as the entry points report one (it used to be lost: the run went on, exit status 0)."""
+    process as the entry points report one (not lost: the run must not go on and exit with 0)."""
     root = str(ROOT)
     code = f"""
 import os, signal, sys

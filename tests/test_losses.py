@@ -1,7 +1,8 @@
 """Tests of fmdepth_jax.losses against independent expectations.
 
-The numpy references below are written from the formulas of SPEC §3 with explicit loops (SSIM
-windows, reflection by index arithmetic) or numpy's own primitives (np.diff), not from the JAX code.
+The numpy references below are written from the formulas of docs/method.md §4 and §5 with explicit
+loops (SSIM windows, reflection by index arithmetic) or numpy's own primitives (np.diff), not from
+the JAX code.
 """
 
 import inspect

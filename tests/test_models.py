@@ -106,7 +106,7 @@ def test_full_size_parameter_counts():
     feat = _abstract_variables(FeatureNet(50), (1, 192, 640, 3))["params"]
     pose = _abstract_variables(PoseNet(18, 2), (1, 192, 640, 6))["params"]
     assert set(depth) == set(feat) == set(pose) == {"encoder", "decoder"}
-    # SPEC §2 figures (torchvision without fc; reference decoders).
+    # docs/method.md §3 figures (torchvision without fc; the authors' decoders).
     assert count_params(depth["encoder"]) == 23_508_032
     assert count_params(feat["encoder"]) == 23_508_032
     assert count_params(depth["decoder"]) == 9_651_972

@@ -1,4 +1,4 @@
-"""models.norm.BatchNorm against flax.linen.BatchNorm (the reference it replaces) and float64 sums."""
+"""models.ops.norm.BatchNorm against flax.linen.BatchNorm (which it replaces) and float64 sums."""
 
 import flax.linen as nn
 import jax

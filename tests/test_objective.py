@@ -24,7 +24,7 @@ WRONG_DEPTHS = (0.8, 5.0)
 
 
 def _sigmoid_for_depth(depth, min_depth=0.1, max_depth=100.0):
-    """Inverse of SPEC §1's mapping: the sigmoid output s whose depth is `depth`."""
+    """Inverse of docs/method.md §2.4: the sigmoid output s whose depth is `depth`."""
     return (1.0 / depth - 1.0 / max_depth) / (1.0 / min_depth - 1.0 / max_depth)
 
 
@@ -146,7 +146,7 @@ def compiled():
 
 
 def np_smoothness(x, image, orders, coef, normalize):
-    """SPEC §3 smoothness in numpy (np.diff; image block-averaged to x's size)."""
+    """docs/method.md §4.3 in numpy (np.diff; the image block-averaged to x's size)."""
     x = np.asarray(x, np.float64)
     if normalize:
         x = x / (x.mean(axis=(1, 2), keepdims=True) + 1e-7)
@@ -185,7 +185,7 @@ def test_config_defaults_resolution_and_validation():
     c = ObjectiveConfig()
     assert (c.use_automask, c.normalize, c.orders) == (True, True, (1, 2))
     ms = ObjectiveConfig(stereo=True)
-    assert (ms.use_automask, ms.normalize) == (False, False)  # SPEC §3: MS has neither
+    assert (ms.use_automask, ms.normalize) == (False, False)  # MS: neither (docs/method.md §4)
     assert ObjectiveConfig(stereo=True, automask=True).use_automask
     md2 = ObjectiveConfig(smoothness="monodepth2", stereo=True)
     assert (md2.orders, md2.normalize) == ((1,), True)
@@ -263,7 +263,7 @@ def test_terms_finite_with_expected_signs(base_results):
 
 
 def test_matches_per_source_loop_reference(scene, compiled):
-    """Without auto-masking, the objective equals SPEC §3's formula written out source by source."""
+    """Without auto-masking, the objective equals docs/method.md §4.5 written out by source."""
     d = _disparities(3.0, FEATDEPTH_SHAPES)
     _, terms = compiled(NO_AUTOMASK)(d, scene, jax.random.key(0))
 

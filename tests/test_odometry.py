@@ -1,4 +1,7 @@
-"""KITTI odometry metric, trajectories and snippet ATE against independent expectations (SPEC §6)."""
+"""KITTI odometry metric, trajectories and snippet ATE against independent expectations.
+
+The protocols are those of docs/method.md §8.2 and §8.3.
+"""
 
 import math
 

@@ -433,15 +433,18 @@ def test_unreadable_samples_are_replaced_and_counted():
 # ----------------------------------------------------------------------------------------------
 # Global arrays on a mesh of fake CPU devices
 # ----------------------------------------------------------------------------------------------
-def test_to_global_batch_shards_leading_axis():
+def test_to_global_shards_leading_axis():
+    """runtime.parallel.to_global on the pipeline's batches (it lives beside the mesh code)."""
     import jax
     from jax.sharding import NamedSharding
     from jax.sharding import PartitionSpec as P
 
+    from fmdepth_jax.runtime import parallel
+
     assert jax.device_count() == 8, "conftest should provide 8 fake CPU devices"
     mesh = jax.make_mesh((8,), ("data",), axis_types=(jax.sharding.AxisType.Explicit,))
     batch = _take(_make(FakeSource(8), batch_size=8), 1)[0]
-    arrays = pl.to_global_batch(batch, mesh)
+    arrays = parallel.to_global(batch, mesh)
     assert arrays.keys() == batch.keys()
     for key, arr in arrays.items():
         assert isinstance(arr, jax.Array)
@@ -458,9 +461,9 @@ def test_to_global_batch_shards_leading_axis():
             )
         np.testing.assert_array_equal(np.asarray(arr), batch[key])
     with pytest.raises(ValueError, match="images"):
-        pl.to_global_batch({"images": batch["images"][:4]}, mesh)
+        parallel.to_global({"images": batch["images"][:4]}, mesh)
     with pytest.raises(ValueError, match="no 'batch' axis"):
-        pl.to_global_batch(batch, mesh, data_axis="batch")
+        parallel.to_global(batch, mesh, data_axis="batch")
 
 
 # ----------------------------------------------------------------------------------------------

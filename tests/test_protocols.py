@@ -1,4 +1,4 @@
-"""The evaluation protocol's switches (issue 16): pinned ground truth, flip post-processing, intrinsics."""
+"""The evaluation protocol's switches: pinned ground truth, flip post-processing, intrinsics."""
 
 from __future__ import annotations
 
@@ -135,10 +135,25 @@ def test_intrinsics_fixed_or_calibrated(shared_data):
     )
 
 
+def _median_scaled_abs_rel(gts, preds, masks=None, min_pixels=0) -> list[float]:
+    """abs_rel of each image worked out by hand: over the pixels with ground truth in (1e-3, 80) m
+    (and inside ``masks``), the prediction scaled by the ratio of medians and clamped to [1e-3, 80];
+    images with more than ``min_pixels`` such pixels."""
+    per_image = []
+    for i, (gt, pred) in enumerate(zip(gts, preds)):
+        valid = (gt > 1e-3) & (gt < 80.0) & (True if masks is None else masks[i])
+        if valid.sum() > min_pixels:
+            ratio = np.median(gt[valid]) / np.median(pred[valid])
+            scaled = np.clip(pred[valid] * ratio, 1e-3, 80.0)
+            per_image.append(np.mean(np.abs(scaled - gt[valid]) / gt[valid]))
+    return per_image
+
+
 def test_post_processing_adds_its_own_rows(tmp_path, capsys):
     """eval.post_process: rows of the flip-averaged prediction beside the plain model's, from the
-    same networks (untrained: the two differ, as a network is not mirror-symmetric). The baselines'
-    rows include the layout prior on the textureless pixels, scored here by hand."""
+    same networks, each scored here by hand: the flip row from the depth of the disparity that
+    post-processing makes of the plain prediction and the prediction of the mirrored image, mirrored
+    back. The baselines' rows include the layout prior on the textureless pixels, also by hand."""
     from fmdepth_jax import system
     from fmdepth_jax.evaluation import run as eval_run
     from fmdepth_jax.train import training
@@ -157,25 +172,29 @@ def test_post_processing_adds_its_own_rows(tmp_path, capsys):
         "model + flip post-processing (median scaling)",
         "model + post-processing (x36 stereo scale)",
     }
-    assert (
-        rows["model + flip post-processing (median scaling)"]["abs_rel"]
-        != rows["model (median scaling)"]["abs_rel"]
-    )
     assert results["ground_truth"]["ground_truth"].startswith("rendered")
 
-    # The layout prior's textureless row: per image, median scaling over the textureless pixels with
-    # ground truth in (1e-3, 80) m, the scaled prior clamped to [1e-3, 80], images with > 10 pixels.
     test = eval_run.collect_test_set(config)
-    prior = eval_run.layout_prior(config, test["depth_gt"].shape[1:])
+    gts, images = test["depth_gt"], test["images"][:, 0]
+    predict = lambda x: eval_run.predict_test_depths(nets, params, batch_stats, x, len(x))
+    plain = predict(images)
+    mirrored_back = predict(np.ascontiguousarray(images[:, :, ::-1]))[:, :, ::-1]
+    assert gts.shape == plain.shape  # no resize between prediction and ground truth here
+    flip_averaged = 1.0 / depth_eval.post_process_disparity(1.0 / plain, 1.0 / mirrored_back)
+    # Untrained networks are not mirror-symmetric: the two predictions (and rows) differ.
+    assert not np.allclose(plain, mirrored_back, rtol=1e-3)
+    assert rows["model (median scaling)"]["abs_rel"] == pytest.approx(
+        np.mean(_median_scaled_abs_rel(gts, plain)), rel=1e-5
+    )
+    assert rows["model + flip post-processing (median scaling)"]["abs_rel"] == pytest.approx(
+        np.mean(_median_scaled_abs_rel(gts, flip_averaged)), rel=1e-5
+    )
+
+    prior = eval_run.layout_prior(config, gts.shape[1:])
     prior = np.where(prior > 0, prior, 80.0)
-    per_image = []
-    for gt, mask in zip(test["depth_gt"], test["textureless"]):
-        valid = mask & (gt > 1e-3) & (gt < 80.0)
-        if valid.sum() > 10:
-            scaled = np.clip(
-                prior[valid] * np.median(gt[valid]) / np.median(prior[valid]), 1e-3, 80.0
-            )
-            per_image.append(np.mean(np.abs(scaled - gt[valid]) / gt[valid]))
+    per_image = _median_scaled_abs_rel(
+        gts, [prior] * len(gts), masks=test["textureless"], min_pixels=10
+    )
     assert per_image, "no test image with textureless pixels"
     assert rows["layout prior, textureless pixels"]["abs_rel"] == pytest.approx(
         np.mean(per_image), rel=1e-5

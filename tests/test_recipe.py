@@ -11,6 +11,7 @@ import pytest
 from jax import monitoring
 
 from fmdepth_jax import weights
+from fmdepth_jax.evaluation import depth as depth_eval
 from fmdepth_jax.evaluation import run as eval_run
 from fmdepth_jax.train import checkpointing, training
 from fmdepth_jax.weights import convert as C
@@ -66,9 +67,33 @@ def test_pretrain_then_frozen_feature_net_then_evaluate(tmp_path, capsys):
         )
     )
     results = eval_run.evaluate_checkpoint(_stage2(stage1), stage2, baselines=False)
-    depth = results["depth"]["model (median scaling)"]
-    assert results["num_test_images"] == 8 and 0.0 < depth["abs_rel"] < 1.0
-    assert (stage2 / "results.json").is_file()
+    assert results["num_test_images"] == 8 and (stage2 / "results.json").is_file()
+    # The evaluation scored stage 2's final weights on the test images: their depth of each test
+    # target (frame 0), median-scaled against the rendered ground truth, gives the same row.
+    test = eval_run.collect_test_set(_stage2(stage1))
+    nets = training.build_networks(_stage2(stage1))
+    preds = eval_run.predict_test_depths(
+        nets, final["params"], final["batch_stats"], test["images"][:, 0], 8
+    )
+    expected = depth_eval.evaluate_depth(
+        list(test["depth_gt"]), list(preds), median_scaling=True, crop=None, max_depth=80.0
+    )
+    assert results["depth"]["model (median scaling)"]["abs_rel"] == pytest.approx(
+        expected["abs_rel"], rel=1e-5
+    )
+    assert results["depth"]["model (median scaling)"]["a1"] == pytest.approx(
+        expected["a1"], rel=1e-5
+    )
+    # ... which tells those weights from stage 2's starting ones (two steps away).
+    start_params, start_stats = training.initial_variables(_stage2(stage1), nets)
+    start = eval_run.predict_test_depths(nets, start_params, start_stats, test["images"][:, 0], 8)
+    before = depth_eval.evaluate_depth(
+        list(test["depth_gt"]), list(start), median_scaling=True, crop=None, max_depth=80.0
+    )
+    print(
+        f"abs_rel {before['abs_rel']:.6f} at the start of stage 2, {expected['abs_rel']:.6f} after"
+    )
+    assert before["abs_rel"] != pytest.approx(expected["abs_rel"], rel=1e-4)
 
 
 def _torchvision_resnet18_state_dict() -> dict[str, np.ndarray]:

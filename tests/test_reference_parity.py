@@ -35,6 +35,7 @@ import pytest
 from fmdepth_jax import config_base, objective, system, weights
 from fmdepth_jax.train import training
 from fmdepth_jax.weights import convert as C
+from suite_env import missing
 
 torch = pytest.importorskip("torch")
 REFERENCE = pathlib.Path(
@@ -43,8 +44,9 @@ REFERENCE = pathlib.Path(
     )
 )
 if not (REFERENCE / "featdepth" / "mono" / "model").is_dir():
-    pytest.skip(
-        f"the authors' code is not at {REFERENCE / 'featdepth'} (set FMDEPTH_REFERENCE)",
+    missing(
+        f"the authors' code is not at {REFERENCE / 'featdepth'}",
+        "set FMDEPTH_REFERENCE to the folder that holds featdepth/",
         allow_module_level=True,
     )
 
@@ -65,7 +67,7 @@ def _import_reference(monkeypatch):
     fm_net = importlib.import_module("mono.model.mono_fm.net")
 
     class Functional(types.SimpleNamespace):
-        """torch.nn.functional with the grid sampler at pixel coordinates (our decision, SPEC §1)."""
+        """torch.nn.functional with the grid sampler at pixel coordinates (docs/method.md §9.1)."""
 
         def __getattr__(self, name):
             return getattr(F, name)
@@ -258,7 +260,7 @@ def ms_case(reference, tmp_path_factory):
         eval_disp = model(inputs)
         eval_poses = model.predict_poses(inputs)
     model.train()
-    model.extractor.eval()  # our FeatureNet is frozen, BatchNorm included (SPEC §3)
+    model.extractor.eval()  # our FeatureNet is frozen, BatchNorm included (docs/method.md §9.2)
     outputs, loss_dict = model(inputs)
     total = sum(loss_dict.values())
     total.backward()

@@ -19,7 +19,7 @@ from fmdepth_jax.train import training
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
 NUM_SAMPLES = 3
-STEPS = 20  # SPEC §5
+STEPS = 20  # the paper's (docs/method.md §7)
 # A freshly initialised network starts far from any optimum; a larger step than the paper's 1e-4
 # (meant for a trained model) makes 20 steps move it measurably, for the tests that refinement helps.
 LR = 1e-3
@@ -28,7 +28,7 @@ LR = 1e-3
 # a batched and an unbatched convolution) the more the larger the step: measured on this config,
 # the depths differ by 1.2e-4 (relative) at lr 1e-4 and by 4e-7 at 1e-5, but by 4 % at 1e-3, where
 # the untrained network's trajectory is chaotic (its depth changes by a factor of 5 in 20 steps).
-LR_SPEC = 1e-4
+LR_PAPER = 1e-4
 
 
 def tiny_config():
@@ -84,7 +84,7 @@ def setup():
         )
         # lr is traced: the second learning rate reuses the compilation.
         refined_spec, losses_spec = per_sample.refine_with_losses_jit(
-            nets, params, stats, sample, steps=STEPS, lr=LR_SPEC, rng=key
+            nets, params, stats, sample, steps=STEPS, lr=LR_PAPER, rng=key
         )
         sequential.append(
             dict(
@@ -176,7 +176,7 @@ def test_refine_split_matches_sequential(setup, loop, vmap_width):
         setup["batch"],
         chunk_size=2,
         steps=STEPS,
-        lr=LR_SPEC,
+        lr=LR_PAPER,
         rng=setup["rng"],
         with_losses=True,
         loop=loop,
@@ -204,7 +204,7 @@ def test_refine_batch_gives_each_sample_its_own_networks(setup):
     nets, params, stats = setup["nets"], setup["params"], setup["stats"]
     two = {k: v[:2] for k, v in per_sample.select_inputs(setup["batch"], nets).items()}
     batched = jax.eval_shape(
-        lambda p, s, x, r: per_sample.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_SPEC, rng=r),
+        lambda p, s, x, r: per_sample.refine_batch(nets, p, s, x, steps=STEPS, lr=LR_PAPER, rng=r),
         params,
         stats,
         two,

@@ -4,14 +4,17 @@ Expectations are independent of the renderer: a numpy reprojection written here,
 box equations of the layout, finite image differences, the real KITTI calibration format.
 """
 
+import json
 import pickle
-import time
 
 import cv2
 import numpy as np
 import pytest
 
+from fmdepth_jax import geometry
+from fmdepth_jax.data import kitti
 from fmdepth_jax.data import synthetic as syn
+from suite_env import ROOT, load_script
 
 H, W = 96, 320  # the default training resolution of the synthetic data
 FRAME_IDS = (0, -1, 1, "s")
@@ -258,7 +261,6 @@ def test_warping_with_true_depth_and_pose_explains_the_views(warp_ratios):
 
 def test_geometry_warp_agrees(samples):
     """The project's warp (fmdepth_jax.geometry) reproduces the numpy reprojection on this data."""
-    geometry = pytest.importorskip("fmdepth_jax.geometry")
     s = samples[1]
     img = s["images"].astype(np.float32) / 255.0
     K = _pixel_K(H, W).astype(np.float32)
@@ -328,35 +330,19 @@ def test_textureless_mask_follows_materials():
     assert textured.mean() > 0.2 and not np.any(r["textureless"] & textured)
 
 
-def test_render_time():
-    world = syn.SyntheticWorld(5)
-    world.render(0, "l", H, W)  # rays and layout caches warm
-    times = []
-    for f in range(1, 9):
-        t0 = time.perf_counter()
-        world.render(f, "l", H, W)
-        times.append(time.perf_counter() - t0)
-    print(
-        f"\nrender {H}x{W}: median {1e3 * np.median(times):.1f} ms, "
-        f"min {1e3 * min(times):.1f} ms (wall)"
-    )
-    assert np.median(times) < 0.5  # generous: the CI machine is shared
+def test_render_benchmark_prints_its_figures(capsys):
+    """bench/render.py (the renderer's timing lives there, not in an assert) runs and prints one
+    JSON line whose figures are consistent with each other."""
+    bench = load_script("bench_render", ROOT / "bench" / "render.py")
+    out = bench.main(["--frames", "2", "--height", "32", "--width", "64"])
+    assert json.loads(capsys.readouterr().out) == out
+    assert out["resolution"] == [32, 64] and out["frames_timed"] == 2
+    assert 0 < out["wall_min"] <= out["wall_median"] <= out["wall_max"] and out["cpu_median"] > 0
 
 
 # --------------------------------------------------------------------------------------------
 # export in the KITTI raw layout
 # --------------------------------------------------------------------------------------------
-
-
-def _parse_calib(path):
-    out = {}
-    for line in path.read_text().splitlines():
-        key, _, value = line.partition(":")
-        try:
-            out[key] = np.array([float(x) for x in value.split()])
-        except ValueError:
-            pass
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -377,7 +363,7 @@ def exported(tmp_path_factory):
 def test_export_calibration_and_images(exported):
     root, info = exported
     date = "2000_01_01"
-    cam = _parse_calib(root / date / "calib_cam_to_cam.txt")
+    cam = kitti.read_calib_file(root / date / "calib_cam_to_cam.txt")
     K = _pixel_K(48, 160)
     P2, P3 = cam["P_rect_02"].reshape(3, 4), cam["P_rect_03"].reshape(3, 4)
     np.testing.assert_allclose(P2[:, :3], K, rtol=1e-6)
@@ -385,7 +371,7 @@ def test_export_calibration_and_images(exported):
     np.testing.assert_allclose((P2[0, 3] - P3[0, 3]) / P2[0, 0], 0.54, rtol=1e-6)
     np.testing.assert_allclose(cam["S_rect_02"], [160, 48])
     np.testing.assert_allclose(cam["R_rect_00"].reshape(3, 3), np.eye(3))
-    velo = _parse_calib(root / date / "calib_velo_to_cam.txt")
+    velo = kitti.read_calib_file(root / date / "calib_velo_to_cam.txt")
     # Velodyne forward (x) is camera forward (z): its x coordinate is the camera depth.
     np.testing.assert_allclose(velo["R"].reshape(3, 3) @ [1, 0, 0], [0, 0, 1])
     np.testing.assert_allclose(velo["T"], 0)
@@ -450,8 +436,8 @@ def test_export_oxts_gives_the_true_motion(exported):
         [np.loadtxt(drive_dir / "oxts" / "data" / f"{f:010d}.txt") for f in range(4)]
     )
     assert packets.shape == (4, 30)
-    velo = _parse_calib(root / "2000_01_01" / "calib_velo_to_cam.txt")
-    imu = _parse_calib(root / "2000_01_01" / "calib_imu_to_velo.txt")
+    velo = kitti.read_calib_file(root / "2000_01_01" / "calib_velo_to_cam.txt")
+    imu = kitti.read_calib_file(root / "2000_01_01" / "calib_imu_to_velo.txt")
     T_cam_velo, T_velo_imu = np.eye(4), np.eye(4)
     T_cam_velo[:3, :3], T_cam_velo[:3, 3] = velo["R"].reshape(3, 3), velo["T"]
     T_velo_imu[:3, :3], T_velo_imu[:3, 3] = imu["R"].reshape(3, 3), imu["T"]
@@ -483,16 +469,13 @@ def test_export_matches_the_real_kitti_layout(exported, shared_data):
     real = shared_data / "kitti_raw_tiny" / "2011_09_26"
     ours = root / "2000_01_01"
     for name in ("calib_cam_to_cam.txt", "calib_velo_to_cam.txt", "calib_imu_to_velo.txt"):
-        real_calib, our_calib = _parse_calib(real / name), _parse_calib(ours / name)
+        real_calib, our_calib = (
+            kitti.read_calib_file(real / name),
+            kitti.read_calib_file(ours / name),
+        )
         assert set(real_calib) <= set(our_calib), name
         for key in real_calib:  # same number of values per key
             assert real_calib[key].size == our_calib[key].size, (name, key)
-        # The module's own reader parses both the same way as this test's parser.
-        for path in (real / name, ours / name):
-            parsed = syn.read_calib_file(path)
-            assert set(parsed) == set(_parse_calib(path))
-            for key, value in parsed.items():
-                np.testing.assert_array_equal(value, _parse_calib(path)[key])
     real_drive = real / "2011_09_26_drive_0023_sync"
     drive = info["drives"][0][1]
     for rel in (

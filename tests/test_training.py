@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from fmdepth_jax.data import make_source, pipeline
+from fmdepth_jax.evaluation import depth as depth_eval
+from fmdepth_jax.evaluation import run as eval_run
 from fmdepth_jax.runtime import parallel
 from fmdepth_jax.train import checkpointing, training
 from tiny import CONFIG_FILE, tiny_config
@@ -123,31 +125,52 @@ def test_schedule_warmup_and_halving():
     np.testing.assert_allclose(schedule(3000), 2.5e-5, rtol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def trained(setup):
+    """The shared step run 30 times from a copy of the fresh state: ``{"state", "metrics"}``."""
+    state, metrics = run_steps(setup, jax.tree.map(jnp.array, setup["state"]), setup["data"])
+    return dict(state=state, metrics=metrics)
+
+
+def probe_losses(setup, state, data) -> np.ndarray:
+    """The training objective of ``state``'s parameters on each batch of ``data``, [len(data)]: the
+    loss the shared step reports before its update, with the step counter (which picks the step's
+    random streams) at 0 whatever ``state``'s, so that two states are scored alike."""
+    probe = jax.device_put(
+        dict(jax.tree.map(jnp.array, state), step=jnp.zeros((), jnp.int32)),
+        parallel.replicated(setup["mesh"]),
+    )
+    losses = []
+    for batch in data:
+        copy = jax.tree.map(jnp.array, probe)  # the step donates its state
+        losses.append(float(train_step(setup, copy, batch)[1]["total"]))
+    return np.array(losses)
+
+
 @pytest.mark.slow
-def test_loss_goes_down_and_compiles_once(setup):
-    copy = jax.tree.map(jnp.array, setup["state"])
-    state, metrics = run_steps(setup, copy, setup["data"])
-    totals = np.array([m["total"] for m in metrics])
-    assert np.all(np.isfinite(totals))
-    first, last = totals[:5].mean(), totals[-5:].mean()
-    print(f"total loss: first 5 steps {first:.4f}, last 5 steps {last:.4f}")
-    assert last < first
+def test_loss_goes_down_and_compiles_once(setup, trained):
+    """After 30 steps the objective is lower than at the start on each of 5 batches that training
+    never saw, by more than 5 % on average (9 % measured). Scored on the same batches before and
+    after: the objective of one batch differs from another's by up to 19 %, more than 30 steps
+    take off it. The step was traced and compiled once."""
+    state, metrics = trained["state"], trained["metrics"]
+    assert np.all(np.isfinite([m["total"] for m in metrics]))
     assert int(state["step"]) == 30 and int(state["nonfinite"]) == 0
-    assert setup["jitted"]._cache_size() == 1  # 30 steps, one trace and compilation
-    setup["trained_state"] = state
+    held_out = [training.model_inputs(b, setup["nets"]) for b in batches(setup["config"], 35)[30:]]
+    before = probe_losses(setup, setup["state"], held_out)
+    after = probe_losses(setup, state, held_out)
+    print(f"held-out objective before {np.round(before, 4)}, after 30 steps {np.round(after, 4)}")
+    assert np.all(after < before), (before, after)
+    assert np.mean((before - after) / before) > 0.05, (before, after)
+    assert setup["jitted"]._cache_size() == 1  # every call above, one trace and compilation
 
 
 @pytest.mark.slow
-def test_depth_does_not_collapse(setup):
+def test_depth_does_not_collapse(setup, trained):
     """The guard against the known pitfall (scale swinging by orders of magnitude): 70 steps on from
-    the 30 above, the stereo-scaled depth of test images stays within the world's range and the
-    median-scaled error is below the untrained model's (after 30 steps the tiny model is not better
-    yet: abs_rel 0.60 untrained, 0.65 at 30 steps, 0.43 at 100, measured on this config)."""
-    from fmdepth_jax.evaluation import depth as depth_eval
-    from fmdepth_jax.evaluation import run as eval_run
-
-    if "trained_state" not in setup:
-        pytest.skip("needs test_loss_goes_down_and_compiles_once (run the module)")
+    the 30 of ``trained``, the stereo-scaled depth of test images stays within the world's range and
+    the median-scaled error is below the untrained model's (after 30 steps the tiny model is not
+    better yet: abs_rel 0.60 untrained, 0.65 at 30 steps, 0.43 at 100, measured on this config)."""
     config, nets = setup["config"], setup["nets"]
     test = eval_run.collect_test_set(config)
     predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
@@ -161,9 +184,9 @@ def test_depth_does_not_collapse(setup):
         return np.median(metric, axis=(1, 2)), abs_rel
 
     more = [training.model_inputs(b, nets) for b in batches(config, 100)[30:]]
-    trained, _ = run_steps(setup, setup["trained_state"], more)
+    resumed, _ = run_steps(setup, jax.tree.map(jnp.array, trained["state"]), more)
     medians_before, abs_rel_before = evaluate(setup["state"])
-    medians_after, abs_rel_after = evaluate(trained)
+    medians_after, abs_rel_after = evaluate(resumed)
     gt_valid = test["depth_gt"][test["depth_gt"] > 0]
     print(
         f"median metric depth before {np.median(medians_before):.2f} m, after "

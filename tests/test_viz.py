@@ -108,8 +108,27 @@ def test_trajectory_and_landscape_plots(tmp_path):
         viz.landscape_plot(xs, {"bad": xs[:3]}, tmp_path / "x.png")
 
 
-def test_colorize_disparity_unchanged_contract():
-    disp = np.linspace(0.0, 1.0, 30, dtype=np.float32).reshape(5, 6)
-    out = viz.colorize_disparity(disp)
-    assert out.shape == (5, 6, 3) and out.dtype == np.float32
-    assert 0.0 <= out.min() and out.max() <= 1.0
+# Entries 0, 128 and 255 of the 256 of the published magma colour map (matplotlib's table).
+MAGMA_0 = (0.001462, 0.000466, 0.013866)
+MAGMA_128 = (0.716387, 0.214982, 0.475290)
+MAGMA_255 = (0.987053, 0.991438, 0.749504)
+
+
+def test_colorize_disparity_on_a_given_scale_is_magma():
+    """vmin maps to magma's first colour, vmax to its last, half way to its middle entry; values
+    outside the scale take the end colours."""
+    out = viz.colorize_disparity(np.array([[2.0, 4.0, 6.0, 8.0, 9.0]]), vmin=4.0, vmax=8.0)
+    assert out.shape == (1, 5, 3) and out.dtype == np.float32
+    expected = [MAGMA_0, MAGMA_0, MAGMA_128, MAGMA_255, MAGMA_255]
+    np.testing.assert_allclose(out[0], expected, atol=1e-6)
+
+
+def test_colorize_disparity_scales_from_the_smallest_positive_to_the_95th_percentile():
+    """Without a scale: the smallest positive value (1) is the first colour and the 95th
+    percentile of the positive values (1 + 0.95 x 20 = 20 for 1..21) the last, so the nearest
+    pixel (21) does not stretch the scale; no data (0) and non-finite values are the first colour."""
+    disp = np.array([[np.nan, 0.0, *range(1, 22)]], np.float32)
+    out = viz.colorize_disparity(disp)[0]
+    np.testing.assert_allclose(out[[0, 1, 2]], [MAGMA_0] * 3, atol=1e-6)  # nan, 0, 1
+    np.testing.assert_allclose(out[[21, 22]], [MAGMA_255] * 2, atol=1e-6)  # 20, 21
+    assert not np.allclose(out[20], MAGMA_255, atol=1e-3)  # 19 lies inside the scale

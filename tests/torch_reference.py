@@ -78,7 +78,7 @@ class Bottleneck(nn.Module):
         return self.relu(y + shortcut)
 
 
-RESNET_SPECS = {
+RESNET_BLOCKS = {
     18: (BasicBlock, (2, 2, 2, 2)),
     34: (BasicBlock, (3, 4, 6, 3)),
     50: (Bottleneck, (3, 4, 6, 3)),
@@ -92,7 +92,7 @@ class ResNet(nn.Module):
 
     def __init__(self, num_layers: int, in_channels: int = 3, num_classes: int = 1000):
         super().__init__()
-        block, counts = RESNET_SPECS[num_layers]
+        block, counts = RESNET_BLOCKS[num_layers]
         self.conv1 = nn.Conv2d(in_channels, 64, 7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(64)
         self.relu = nn.ReLU(inplace=True)
@@ -134,7 +134,7 @@ class ResnetEncoder(nn.Module):
         super().__init__()
         self.normalize = normalize
         self.encoder = ResNet(num_layers, in_channels=3 * num_input_images)
-        expansion = RESNET_SPECS[num_layers][0].expansion
+        expansion = RESNET_BLOCKS[num_layers][0].expansion
         self.num_ch_enc = [64] + [c * expansion for c in (64, 128, 256, 512)]
 
     def forward(self, x):

@@ -21,8 +21,8 @@ true value. This module measures exactly that, with pure functions of arrays:
   feature-metric error of one or several feature extractors (e.g. FeatureNets), per pixel set.
 
 The loss of a pixel set is ``sum(error * w) / sum(w)`` with ``w`` the pixel-set weights: the
-photometric error map of SPEC §3 (``losses.photometric_error``) between the target and the warped
-source at full resolution, or the feature-metric map (``losses.feature_metric_error``) between
+photometric error map of docs/method.md §4.1 (``losses.photometric_error``) between the target and
+the warped source at full resolution, or the feature-metric map (``losses.feature_metric_error``) between
 ``phi(target)`` and the warped ``phi(source)`` at half resolution (``half_resolution_inputs``).
 Warps use border clamping exactly as training does (``geometry.warp``); ``pixel_weights`` keeps
 only pixels that project into the source at the true depth and pose (optionally a margin away
@@ -65,7 +65,7 @@ __all__ = [
     "format_basin_table",
 ]
 
-# The six pose parameters in the order of the pose net's 6-vector (SPEC §1): axis-angle, translation.
+# The six pose parameters in the order of the pose net's 6-vector (docs/method.md §2.3).
 PARAM_NAMES = ("rx", "ry", "rz", "tx", "ty", "tz")
 
 ErrorFn = Callable[[jax.Array, jax.Array], jax.Array]
@@ -115,8 +115,8 @@ def pose_parameters(T: jax.Array) -> jax.Array:
 def perturb_pose(T: jax.Array, param, offset) -> jax.Array:
     """``T [B,4,4]`` with ``offset`` added to pose parameter ``param`` (index into PARAM_NAMES).
 
-    The offset is applied in the pose net's parametrisation (SPEC §1): ``R = Rodrigues(v + d e_i)``
-    for ``param`` < 3, ``t + d e_(i-3)`` otherwise; ``param`` may be a traced integer, so one
+    The offset is applied in the pose net's parametrisation (docs/method.md §2.3):
+    ``R = Rodrigues(v + d e_i)`` for ``param`` < 3, ``t + d e_(i-3)`` otherwise; ``param`` may be a traced integer, so one
     compiled function serves all six parameters.
     """
     p = pose_parameters(T) + offset * jax.nn.one_hot(param, 6, dtype=jnp.float32)
@@ -219,8 +219,8 @@ def _pixel_weights(mask, depth, K, T, margin):
 def half_resolution_inputs(depth, K, weights=None):
     """Depth, intrinsics and pixel weights at the feature resolution H/2 x W/2.
 
-    ``K`` uses ``geometry.half_resolution_intrinsics`` (rows 0 and 1 halved, SPEC §1); under that
-    rule feature pixel ``(i, j)`` sits at full-resolution pixel ``(2i, 2j)``, which is also the
+    ``K`` uses ``geometry.half_resolution_intrinsics`` (rows 0 and 1 halved, docs/method.md §2.1);
+    under that rule feature pixel ``(i, j)`` sits at full-resolution pixel ``(2i, 2j)``, which is also the
     centre of the 7x7 stride-2 ``conv1`` tap window that produces phi. So depth and weights are
     resized by taking those pixels (``[..., ::2, ::2]``): the exact true depth at each feature
     pixel, with no blending of foreground and background depth across an edge (a 2x2 average would).

@@ -11,7 +11,12 @@ from __future__ import annotations
 import pathlib
 from collections.abc import Mapping, Sequence
 
+import cv2
 import numpy as np
+
+# matplotlib is imported inside the functions that draw: it takes about a second to import (its
+# figure module most of it), which every importer of this module (the trainer and the evaluation,
+# through their pictures) would otherwise pay at start-up, run or not.
 
 
 def colorize_disparity(
@@ -47,8 +52,6 @@ def splat_points(values: np.ndarray, shape: tuple[int, int], radius: int = 1) ->
     """Sparse map [H,W] (0 = no data) onto a grid of ``shape`` (h, w): each value lands on the pixel
     its position maps to, the largest winning (the nearest point, for disparity), then grown by
     ``radius`` pixels so that points stay visible. -> [h,w] float32, 0 where no point fell."""
-    import cv2
-
     values = np.asarray(values, np.float32)
     height, width = values.shape
     v, u = np.nonzero(values > 0)
@@ -98,8 +101,6 @@ def _normalise(values: np.ndarray) -> np.ndarray:
 
 
 def _resize(array: np.ndarray, height: int, width: int) -> np.ndarray:
-    import cv2
-
     if array.shape[:2] == (height, width):
         return array
     return cv2.resize(

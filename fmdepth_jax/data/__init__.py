@@ -5,9 +5,15 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
+import time
 
 import ml_collections
+
+from fmdepth_jax.data import kitti, video
+from fmdepth_jax.data.synthetic import SyntheticSource
+from fmdepth_jax.runtime import errors, logs
 
 SPLITS = ("train", "val", "test")
 
@@ -33,14 +39,10 @@ def make_source(
     ``ground_truth`` (``eval.ground_truth``: "velodyne" | "improved") pins where a KITTI raw source
     takes depth from; None: wherever it is (training's layout prior). ``gt_root`` (``eval.gt_root``):
     the depth maps of own footage (``data.name="video"``; its test split is the held-out part)."""
-    from fmdepth_jax.runtime.errors import ConfigError
-
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     frame_ids = tuple(data.frame_ids)
     if data.name == "synthetic":
-        from fmdepth_jax.data.synthetic import SyntheticSource
-
         world_split, world_seed = _SYNTHETIC_WORLDS[split]
         count = {"train": data.num_train, "val": data.num_val, "test": data.num_test}[split]
         # Test and validation render one target per world stretch so they cover many streets.
@@ -56,7 +58,7 @@ def make_source(
         )
     if data.name in ("kitti_raw", "kitti_odom"):
         if not data.root:
-            raise ConfigError(
+            raise errors.ConfigError(
                 f"data.name={data.name!r} needs --config.data.root=<KITTI folder> "
                 f"(see docs/data.md)"
             )
@@ -65,7 +67,7 @@ def make_source(
             split_file = list(inline)
         else:
             if not data.split_dir:
-                raise ConfigError(
+                raise errors.ConfigError(
                     f"data.name={data.name!r} needs --config.data.split_dir=<folder with "
                     f"the split files> (see docs/data.md)"
                 )
@@ -74,8 +76,6 @@ def make_source(
                 raise FileNotFoundError(
                     f"split file {split_file} (data.{split}_split) does not exist"
                 )
-        from fmdepth_jax.data import kitti
-
         intrinsics = KITTI_INTRINSICS[data.get("intrinsics", "fixed")]
         if data.name == "kitti_raw":
             depth = KITTI_GROUND_TRUTH[ground_truth] if ground_truth else "auto"
@@ -98,10 +98,8 @@ def make_source(
             skip_unreadable=data.skip_unreadable,
         )
     if data.name == "video":
-        from fmdepth_jax.data import video
-
         return video.make_video_source(data, split, gt_root=gt_root)
-    raise ConfigError(
+    raise errors.ConfigError(
         f"unknown data.name {data.name!r}; use synthetic, kitti_raw, kitti_odom or video"
     )
 
@@ -117,11 +115,6 @@ def check_files(
     pipeline then replaces those samples); otherwise raises ``errors.DataError`` naming the first
     and how many there are.
     """
-    import os
-    import time
-
-    from fmdepth_jax.runtime import errors, logs
-
     entries = getattr(source, "entries", None)
     if entries is None:
         return []

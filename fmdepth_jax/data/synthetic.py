@@ -55,10 +55,12 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
+import cv2
 import numpy as np
 
+from fmdepth_jax.config_base import KITTI_NORMALIZED_K
+
 __all__ = [
-    "KITTI_NORMALIZED_K",
     "CAMERA_HEIGHT_M",
     "STEREO_BASELINE_M",
     "FAR_DEPTH_M",
@@ -68,12 +70,8 @@ __all__ = [
     "SyntheticSource",
     "world_seed",
     "export_kitti_layout",
-    "read_calib_file",
 ]
 
-# Same values as fmdepth_jax.geometry.KITTI_NORMALIZED_K (kept local so the data code does not
-# import jax): row 0 is multiplied by the width, row 1 by the height.
-KITTI_NORMALIZED_K = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]], np.float32)
 CAMERA_HEIGHT_M = 1.65
 STEREO_BASELINE_M = 0.54
 FAR_DEPTH_M = 80.0
@@ -1057,7 +1055,7 @@ class _ViewCache:
 
 
 class SyntheticSource:
-    """Random-access source of synthetic samples (see the data contract in the team CONTRACT).
+    """Random-access source of synthetic samples (the source contract: docs/design.md §4.1).
 
     Sample ``i`` is frame ``margin + i % frames_per_world`` of world ``i // frames_per_world`` of
     the split, where ``margin`` = the largest temporal offset in ``frame_ids``.
@@ -1316,22 +1314,6 @@ def _write_oxts(world: SyntheticWorld, drive_dir: pathlib.Path, date: str) -> No
     )
 
 
-def read_calib_file(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """Parse a KITTI calibration text file (``key: numbers``) into float64 arrays; non-numeric
-    values (``calib_time``) are skipped."""
-    out: dict[str, np.ndarray] = {}
-    with open(path) as f:
-        for line in f:
-            if ":" not in line:
-                continue
-            key, value = line.split(":", 1)
-            try:
-                out[key.strip()] = np.array([float(x) for x in value.split()])
-            except ValueError:
-                continue
-    return out
-
-
 def export_kitti_layout(
     out_dir: str | os.PathLike,
     *,
@@ -1420,8 +1402,6 @@ def _write_drive(
     world: SyntheticWorld, drive_dir: pathlib.Path, date: str, height: int, width: int
 ) -> None:
     """Images, timestamps and ground-truth depth of both cameras of one drive."""
-    import cv2  # local: the renderer itself needs only numpy
-
     stamps = "".join(_timestamp(date, f) for f in range(world.num_frames))
     for cam, side in (("image_02", "l"), ("image_03", "r")):
         img_dir = drive_dir / cam / "data"

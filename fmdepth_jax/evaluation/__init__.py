@@ -1,9 +1,8 @@
-"""Evaluation: KITTI Eigen-split depth metrics and KITTI odometry metrics (SPEC §6), numpy only."""
+"""Evaluation: the Eigen-split depth metrics and the KITTI odometry metrics (docs/method.md §8)."""
 
 from fmdepth_jax.evaluation.depth import (
     GARG_CROP_FRACTIONS,
     METRIC_NAMES,
-    STEREO_SCALE_FACTOR,
     compute_depth_errors,
     depth_metrics,
     disparity_to_depth,
@@ -32,7 +31,6 @@ from fmdepth_jax.evaluation.odometry import (
 __all__ = [
     "GARG_CROP_FRACTIONS",
     "METRIC_NAMES",
-    "STEREO_SCALE_FACTOR",
     "compute_depth_errors",
     "depth_metrics",
     "disparity_to_depth",

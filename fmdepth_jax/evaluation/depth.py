@@ -1,4 +1,4 @@
-"""Depth evaluation on the KITTI Eigen split (SPEC §6), host-side numpy.
+"""Depth evaluation on the KITTI Eigen split (docs/method.md §8.1), host-side numpy.
 
 The pipeline for one test image is:
 
@@ -24,7 +24,7 @@ GARG_CROP_FRACTIONS = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
 # Order of the metric columns in tables and in `evaluate_depth` outputs.
 METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
-# Table headings of SPEC §7 for each metric.
+# Table headings of the paper's tables (docs/method.md §10) for each metric.
 _TABLE_HEADINGS = {
     "abs_rel": "abs_rel",
     "sq_rel": "sq_rel",
@@ -34,10 +34,6 @@ _TABLE_HEADINGS = {
     "a2": "δ2",
     "a3": "δ3",
 }
-
-# Metric depth per unit of predicted depth in stereo-trained (MS) models: true KITTI baseline
-# 0.54 m over the nominal 0.015 of the training stereo transform (SPEC §1).
-STEREO_SCALE_FACTOR = 36.0
 
 
 def garg_crop_mask(height: int, width: int) -> np.ndarray:
@@ -95,7 +91,7 @@ def depth_metrics(
     min_depth: float = 1e-3,
     max_depth: float = 80.0,
 ) -> dict[str, float]:
-    """Eigen-split metrics of one predicted depth map against its ground truth (SPEC §6).
+    """Eigen-split metrics of a predicted depth map against its ground truth (docs/method.md §8.1).
 
     Args:
       gt: [H,W] ground-truth depth in metres, 0 (or anything outside (min_depth, max_depth)) = invalid.
@@ -103,8 +99,8 @@ def depth_metrics(
         (`resize_disparity_to_gt` + `disparity_to_depth`).
       median_scaling: monocular protocol, multiply pred by median(gt)/median(pred) over the valid
         pixels. Ignored when `scale` is given.
-      scale: fixed factor instead of median scaling (36 for stereo-trained MS models,
-        `STEREO_SCALE_FACTOR`). Takes precedence over `median_scaling`.
+      scale: fixed factor instead of median scaling (36 for stereo-trained MS models on KITTI,
+        the config's `eval.stereo_scale`). Takes precedence over `median_scaling`.
       crop: "garg" (Eigen protocol) or None.
       min_depth, max_depth: valid pixels satisfy min_depth < gt < max_depth (strict); the scaled
         prediction is clamped to [min_depth, max_depth].
@@ -274,7 +270,7 @@ def post_process_disparity(disp: np.ndarray, disp_of_flipped: np.ndarray) -> np.
 def format_depth_table(
     results_by_setting: Mapping[str, Mapping[str, float]], digits: int = 3
 ) -> str:
-    """Markdown table in the layout of SPEC §7, one row per setting (insertion order).
+    """Markdown table laid out as the paper's (docs/method.md §10), one row per setting, in order.
 
     | setting | abs_rel | sq_rel | rmse | rmse_log | δ1 | δ2 | δ3 |
     |---|---|---|---|---|---|---|---|

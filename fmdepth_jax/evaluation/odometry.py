@@ -1,4 +1,6 @@
-"""Odometry evaluation (SPEC §6): trajectories, scale alignment, the KITTI devkit metric, snippet ATE.
+"""Odometry evaluation: trajectories, scale alignment, the KITTI devkit metric, snippet ATE.
+
+The protocols are those of docs/method.md §8.2 and §8.3.
 
 Pose conventions (all host-side numpy, float64):
 - An *absolute* pose P[i] is the KITTI ground-truth convention: the 4x4 (or 3x4) matrix that maps
@@ -6,8 +8,8 @@ Pose conventions (all host-side numpy, float64):
   Its translation column is the position of camera i.
 - A *relative* pose rel[i] maps points of frame i+1 into frame i (camera i+1 -> camera i), so that
   P[i+1] = P[i] @ rel[i] and rel[i] = inv(P[i]) @ P[i+1].
-- The networks output *target -> source* transforms (SPEC §1, DESIGN: T maps target-camera points
-  into the source camera). For target = frame i and source = frame i+1 (the pose net sees the
+- The networks output *target -> source* transforms (docs/method.md §2.3: T maps target-camera
+  points into the source camera). For target = frame i and source = frame i+1 (the pose net sees the
   pair in temporal order and, the source being later, the pose is not inverted) this is
   T[i] = inv(rel[i]); `trajectory_from_target_to_next` inverts and chains those.
   (With target i+1 and source i the network's T is rel[i] itself: use `chain_relative_poses`.)
@@ -258,7 +260,7 @@ def kitti_odometry_errors(
     lengths: Sequence[float] = KITTI_LENGTHS,
     step_size: int = KITTI_STEP_SIZE,
 ) -> dict:
-    """The KITTI odometry devkit metric (SPEC §6) of an absolute trajectory against ground truth.
+    """The KITTI devkit metric (docs/method.md §8.2) of an absolute trajectory against the truth.
 
     pred_poses, gt_poses: [N,4,4] or [N,3,4] absolute poses, KITTI convention, same N. No alignment
     is done here: scale a monocular trajectory with `align_scale` first.
@@ -271,7 +273,7 @@ def kitti_odometry_errors(
     Units: t_err is reported in % (metres per metre x 100), r_err in degrees per 100 m
     (rad/m x 180/pi x 100). Beware the factor-100 trap of the reference toolkit: it printed
     rad/m x 180/pi, i.e. degrees per METRE, under the label "deg/100m", so its rotation numbers must
-    be multiplied by 100 before comparing with published tables (e.g. SPEC §7's 2.11 deg/100 m on
+    be multiplied by 100 before comparing with published tables (e.g. the paper's 2.11 deg/100 m on
     sequence 09). Distances are float64 here; the C++ devkit accumulates them in float32, which moves
     a segment end by one frame when a distance ties a threshold to ~1e-3 m (measured: 1 of the 3283
     segments of sequence 00 differs, none of sequences 09 and 10).

@@ -1,4 +1,4 @@
-"""Odometry evaluation of a trained PoseNet on a frame sequence (SPEC §6, KITTI sequences 09/10).
+"""Odometry evaluation of a trained PoseNet on a frame sequence (docs/method.md §8.2: KITTI 09/10).
 
 ``predict_sequence_poses`` runs the pose network on consecutive pairs (frame i, frame i+1) in
 jitted batches, exactly as training sees a pair whose source follows the target (temporal order,
@@ -17,11 +17,14 @@ import pathlib
 import time
 from collections.abc import Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from fmdepth_jax import geometry
+from fmdepth_jax.analysis import viz
+from fmdepth_jax.data import pipeline, synthetic
 from fmdepth_jax.evaluation import odometry
 from fmdepth_jax.runtime import compiler, logs
 
@@ -161,8 +164,6 @@ def evaluate_transforms(
     result["rot_err_deg"] = float(_rotation_angles_deg(step_error[:, :3, :3]).mean())
 
     if out_dir is not None:
-        from fmdepth_jax.analysis import viz
-
         out_dir = pathlib.Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         title = f"{name}: t_err {result['t_err']:.2f} %, r_err {result['r_err']:.2f} deg/100 m"
@@ -221,10 +222,6 @@ def read_sequence_frames(
     Resized as the data pipeline does (area when shrinking, bilinear when enlarging); greyscale is
     repeated over the three channels.
     """
-    import cv2
-
-    from fmdepth_jax.data import pipeline
-
     frames = []
     for path in paths:
         image = cv2.imread(
@@ -292,8 +289,6 @@ def load_sequence(config, name: str) -> tuple[np.ndarray, np.ndarray]:
     """
     d, e = config.data, config.eval
     if d.name == "synthetic":
-        from fmdepth_jax.data import synthetic
-
         if not name.isdigit():
             raise ValueError(
                 f"eval.odometry_sequences: synthetic drives are numbered (e.g. '0'), got {name!r}"

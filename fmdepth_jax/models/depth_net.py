@@ -63,7 +63,7 @@ class CRPBlock(nn.Module):
 
 
 class FeatDepthDecoder(nn.Module):
-    """FeatDepth cascaded-refinement decoder (SPEC §2).
+    """FeatDepth cascaded-refinement decoder (docs/method.md §3.2).
 
     Input: 5 encoder features (f0 unused). Output: 4 sigmoid disparities finest first,
     [B,H/2,W/2,1], [B,H/4,..], [B,H/8,..], [B,H/16,..], float32.

@@ -16,8 +16,7 @@ imported PyTorch state dict maps by rule (convert.py):
 Every convolution pads explicitly the way torch does (stem 7x7/2 pad 3, 3x3 pad 1, 1x1 pad 0)
 and the stem max-pool pads with -inf; 'SAME' padding would shift stride-2 layers by one pixel
 against torchvision weights. BatchNorm uses eps 1e-5 and flax momentum 0.9 (torch momentum 0.1).
-One known, negligible difference: flax updates the running variance with the biased batch
-variance, torch with the unbiased one (a factor n/(n-1), n = B*h*w >= a few thousand).
+The running variance averages the unbiased batch variance, as torch's does (``models.ops.norm``).
 """
 
 from __future__ import annotations
@@ -113,7 +112,7 @@ def check_images(x: jax.Array, *, channels: int, multiple: int, min_size: int, w
 def max_pool_torch(x: jax.Array, window: int, stride: int, padding: int) -> jax.Array:
     """torch.nn.MaxPool2d(window, stride, padding) on NHWC: padded cells are -inf, never win.
 
-    Separable, with an argmax-reusing gradient (``models.pooling``: XLA:CPU's 2-D window max and
+    Separable, with an argmax-reusing gradient (``models.ops.pooling``: XLA:CPU's 2-D window max and
     its transpose are slow).
     """
     return pooling.max_pool(x, window, stride, padding)

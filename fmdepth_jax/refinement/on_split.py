@@ -1,7 +1,7 @@
 """The authors' online refinement: keep training the one model on the whole test split.
 
-``fmdepth_jax.refinement.per_sample`` follows the paper's text (SPEC §5: each test sample refined alone from the
-trained weights). The authors' code produced the paper's starred rows differently
+``fmdepth_jax.refinement.per_sample`` follows the paper's text (docs/method.md §7: each test
+sample refined alone from the trained weights). The authors' code produced the paper's starred rows differently
 (``config/cfg_kitti_fm_refine.py``): it resumes the final training checkpoint and trains on the
 test split for 20 more epochs with everything of training: the augmentation, BatchNorm and dropout
 in training mode, gradient clipping, Adam's state resumed, the learning rate back at its base value
@@ -15,6 +15,7 @@ the schedule's own count restarts at 0, as theirs restarted its lr.
 
 from __future__ import annotations
 
+import pathlib
 import time
 
 import jax
@@ -23,8 +24,9 @@ import numpy as np
 import optax
 
 from fmdepth_jax import system
+from fmdepth_jax.data import make_source
 from fmdepth_jax.runtime import logs, parallel
-from fmdepth_jax.train import training
+from fmdepth_jax.train import checkpointing, training
 
 
 def refinement_schedule_config(
@@ -71,8 +73,6 @@ def continue_training(
       ``(params, batch_stats, info)``; ``info``: ``steps``, ``epochs``, ``samples``, ``lr`` (the
       rate of each step), ``resumed_optimizer``, ``seconds`` and ``opt_state`` (the final one).
     """
-    from fmdepth_jax.data import make_source
-
     source = make_source(
         config.data, "test"
     )  # images and neighbours only: wherever depth is does not matter
@@ -123,10 +123,6 @@ def saved_optimizer_state(
     """The optimiser state of a run folder's (or its checkpoints/ folder's) newest readable
     checkpoint, restored into the structure the config's optimiser has; None for other forms of
     weights (a converted or PyTorch file holds none)."""
-    import pathlib
-
-    from fmdepth_jax.train import checkpointing
-
     path = pathlib.Path(path)
     step = None
     if path.name.isdigit() and (path / "state").is_dir():  # one step folder: checkpoints/<step>

@@ -1,4 +1,4 @@
-"""Online refinement (SPEC §5): keep optimising the training objective on each test sample, then predict.
+"""Online refinement (docs/method.md §7): optimise the training objective on each test sample.
 
 For one test sample (target, temporal neighbours and, in MS mode, the stereo partner: a pipeline
 batch dict with leading batch 1, un-augmented) ``refine`` runs K Adam steps of
@@ -13,8 +13,8 @@ the steps dispatched from Python (``refine_chunk_host``, ``default_strategy``). 
 computes the same thing.
 
 Choices, and why:
-- Only DepthNet and PoseNet are updated; FeatureNet is frozen (SPEC §5), so the feature-metric
-  term keeps its fixed phi and FeatureNet's own losses are not computed (``feature_mode`` is set
+- Only DepthNet and PoseNet are updated; FeatureNet is frozen (docs/method.md §7), so the
+  feature-metric term keeps its fixed phi and FeatureNet's own losses are not computed (``feature_mode`` is set
   to "frozen" for the refinement objective even for a jointly trained run: those terms do not
   depend on depth or pose parameters, so leaving them out changes no gradient, only the reported
   total).
@@ -193,7 +193,7 @@ def refine(
       params: ``{"depth", "pose", "feature"}`` of the trained model (a state's ``params``).
       batch_stats: the matching running statistics (never modified).
       sample: model inputs with leading batch 1 (module docstring).
-      steps: K optimisation steps (SPEC §5: 20). lr: Adam learning rate.
+      steps: K optimisation steps (the paper: 20). lr: Adam learning rate.
       rng: PRNG key (dropout with ``train=True``, auto-masking noise in M mode).
       train: BN/dropout mode during the steps (default False: running statistics, no dropout).
     Returns:
@@ -368,9 +368,8 @@ def refine_chunk(
     return jax.lax.map(one, xs, batch_size=vmap_width)
 
 
-# ``refine`` / ``refine_with_losses`` jitted with the networks, ``steps`` and ``train`` static
-# (``lr`` is traced: changing it does not recompile).
-refine_jit = compiler.jit(refine, static_argnums=0, static_argnames=("steps", "train"))
+# ``refine_with_losses`` jitted with the networks, ``steps`` and ``train`` static (``lr`` is traced:
+# changing it does not recompile).
 refine_with_losses_jit = compiler.jit(
     refine_with_losses, static_argnums=0, static_argnames=("steps", "train")
 )
@@ -589,13 +588,3 @@ def refine_split(
             logs.print_progress("refining", int(idx[-1]) + 1, n, start, "samples")
     depths = np.concatenate(depths)
     return (depths, np.concatenate(losses)) if with_losses else depths
-
-
-def estimated_chunk_bytes(params: dict, chunk_size: int) -> int:
-    """Rough memory of a chunk's parameter copies: params, gradients and Adam's two moments (x4)."""
-    size = sum(
-        int(np.prod(x.shape)) * x.dtype.itemsize
-        for k in TRAINABLE
-        for x in jax.tree.leaves(params[k])
-    )
-    return 4 * size * chunk_size

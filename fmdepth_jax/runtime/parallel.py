@@ -14,8 +14,11 @@ from typing import Any
 import jax
 import numpy as np
 from absl import logging
+from jax.experimental import multihost_utils
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+
+from fmdepth_jax.runtime import errors
 
 DATA_AXIS = "data"
 
@@ -87,8 +90,6 @@ def check_batch_size(global_batch_size: int, mesh: jax.sharding.Mesh) -> int:
     """Returns the per-process batch size, or raises if the global batch does not split evenly."""
     num_devices = mesh.devices.size
     if global_batch_size % num_devices:
-        from fmdepth_jax.runtime import errors
-
         raise errors.ConfigError(
             f"train.batch_size={global_batch_size} is not divisible by the {num_devices} devices of the "
             f"mesh; choose a multiple of {num_devices} (per-device batch x devices)."
@@ -96,23 +97,32 @@ def check_batch_size(global_batch_size: int, mesh: jax.sharding.Mesh) -> int:
     return global_batch_size // jax.process_count()
 
 
-def to_global(batch: dict[str, np.ndarray], mesh: jax.sharding.Mesh) -> dict[str, jax.Array]:
-    """This process's slice of a batch -> global arrays sharded ``P('data')`` (see
-    ``data.pipeline.to_global_batch``, the one implementation)."""
-    from fmdepth_jax.data.pipeline import to_global_batch
+def to_global(
+    batch: dict[str, np.ndarray], mesh: jax.sharding.Mesh, data_axis: str = DATA_AXIS
+) -> dict[str, jax.Array]:
+    """This process's batch -> global ``jax.Array``s sharded ``P(data_axis)`` on the leading axis.
 
-    return to_global_batch(batch, mesh, DATA_AXIS)
-
-
-def replicate(tree: Any, mesh: jax.sharding.Mesh) -> Any:
-    """Places a host pytree (identical on every process) replicated on the mesh."""
-    sharding = replicated(mesh)
-    return jax.tree.map(
-        lambda x: jax.make_array_from_callback(
-            np.shape(x), sharding, lambda idx: np.asarray(x)[idx]
-        ),
-        tree,
-    )
+    Each process passes the rows it loaded (its process slice); the global batch is their
+    concatenation in process order. The local batch must split evenly over this process's devices.
+    64-bit leaves (``index``) become 32-bit unless ``jax_enable_x64`` is set, as for any jax array.
+    """
+    if data_axis not in mesh.axis_names:
+        raise ValueError(
+            f"mesh axes {mesh.axis_names} have no '{data_axis}' axis; build the mesh with it."
+        )
+    sharding = NamedSharding(mesh, P(data_axis))
+    out = {}
+    for key, value in batch.items():
+        local = np.asarray(value)
+        try:
+            out[key] = jax.make_array_from_process_local_data(sharding, local)
+        except ValueError as e:
+            raise ValueError(
+                f"batch key '{key}' of local shape {local.shape} cannot be sharded over mesh axis "
+                f"'{data_axis}' of size {mesh.shape[data_axis]} ({jax.process_count()} process(es)); "
+                "make the per-process batch size a multiple of this process's devices on that axis."
+            ) from e
+    return out
 
 
 def compile_then_sync(jitted: Any, name: str) -> Any:
@@ -125,8 +135,6 @@ def compile_then_sync(jitted: Any, name: str) -> Any:
     """
     if jax.process_count() == 1:
         return jitted
-    from jax.experimental import multihost_utils
-
     compiled: dict[Any, Any] = {}
 
     def call(*args):

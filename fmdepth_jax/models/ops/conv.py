@@ -52,16 +52,16 @@ _use_fast_paths = True
 
 
 def fast_paths_enabled() -> bool:
-    """False inside ``xla_convolutions()`` (read at trace time, also by ``models.pooling`` and
-    ``models.norm``)."""
+    """False inside ``xla_convolutions()`` (read at trace time, also by ``models.ops.pooling`` and
+    ``models.ops.norm``)."""
     return _use_fast_paths
 
 
 @contextlib.contextmanager
 def xla_convolutions():
     """Within the block, the networks trace plain XLA ops: ``conv_general_dilated`` traces
-    ``lax.conv_general_dilated`` itself, ``models.pooling.max_pool`` traces ``reduce_window`` and
-    ``models.norm.BatchNorm`` flax's reductions without its custom gradient."""
+    ``lax.conv_general_dilated`` itself, ``models.ops.pooling.max_pool`` traces ``reduce_window``
+    and ``models.ops.norm.BatchNorm`` flax's reductions without its custom gradient."""
     global _use_fast_paths
     previous, _use_fast_paths = _use_fast_paths, False
     try:

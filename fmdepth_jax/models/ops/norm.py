@@ -12,7 +12,7 @@ second of the two cores' time per step (a ``jax.profiler`` trace of ``bench/trai
 Here every channel sum is a product with a row of ones, ``ones[1,P] @ x[P,C]``, which XLA:CPU
 runs as a streaming matrix product. Results agree with flax's to float rounding
 (``tests/test_norm.py``). The normalisation carries a ``custom_vjp``, so forward-mode autodiff
-does not pass through it; inside ``models.conv.xla_convolutions()`` BatchNorm traces plain ops
+does not pass through it; inside ``models.ops.conv.xla_convolutions()`` BatchNorm traces plain ops
 (flax's reductions and no custom rule), as the convolution and the max pool do there.
 """
 
