@@ -2,6 +2,7 @@
 
     python train.py --config=configs/synthetic.py --workdir=runs/synthetic
     python train.py --config=configs/featdepth_kitti.py:ms --config.data.root=KITTI --workdir=runs/ms
+    python train.py --config=configs/synthetic.py:tiny --print_config
 
 Any config field can be overridden with --config.a.b=value; an unknown field is an error.
 Re-running with the same --workdir resumes from its latest checkpoint (a finished run says so and,
@@ -17,23 +18,22 @@ if __name__ == "__main__":
 
 import sys
 
-from absl import app, flags, logging
-from ml_collections import config_flags
+from absl import flags, logging
 
-from fmdepth_jax import config_base
-from fmdepth_jax.runtime import cli, files
+from fmdepth_jax.runtime import cli
 
-_CONFIG = config_flags.DEFINE_config_file(
-    "config", None, "Experiment config file[:variant].", lock_config=True
+_CONFIG = cli.define_config_flag("Experiment config file[:variant] (required).")
+_WORKDIR = flags.DEFINE_string(
+    "workdir", None, "Run folder for checkpoints, logs and results (required; a rerun resumes it)."
 )
-_WORKDIR = flags.DEFINE_string("workdir", None, "Folder for checkpoints, logs and results.")
-flags.mark_flags_as_required(["config", "workdir"])
 
 
 def main(argv):
-    if len(argv) > 1:
-        raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+    cli.no_arguments(argv)
     logging.set_verbosity(logging.WARNING)
+    from fmdepth_jax import config_base
+    from fmdepth_jax.runtime import files
+
     config_base.check(_CONFIG.value)  # before jax is imported: a wrong number fails at once
     files.check_run_folder(_WORKDIR.value, "--workdir")
     from fmdepth_jax.train import experiment
@@ -49,4 +49,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    cli.run(main)
+    cli.run(main, required=("config", "workdir"))

@@ -1,9 +1,8 @@
 """The built-in default: FeatDepth (MS) on the procedural synthetic street world.
 
-Variants: ``configs/synthetic.py`` (the README's main job, under 10 minutes on a 2-core CPU),
+Variants: ``configs/synthetic.py`` (the README's main job: about 8 minutes on a 2-core CPU),
 ``:tiny`` (tests: a few steps of a test-sized network), ``:full`` (3000 steps at 96x320 with the
-authors' decoder dropout: 61 minutes with the evaluation on a 2-core CPU, 1.07 steps/s unloaded;
-docs/results.md).
+authors' decoder dropout). docs/results.md has what each gives.
 """
 
 from fmdepth_jax.config_base import base_config
@@ -21,34 +20,30 @@ def get_config(variant: str | None = None):
     c.model.depth_layers = 18
     c.model.pose_layers = 18
     c.model.feature_layers = 18
-    # DepthNet: a half-width ResNet-18 encoder and a narrow decoder (the whole run: ~8 minutes on 2 cores).
-    # No dropout in DepthNet's decoder (the authors' 0.5 on f3 and f4 regularises a run that sees each
-    # sample once and ends under-fitted: training images score as the test images do). Without it
-    # abs_rel went 0.146 -> 0.147 (seed 0), 0.164 -> 0.150 (seed 1) and 0.149 -> 0.145 (seed 2), and
-    # seed 1's moved far less between checkpoints 50 steps apart (docs/results.md, issue 20).
+    # DepthNet: a half-width ResNet-18 encoder and a narrow decoder. No dropout in its decoder: the
+    # authors' 0.5 on f3 and f4 regularises a run that sees each sample about once and ends
+    # under-fitted (docs/fidelity.md row 24).
     c.model.depth_kwargs = {"width": 32, "decoder_channels": 64, "dropout_rate": 0.0}
-    # PoseNet and FeatureNet at quarter width: 1000 steps took 690 s of CPU instead of 1,007 s, which
-    # buys 1500 steps in less time than 1000 took at width 32. Seeds 0 / 1 / 2: abs_rel 0.134 / 0.142 /
-    # 0.131 in about 8 minutes, against 0.147 / 0.150 / 0.145 in 9-10 minutes for 1000 steps at width 32
-    # (1300 steps: 0.135 / 0.147 / 0.142).
+    # PoseNet and FeatureNet at quarter width: 1000 steps cost 690 s of CPU instead of 1,007 s at
+    # width 32, which pays for the 1500 steps.
     c.model.pose_kwargs = {"width": 16, "decoder_channels": 32}
     c.model.feature_kwargs = {"width": 16, "decoder_channels": (4, 8, 16, 32, 64)}
     c.train.feature_mode = "joint"
     c.train.batch_size = 4
     # A high lr, halved at 60 % and 85 % of the run (in epochs of the 4000 training samples: 1500
-    # steps of 4 are 1.5): 1000 steps of it gave 0.146-0.164 over three seeds with the decoder's
-    # dropout, against 0.174-0.215 for 600 steps at a constant 2e-4 (docs/results.md, issue 20).
+    # steps of 4 are 1.5 epochs).
     c.train.lr = 1e-3
     c.train.warmup_steps = 100
     c.train.num_steps = 1500
     c.train.lr_decay_epochs = (0.9, 1.275)  # steps 900 and 1275: 60 % and 85 % of the run
     c.train.log_every = 25
-    # No validation or picture during the run (their compiles and passes are 50 s of a 9-minute
-    # job); the evaluation at the end scores the test world and writes the depth pictures.
+    # No validation or pictures during the run (their compiles and passes would take about 50 s);
+    # the evaluation at the end scores the test world and writes the depth pictures. TensorBoard
+    # gets one picture, of the last step (one compile of the depth network).
     c.train.val_batches = 0
     c.train.val_every = 1000
     c.train.checkpoint_every = 500
-    c.train.image_every = 100_000
+    c.train.image_every = 1500
     c.eval.batch_size = 16
     c.eval.odometry_sequences = ("0",)  # a 100-frame drive through an unseen street
     variant = variant or ""
@@ -73,7 +68,7 @@ def get_config(variant: str | None = None):
         c.train.val_every = 10
         c.train.val_batches = 1
         c.train.checkpoint_every = 10
-        c.train.image_every = 1000
+        c.train.image_every = 30  # one TensorBoard picture, of the last step
         c.train.async_checkpoints = False
         c.eval.batch_size = 4
         c.eval.odometry_sequences = ()

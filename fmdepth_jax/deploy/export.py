@@ -387,8 +387,8 @@ def input_specs(pred: Predictor, batch: int | None) -> list:
 def fuse_select_max(graph) -> int:
     """Rewrites ``Where(Greater(a, b), a, b)`` into ``Max(a, b)`` in an ONNX graph; returns the count.
 
-    The networks' separable max pool (``models.pooling``) keeps ties and an argmax for its custom
-    gradient, so it traces as compare-and-select; ONNX Runtime's Where was half the CPU time of the
+    The networks' separable max pool (``models.ops.pooling``) keeps ties and an argmax for its
+    custom gradient, so it traces as compare-and-select; ONNX Runtime's Where was half the CPU time of the
     exported DepthNet (ResNet-18 at 192x640), Max computes the same values. Greater nodes left
     without a consumer are dropped.
     """
@@ -485,11 +485,6 @@ def run_onnx(path: str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> dict[
     names = [o.name for o in session.get_outputs()]
     values = session.run(names, {k: np.asarray(v, np.float32) for k, v in inputs.items()})
     return dict(zip(names, values))
-
-
-def onnx_metadata(path: str | os.PathLike) -> dict[str, str]:
-    """The metadata_props of an ONNX file (``fmdepth.*`` keys)."""
-    return dict(onnx_session(path).get_modelmeta().custom_metadata_map)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -702,6 +697,17 @@ def export(
         )
     if fmt == "onnx":
         _require("onnx", "jax2onnx", "onnxruntime")
+    from fmdepth_jax.runtime import files
+
+    files.check_writable(out, "--out", is_file=True)  # before the minutes of tracing, not after
+
+    def stage(line: str) -> None:  # the steps take tens of seconds each on a small CPU
+        if announce:
+            print(
+                f"export: {line} ({time.perf_counter() - start:.0f} s)", file=sys.stderr, flush=True
+            )
+
+    stage(f"reading the model from {checkpoint}")
     model = load_model(checkpoint, config, what=what)
     # The JAX artefact runs predict.py's own resize; ONNX the equivalent slices (jax2onnx's resize
     # needs a fixed batch). verify compares either with predict.py's function.
@@ -712,10 +718,14 @@ def export(
         else predictor(model, what=what, height=height, width=width, upsample="slices")
     )
     out.parent.mkdir(parents=True, exist_ok=True)
+    size = f"{pred.height}x{pred.width}, batch {'any' if batch_size is None else batch_size}"
     if fmt == "onnx":
+        stage(f"tracing {what} ({size}) and converting it to ONNX")
         export_onnx(pred, out, batch_size)
     else:
+        stage(f"tracing {what} ({size}) and serialising it for {', '.join(platforms)}")
         export_jax(pred, out, batch_size, platforms)
+    stage(f"running {out.name} once and comparing it with the JAX model")
     parity = verify(fmt, out, reference, batch_size)
     summary = {
         "out": str(out),

@@ -1,4 +1,19 @@
-"""What the entry points (train.py, evaluate.py, predict.py) share: how they fail.
+"""What the entry points (train.py, evaluate.py, predict.py, export.py) share: their common flags,
+how they start, and how they fail.
+
+Each script defines its flags and calls ``run(main, required=...)``. Before ``main``:
+
+- ``--help`` lists the script's own flags and the shared ones (``--config``, ``--checkpoint``,
+  ``--print_config``, ``--debug``), each with its one line of help;
+- ``--print_config`` prints the resolved config (the file, its variant and every ``--config.*``
+  override; without ``--config``, the run's ``config.json``) as JSON and exits;
+- a missing required flag is one line;
+- XLA's compilations get announced and Ctrl-C during them acts at once
+  (``fmdepth_jax.runtime.compile_watch``), and compiled programs are kept on disk
+  (``fmdepth_jax.runtime.compile_cache``); XLA's own C++ log lines (its "Very slow compile?" alarm
+  among them) are off unless ``--debug`` or ``TF_CPP_MIN_LOG_LEVEL`` says otherwise.
+
+Failures:
 
 - A user error (``fmdepth_jax.runtime.errors.USER_ERRORS``: a bad flag, config value, file or checkpoint)
   prints one ``error: ...`` line on stderr and exits with status 1, without a traceback.
@@ -13,11 +28,13 @@ field is named with its full path and the fields that do exist.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import pathlib
 import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 from absl import app, flags
 
@@ -32,6 +49,24 @@ _DEBUG = flags.DEFINE_bool(
     "Show the Python traceback of a user error (a bad flag, "
     "config, file or checkpoint) instead of the one-line message; also "
     "FMDEPTH_DEBUG=1.",
+)
+_PRINT_CONFIG = flags.DEFINE_bool(
+    "print_config",
+    False,
+    "Print the resolved config (the --config file, its variant and every --config.* override; "
+    "without --config, the run's config.json) as JSON and exit.",
+)
+#: Flags of this module that every script's --help lists with its own.
+SHARED_FLAGS = ("config", "checkpoint", "print_config", "debug")
+#: Config fields that fix the networks' shapes: a checkpoint fits only a config that agrees on them.
+ARCHITECTURE_FIELDS = (
+    "model.",
+    "data.height",
+    "data.width",
+    "data.pose_height",
+    "data.pose_width",
+    "data.frame_ids",
+    "train.feature_mode",
 )
 
 
@@ -53,36 +88,58 @@ def debug_requested(argv: Sequence[str]) -> bool:
     )
 
 
+def define_config_flag(help_text: str):
+    """``--config=FILE[:variant]`` with ``--config.a.b=value`` overrides (ml_collections)."""
+    from ml_collections import config_flags
+
+    return config_flags.DEFINE_config_file("config", None, help_text, lock_config=True)
+
+
 def define_model_flags():
     """(--config, --checkpoint) of the scripts that load a trained model (predict.py, export.py):
     the config defaults to the run's config.json, the weights are any form of fmdepth_jax.weights."""
-    from ml_collections import config_flags
-
-    config = config_flags.DEFINE_config_file(
-        "config",
-        None,
-        "Model config file[:variant]; default: the run folder's config.json.",
-        lock_config=True,
+    config = define_config_flag(
+        "Model config file[:variant]; default: the run folder's config.json."
     )
     checkpoint = flags.DEFINE_string(
         "checkpoint",
         None,
-        "The model: a run folder, its checkpoints/ folder, a "
+        "The model (required): a run folder, its checkpoints/ folder, a "
         "checkpoints/<step> folder, a converted .msgpack, or the authors' / "
         "Monodepth2's PyTorch weights (fmdepth_jax.weights).",
     )
     return config, checkpoint
 
 
-def run(main: Callable[[list[str]], None], argv: Sequence[str] | None = None) -> None:
-    """``absl.app.run(main)`` with the failure behaviour of the module docstring."""
+def no_arguments(argv: Sequence[str]) -> None:
+    """Raises a one-line usage error for positional arguments of a script that takes only flags."""
+    if len(argv) > 1:
+        raise errors.UsageError(
+            f"unexpected arguments {' '.join(argv[1:])}; {pathlib.Path(argv[0]).name} takes only "
+            f"flags (--help lists them)"
+        )
+
+
+def run(
+    main: Callable[[list[str]], None],
+    argv: Sequence[str] | None = None,
+    *,
+    required: Sequence[str] = (),
+) -> None:
+    """``absl.app.run(main)`` with the start-up and failure behaviour of the module docstring;
+    ``required``: the flags without which ``main`` cannot run (``--print_config`` needs none)."""
     argv = list(sys.argv if argv is None else argv)
     debug = debug_requested(argv)
+    if (
+        not debug
+    ):  # read when jaxlib loads: XLA's C++ ERROR lines, its slow-compile alarm among them
+        os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    _list_shared_flags_in_help()
     try:
         problem = config_flag_problem(argv)
         if problem:
             fail(problem)
-        app.run(main, argv=argv)
+        app.run(_started(main, required), argv=argv)
     except KeyboardInterrupt:
         if debug:
             raise
@@ -97,11 +154,129 @@ def run(main: Callable[[list[str]], None], argv: Sequence[str] | None = None) ->
         fail(str(error))
 
 
+def _started(main: Callable[[list[str]], None], required: Sequence[str]):
+    def started(argv: list[str]) -> None:
+        if _PRINT_CONFIG.value:
+            print_config()
+            return
+        missing = [name for name in required if flags.FLAGS[name].value is None]
+        if missing:
+            flag = flags.FLAGS[missing[0]]
+            raise errors.UsageError(f"--{flag.name} is required: {flag.help}")
+        from fmdepth_jax.runtime import compile_cache, compile_watch
+
+        compile_cache.enable()
+        compile_watch.install_when_jax_loads()
+        main(argv)
+
+    return started
+
+
+def _list_shared_flags_in_help() -> None:
+    """absl's --help shows the main module's flags: this module's shared ones become its too."""
+    for name in SHARED_FLAGS:
+        if name in flags.FLAGS:
+            flags.FLAGS.register_key_flag_for_module(sys.argv[0], flags.FLAGS[name])
+
+
 def fail(message: str, status: int = EXIT_ERROR) -> None:
     """Prints ``error: message`` on stderr and exits with ``status``."""
     print(f"error: {message}", file=sys.stderr, flush=True)
     sys.stdout.flush()
     raise SystemExit(status)
+
+
+# ----------------------------------------------------------------------------------------------
+# The run's own config: config.json beside its checkpoints
+# ----------------------------------------------------------------------------------------------
+def saved_config_file(path: str | os.PathLike | None) -> pathlib.Path | None:
+    """The ``config.json`` of the run that ``path`` belongs to (a run folder, its checkpoints/
+    folder or one checkpoints/<step> folder), or None."""
+    if not path:
+        return None
+    path = pathlib.Path(path)
+    for folder in (path, path.parent, path.parent.parent):
+        if (folder / "config.json").is_file() and (folder / "checkpoints").is_dir():
+            return folder / "config.json"
+    return None
+
+
+def config_or_saved(config, *sources: str | None, flag: str = "--workdir"):
+    """``config`` (``--config``) when given, else the config.json of the first run among
+    ``sources`` that has one; a one-line error when there is none."""
+    if config is not None:
+        return config
+    for source in sources:
+        saved = saved_config_file(source)
+        if saved is not None:
+            from fmdepth_jax import weights
+
+            return weights.config_from_json(saved)
+    named = next((s for s in sources if s), None)
+    where = f"{named} holds no config.json of a training run" if named else f"{flag} is not given"
+    raise errors.UsageError(
+        f"--config is needed: {where}; pass --config=configs/<file>.py[:variant] (the config the "
+        f"model was trained with)"
+    )
+
+
+def print_config() -> None:
+    """Prints the resolved config as JSON (``--print_config``)."""
+    config = flags.FLAGS["config"].value if "config" in flags.FLAGS else None
+    names = [n for n in ("checkpoint", "workdir") if n in flags.FLAGS]
+    sources = [flags.FLAGS[n].value for n in names]
+    config = config_or_saved(config, *sources, flag=f"--{names[0]}" if names else "--workdir")
+    print(config.to_json_best_effort(indent=2, sort_keys=True), flush=True)
+
+
+def _flat(tree, prefix: str = "") -> dict:
+    if isinstance(tree, dict):
+        out = {}
+        for key, value in tree.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: tree}
+
+
+def architecture_differences(config, saved: pathlib.Path) -> list[str]:
+    """``field: A there, B here`` for each field of ``ARCHITECTURE_FIELDS`` in which ``config``
+    and the saved run config ``saved`` (a config.json) differ."""
+    try:
+        old = _flat(json.loads(saved.read_text()))
+    except (OSError, ValueError):
+        return []
+    new = _flat(json.loads(config.to_json_best_effort()))
+    # Over the fields of both: a group that is empty on one side ({} is flattened away) still differs.
+    return [
+        f"{key}: {old.get(key, '(not set)')!r} there, {new.get(key, '(not set)')!r} here"
+        for key in sorted(set(old) | set(new))
+        if old.get(key, _MISSING) != new.get(key, _MISSING)
+        and any(key == f or (f.endswith(".") and key.startswith(f)) for f in ARCHITECTURE_FIELDS)
+    ]
+
+
+_MISSING = object()
+
+
+@contextlib.contextmanager
+def naming_the_trained_config(config, source: str | None) -> Iterator[None]:
+    """A checkpoint that does not fit ``--config`` is reported with the config it was trained with:
+    the run's config.json, the fields in which it differs, and that omitting --config uses it."""
+    try:
+        yield
+    except errors.UserError as error:
+        saved = saved_config_file(source) if config is not None else None
+        if saved is None or type(error).__name__ not in ("WeightsError", "CheckpointError"):
+            raise
+        differences = architecture_differences(config, saved)
+        if not differences:
+            raise
+        shown = "; ".join(differences[:3]) + ("; ..." if len(differences) > 3 else "")
+        hint = (
+            f" The checkpoint was trained with the config in {saved} ({shown}): omit --config to "
+            f"use it."
+        )
+        raise errors.UserError(str(error).rstrip() + hint) from error
 
 
 # ----------------------------------------------------------------------------------------------

@@ -79,7 +79,8 @@ def drop_records_after(path: pathlib.Path, step: int) -> int:
     if not path.is_file():
         return 0
     kept, dropped = [], 0
-    for line in path.read_text().splitlines():
+    # Bytes that are not UTF-8 (a disk error, an editor) spoil their line, not the file.
+    for line in path.read_bytes().decode("utf-8", errors="replace").splitlines():
         try:
             record = json.loads(line)
             keep = int(record["step"]) <= step
@@ -96,13 +97,27 @@ def drop_records_after(path: pathlib.Path, step: int) -> int:
     return dropped
 
 
+# (what, start) -> (time, done) of a loop's first report: its first items include compiling.
+_FIRST_REPORT: dict[tuple[str, float], tuple[float, int]] = {}
+
+
 def print_progress(what: str, done: int, total: int, start: float, unit: str) -> None:
     """Rewrites one stderr line ``what: done/total unit, elapsed, ETA``; ends it when done == total.
 
-    ``start`` is the ``time.time()`` at which the loop began.
+    ``start`` is the ``time.time()`` at which the loop began. The ETA is measured from the loop's
+    first report on, once there is a second: the first items wait for XLA to compile the loop's
+    program, which the rest do not.
     """
-    elapsed = time.time() - start
-    eta = elapsed / max(done, 1) * (total - done)
+    now = time.time()
+    elapsed = now - start
+    first_time, first_done = _FIRST_REPORT.setdefault((what, start), (now, done))
+    if done > first_done:
+        per_item = (now - first_time) / (done - first_done)
+    else:
+        per_item = elapsed / max(done, 1)
+    eta = per_item * (total - done)
+    if done >= total:
+        _FIRST_REPORT.pop((what, start), None)
     print(
         f"\r{what}: {done}/{total} {unit}, {elapsed:.0f} s elapsed, ETA {eta:.0f} s",
         end="" if done < total else "\n",
