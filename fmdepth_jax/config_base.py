@@ -7,11 +7,22 @@ loudly (the config is locked by the entry points).
 from __future__ import annotations
 
 import importlib.util
+import math
 import os
 import pathlib
 
 import ml_collections
+import numpy as np
 
+from fmdepth_jax.runtime import errors
+
+#: The normalised KITTI intrinsics of the authors' and Monodepth2's code (``data.intrinsics="fixed"``):
+#: row 0 is multiplied by the image width, row 1 by its height. They average the calibration dates;
+#: the true 2011_09_26 values are 0.581 / 1.924 / 0.491 / 0.461.
+KITTI_NORMALIZED_K = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]], np.float32)
+#: The nominal baseline of the training stereo transform: a stereo-trained model's depth is in units
+#: of it, so metric depth = (true baseline / NOMINAL_STEREO_BASELINE) x predicted depth.
+NOMINAL_STEREO_BASELINE = 0.015
 #: torchvision's ImageNet ResNet files (IMAGENET1K_V1, as the authors' torchvision `pretrained=True`), by
 #: depth, where the KITTI configs look for them (relative to the working directory; docs/data.md).
 IMAGENET_RESNETS = {18: "pretrained/resnet18-f37072fd.pth", 50: "pretrained/resnet50-0676ba61.pth"}
@@ -27,8 +38,8 @@ def base_config() -> ml_collections.ConfigDict:
     # Weights to start from (any form of fmdepth_jax.weights: a run folder, an orbax checkpoint, a
     # converted .msgpack or an original PyTorch file): every network that init_from holds.
     c.init_from = ""
-    # ImageNet starts (SPEC §4): a torchvision ResNet file (.pth / .safetensors / .npz, fc.* dropped)
-    # per encoder; the pose encoder's conv1 is tiled over its two frames and halved. Empty: random.
+    # ImageNet starts (docs/method.md §6): a torchvision ResNet file (.pth / .safetensors / .npz,
+    # fc.* dropped) per encoder; the pose encoder's conv1 is tiled over its two frames and halved. Empty: random.
     c.init = i = ml_collections.ConfigDict()
     i.depth_encoder = ""
     i.pose_encoder = ""
@@ -58,7 +69,7 @@ def base_config() -> ml_collections.ConfigDict:
     d.augment = True
     d.skip_unreadable = False
     # KITTI intrinsics: "fixed" (the authors' and Monodepth2's fx/W 0.58, fy/H 1.92, cx = cy = 0.5 for
-    # every image, SPEC §1) or "calibrated" (each date's true K from its calibration files).
+    # every image; docs/method.md §2.1) or "calibrated" (each date's K from its calibration files).
     d.intrinsics = "fixed"
     d.cameras = "auto"  # kitti_odom: "gray" (image_0/1, the authors'), "color" (image_2/3), auto: colour if present
     # Own footage (data.name="video", configs/video.py, fmdepth_jax/data/video.py). data.intrinsics
@@ -96,7 +107,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.loss = l = ml_collections.ConfigDict()
     l.automask = ml_collections.config_dict.placeholder(
         bool
-    )  # None: on for M, off for MS (SPEC §3)
+    )  # None: on for M, off for MS (docs/method.md §4.2)
     l.smoothness = "featdepth"  # featdepth | monodepth2 | none
     l.smooth_orders = (1, 2)
     l.smooth_weight = 1e-3
@@ -143,27 +154,27 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval = e = ml_collections.ConfigDict()
     e.at_end = True  # train.py evaluates the final model on the test split
     e.batch_size = 8
-    e.stereo_scale = 36.0  # metric depth = 36 x predicted with the nominal 0.015 baseline
+    e.stereo_scale = 36.0  # KITTI's 0.54 m over NOMINAL_STEREO_BASELINE: metric = 36 x predicted
     e.median_scaling = True
     # KITTI test depth: "velodyne" (the Eigen protocol of the paper: the raw scan projected as in
-    # SPEC §6, or a projection of it in proj_depth/velodyne) or "improved" (the depth benchmark's
-    # proj_depth/groundtruth maps, with the 652-frame eigen_benchmark split). Never one for the other.
+    # docs/method.md §8.1, or a projection of it in proj_depth/velodyne) or "improved" (the depth
+    # benchmark's proj_depth/groundtruth maps, with the 652-frame eigen_benchmark split). Never one for the other.
     e.ground_truth = "velodyne"
     # Also the flip-averaged prediction (Monodepth2's --post_process) as rows of their own.
     e.post_process = False
     e.depth = (
         True  # depth metrics on the test split (False for splits without depth, e.g. odometry)
     )
-    # Online refinement (SPEC §5): Adam steps of the objective per test sample; 0 = off, paper 20.
+    # Online refinement (docs/method.md §7): Adam steps per test sample; 0 = off, the paper 20.
     e.refine_steps = 0
     e.refine_lr = 1e-4
     e.refine_chunk = 8  # samples refined per compiled call (parameter copies held at once)
-    # "sample" (the paper's text, SPEC §5: each test sample alone, eval.refine_steps steps) or "split"
-    # (the authors' code: the model keeps training on the whole test split for eval.refine_epochs
+    # "sample" (the paper's text: each test sample alone, eval.refine_steps steps) or "split" (the
+    # authors' code: the model keeps training on the whole test split for eval.refine_epochs
     # epochs, augmentation and train-mode BatchNorm on, Adam resumed, lr restarted and halved half way).
     e.refine_mode = "sample"
     e.refine_epochs = 20
-    # Odometry (SPEC §6): KITTI sequence names ("09", "10") or synthetic drive numbers ("0").
+    # Odometry (docs/method.md §8.2): KITTI sequence names ("09", "10") or synthetic drives ("0").
     # KITTI raw: PoseNet's 5-frame ATE on the test split's window of each drive against its OXTS
     # trajectory, beside a constant-velocity baseline (evaluation.drive_poses).
     e.drive_poses = False
@@ -220,10 +231,22 @@ def _get(config: ml_collections.ConfigDict, dotted: str):
     return node
 
 
+def _non_finite_fields(node, prefix: str = "") -> list[str]:
+    """``"field=value: must be a finite number"`` for every NaN or infinity anywhere in a config,
+    in tuples and network kwargs too: no field of a run means anything with one."""
+    if isinstance(node, (ml_collections.ConfigDict, dict)):
+        return [p for key in node.keys() for p in _non_finite_fields(node[key], f"{prefix}{key}.")]
+    if isinstance(node, (tuple, list)):
+        if any(isinstance(v, float) and not math.isfinite(v) for v in node):
+            return [f"{prefix[:-1]}={tuple(node)!r}: must hold finite numbers"]
+        return [p for i, v in enumerate(node) for p in _non_finite_fields(v, f"{prefix}{i}.")]
+    if isinstance(node, float) and not math.isfinite(node):
+        return [f"{prefix[:-1]}={node!r}: must be a finite number"]
+    return []
+
+
 def config_problems(config: ml_collections.ConfigDict) -> list[str]:
     """Every rule that a config's numbers break, as ``"field=value: rule"`` strings (empty: fine)."""
-    import math
-
     problems = []
 
     def number(field):
@@ -302,6 +325,8 @@ def config_problems(config: ml_collections.ConfigDict) -> list[str]:
         for field in ("data.num_train", "data.num_test"):
             integer(field, 1)
         integer("data.num_val", 0)
+    named = {problem.split("=", 1)[0] for problem in problems}
+    problems.extend(p for p in _non_finite_fields(config) if p.split("=", 1)[0] not in named)
     return problems
 
 
@@ -340,30 +365,52 @@ def _video_problems(config: ml_collections.ConfigDict, number, integer) -> list[
             lambda v: v > 0 and v != float("inf"),
             "stereo needs the cameras' distance in metres (> 0)",
         )
-    from fmdepth_jax.data import video
-    from fmdepth_jax.runtime import errors
-
     try:
-        video.parse_intrinsics_setting(d.intrinsics)
+        parse_intrinsics_setting(d.intrinsics)
     except errors.ConfigError as error:
         problems.append(str(error))
     return problems
 
 
+def parse_intrinsics_setting(text: str) -> tuple[float, float, float, float] | pathlib.Path | None:
+    """``data.intrinsics`` of a video config: "" (none), "fx,fy,cx,cy", or a file path."""
+    text = str(text).strip()
+    if not text:
+        return None
+    try:
+        values = tuple(float(p) for p in text.replace(" ", "").split(","))
+    except ValueError:
+        values = ()
+    if len(values) == 4:
+        if not all(math.isfinite(v) for v in values):
+            raise errors.ConfigError(
+                f"data.intrinsics={text!r}: fx, fy, cx and cy must be finite numbers"
+            )
+        if values[0] <= 0 or values[1] <= 0:
+            raise errors.ConfigError(f"data.intrinsics={text!r}: fx and fy must be positive")
+        return values
+    path = pathlib.Path(text)
+    if path.is_file():
+        return path
+    raise errors.ConfigError(
+        f"data.intrinsics={text!r}: expected 'fx,fy,cx,cy' (pixels of the original frames, "
+        f"or normalised by their width and height when all are below 4) or the path of "
+        f"an intrinsics file"
+    )
+
+
 def stereo_scale(config: ml_collections.ConfigDict) -> float:
     """Metres per unit of predicted depth of a stereo-trained model: the training stereo pair is
-    placed 0.015 apart (SPEC §1), so own footage with a ``data.stereo_baseline`` of b metres gives
-    b / 0.015; KITTI's is ``eval.stereo_scale`` (36)."""
+    placed 0.015 apart (docs/method.md §2.5), so own footage with a ``data.stereo_baseline`` of b
+    metres gives b / 0.015; KITTI's is ``eval.stereo_scale`` (36)."""
     baseline = float(config.data.get("stereo_baseline", 0.0) or 0.0)
     if config.data.name == "video" and baseline > 0:
-        return baseline / 0.015
+        return baseline / NOMINAL_STEREO_BASELINE
     return float(config.eval.stereo_scale)
 
 
 def check(config: ml_collections.ConfigDict) -> None:
     """Raises ``errors.ConfigError`` naming every field whose value breaks its rule."""
-    from fmdepth_jax.runtime import errors
-
     problems = config_problems(config)
     if problems:
         raise errors.ConfigError("config: " + "; ".join(problems))

@@ -53,6 +53,29 @@ def _dtype(name: str):
     return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[name]
 
 
+def _apply(module, params: dict, batch_stats: dict, x: jax.Array, *, train: bool, rngs=None):
+    """``(output, batch statistics)`` of one network on ``x``: in training with the batch's statistics
+    and the running ones updated (and ``rngs``, e.g. dropout's), else with the running statistics,
+    which come back unchanged."""
+    variables = {"params": params, "batch_stats": batch_stats}
+    if not train:
+        return module.apply(variables, x, train=False), batch_stats
+    out, updates = module.apply(variables, x, train=True, mutable=["batch_stats"], rngs=rngs)
+    return out, updates["batch_stats"]
+
+
+def _module_kwargs(kwargs) -> dict:
+    """A ``model.*_kwargs`` group as module attributes: lists (a JSON override, or a config.json
+    read back) become tuples, since Flax modules are hashed and a list is not hashable."""
+
+    def hashable(value):
+        if isinstance(value, (list, tuple)):
+            return tuple(hashable(v) for v in value)
+        return value
+
+    return {key: hashable(value) for key, value in dict(kwargs).items()}
+
+
 def build_networks(config: ml_collections.ConfigDict) -> Networks:
     """Builds the modules and the objective configuration from a run config."""
     model, loss = config.model, config.loss
@@ -62,10 +85,12 @@ def build_networks(config: ml_collections.ConfigDict) -> Networks:
         num_layers=model.depth_layers,
         decoder=model.depth_decoder,
         dtype=_dtype(model.dtype),
-        **dict(model.get("depth_kwargs", {})),
+        **_module_kwargs(model.get("depth_kwargs", {})),
     )
-    pose = PoseNet(num_layers=model.pose_layers, **dict(model.get("pose_kwargs", {})))
-    feature = FeatureNet(num_layers=model.feature_layers, **dict(model.get("feature_kwargs", {})))
+    pose = PoseNet(num_layers=model.pose_layers, **_module_kwargs(model.get("pose_kwargs", {})))
+    feature = FeatureNet(
+        num_layers=model.feature_layers, **_module_kwargs(model.get("feature_kwargs", {}))
+    )
     automask = loss.automask if loss.automask is not None else not stereo
     obj = objective.ObjectiveConfig(
         automask=bool(automask),
@@ -141,8 +166,8 @@ def predict_poses(
     Returns:
       (T [B,S_t,4,4] mapping target-camera points into each temporal source, new pose batch stats).
     The pose net always sees a pair in temporal order (earlier, later); for a source before the
-    target its output maps source->target and is inverted (SPEC §1). All pairs go through the net
-    in one call (stacked along the batch axis), so they share one set of batch statistics; with
+    target its output maps source->target and is inverted (docs/method.md §2.3). All pairs go
+    through the net in one call (stacked along the batch axis), so they share one set of batch statistics; with
     ``nets.pose_pairs_separate`` (training only) each pair is its own call, as in the authors'
     ``predict_poses``, and the running statistics are updated once per pair, in frame order.
     """
@@ -156,13 +181,9 @@ def predict_poses(
     stats = batch_stats["pose"]
     outputs = []
     for call in calls:
-        variables = {"params": params["pose"], "batch_stats": stats}
-        stacked = jnp.concatenate(call, axis=0)
-        if train:
-            out, updates = nets.pose.apply(variables, stacked, train=True, mutable=["batch_stats"])
-            stats = updates["batch_stats"]
-        else:
-            out = nets.pose.apply(variables, stacked, train=False)
+        out, stats = _apply(
+            nets.pose, params["pose"], stats, jnp.concatenate(call, axis=0), train=train
+        )
         outputs.append(out)
     axis_angle = jnp.concatenate([o[0] for o in outputs], axis=0)
     translation = jnp.concatenate([o[1] for o in outputs], axis=0)
@@ -196,16 +217,14 @@ def batch_objective(
     if nets.feature_mode == "autoencoder":
         return _autoencoder_batch_objective(nets, params, batch_stats, batch, train=train)
     r_drop, r_noise = jax.random.split(rng)
-    depth_vars = {"params": params["depth"], "batch_stats": batch_stats["depth"]}
-    target_input = batch["images_aug"][:, 0]
-    if train:
-        disparities, updates = nets.depth.apply(
-            depth_vars, target_input, train=True, mutable=["batch_stats"], rngs={"dropout": r_drop}
-        )
-        depth_stats = updates["batch_stats"]
-    else:
-        disparities = nets.depth.apply(depth_vars, target_input, train=False)
-        depth_stats = batch_stats["depth"]
+    disparities, depth_stats = _apply(
+        nets.depth,
+        params["depth"],
+        batch_stats["depth"],
+        batch["images_aug"][:, 0],
+        train=train,
+        rngs={"dropout": r_drop},
+    )
 
     transforms, pose_stats = predict_poses(
         nets, params, batch_stats, batch["pose_images_aug"], train=train
@@ -237,14 +256,9 @@ def batch_objective(
 
     feature_stats = batch_stats["feature"]
     if nets.feature_mode == "joint":
-        feat_vars = {"params": params["feature"], "batch_stats": batch_stats["feature"]}
-        if train:
-            (features, recs), updates = nets.feature.apply(
-                feat_vars, images[:, 0], train=True, mutable=["batch_stats"]
-            )
-            feature_stats = updates["batch_stats"]
-        else:
-            features, recs = nets.feature.apply(feat_vars, images[:, 0], train=False)
+        (features, recs), feature_stats = _apply(
+            nets.feature, params["feature"], feature_stats, images[:, 0], train=train
+        )
         ae_total, ae_terms = objective.autoencoder_objective(
             recs, images[:, 0], features, config=nets.objective_config
         )
@@ -258,7 +272,7 @@ def batch_objective(
 def _autoencoder_batch_objective(
     nets: Networks, params: dict, batch_stats: dict, batch: Batch, *, train: bool
 ) -> tuple[jax.Array, tuple[dict, dict]]:
-    """FeatureNet pre-training (SPEC §3, single view): L_rec + L_dis + L_cvt on every frame.
+    """FeatureNet pre-training (docs/method.md §5.2): L_rec + L_dis + L_cvt on every frame alone.
 
     The auto-encoder sees and reconstructs the un-jittered frames (flipped with the sample), as the
     authors' ``mono_autoencoder`` does with ``("color", 0, 0)``: its features are then those of the
@@ -268,15 +282,9 @@ def _autoencoder_batch_objective(
     b, f, h, w, c = images.shape
     # Each frame of a sample is an independent training image for the auto-encoder.
     flat = images.reshape(b * f, h, w, c)
-    feat_vars = {"params": params["feature"], "batch_stats": batch_stats["feature"]}
-    if train:
-        (features, recs), updates = nets.feature.apply(
-            feat_vars, flat, train=True, mutable=["batch_stats"]
-        )
-        feature_stats = updates["batch_stats"]
-    else:
-        features, recs = nets.feature.apply(feat_vars, flat, train=False)
-        feature_stats = batch_stats["feature"]
+    (features, recs), feature_stats = _apply(
+        nets.feature, params["feature"], batch_stats["feature"], flat, train=train
+    )
     total, terms = objective.autoencoder_objective(
         recs, flat, features, config=nets.objective_config
     )

@@ -10,7 +10,13 @@ import pathlib
 import tempfile
 
 # tests/ is on sys.path, as for every test module.
-from suite_env import FAST_COMPILE_FLAG, pythonpath_with
+from suite_env import (
+    FAST_COMPILE_FLAG,
+    missing,
+    prerequisites_required,
+    pythonpath_with,
+    required_message,
+)
 
 os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count=8 {FAST_COMPILE_FLAG}")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -49,25 +55,56 @@ SHARED_DATA = pathlib.Path(
 
 @pytest.fixture(scope="session")
 def shared_data() -> pathlib.Path:
-    """The folder of real KITTI samples (see ../shared/data/PROVENANCE.md); skips when absent."""
+    """The folder of real KITTI samples (FMDEPTH_SHARED_DATA); skips when absent, fails under
+    FMDEPTH_REQUIRE_SHARED=1."""
     if not SHARED_DATA.is_dir():
-        pytest.skip(
-            f"real-data folder {SHARED_DATA} is absent (set FMDEPTH_SHARED_DATA to point at it)"
+        missing(
+            f"the real-data folder {SHARED_DATA} is absent",
+            "set FMDEPTH_SHARED_DATA to the folder of real KITTI samples",
         )
     return SHARED_DATA
 
 
+# pytest.importorskip's reason, as its skip reports carry it (tests and module-level calls alike).
+_IMPORT_SKIP = "Skipped: could not import "
+_EXTRAS_REMEDY = "install the extras as .ci/run does (pip install -e '.[test,parity,export]')"
+
+
+def _fail_if_required(report) -> None:
+    """Under FMDEPTH_REQUIRE_SHARED=1, an importorskip skip (torch, onnx, ... absent) becomes a
+    failure with a one-line message; the other skips (a CPU-only check on a GPU, ...) stay skips."""
+    if not (report.skipped and prerequisites_required()) or hasattr(report, "wasxfail"):
+        return
+    if not isinstance(report.longrepr, tuple) or not report.longrepr[2].startswith(_IMPORT_SKIP):
+        return
+    reason = report.longrepr[2].removeprefix("Skipped: ")
+    report.outcome = "failed"
+    report.longrepr = required_message(reason, _EXTRAS_REMEDY)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_if_required(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_if_required(outcome.get_result())
+
+
 # Test files that take minutes, longest first (the test seconds of each, from bench/suite_time.py on
-# a fresh clone, 2026-12-18). The suite runs in two processes, a file in each at a time (pyproject's
+# a fresh clone). The suite runs in two processes, a file in each at a time (pyproject's
 # addopts: -n 2 --dist loadfile --no-loadscope-reorder), in this order: the workers begin with the
-# long files, so that none of them is left running alone at the end while the other worker idles
-# (with the previous order the workers ended 171 s apart, test_reference_parity.py last).
+# long files, so that none of them is left running alone at the end while the other worker idles.
 # test_failure_paths.py comes after test_training.py on the same worker, so that the tiny programs
 # its train.py runs load from the cache instead of being compiled beside test_training's set-up.
 LONG_FILES_FIRST = (
     "test_training.py",  # 455 s
     "test_refine.py",  # 438
     "test_failure_paths.py",  # 326
+    "test_reliability.py",  # about 380 on a loaded 2-core CPU; after failure_paths for its cache
     "test_parallel.py",  # 149
     "test_video.py",
     "test_reference_parity.py",

@@ -1,4 +1,4 @@
-"""What users meet when something goes wrong (issue 21's ten cases), through the real entry points.
+"""What users meet when something goes wrong, through the real entry points.
 
 Every case runs train.py / evaluate.py / predict.py as a user would and checks the exit status, how
 many lines reach stderr and what they say, and that files which must not change stay byte-identical.
@@ -110,7 +110,7 @@ def truncate_newest_checkpoint(workdir: pathlib.Path) -> pathlib.Path:
 # 1. A resume with another config
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_1_resume_with_another_config_changes_nothing(finished_run, tmp_path):
+def test_resume_with_another_config_changes_nothing(finished_run, tmp_path):
     workdir = copy_of(finished_run, tmp_path)
     before = snapshot(workdir)
     proc = run(
@@ -142,9 +142,7 @@ def test_1_resume_with_another_config_changes_nothing(finished_run, tmp_path):
 # 2. Re-running a finished run
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_2_rerun_of_a_finished_run_says_so_and_evaluates_only_what_is_missing(
-    finished_run, tmp_path
-):
+def test_rerun_of_a_finished_run_says_so_and_evaluates_only_what_is_missing(finished_run, tmp_path):
     workdir = copy_of(finished_run, tmp_path)
     before = snapshot(workdir)
     proc = run("train.py", TINY, f"--workdir={workdir}", *SHORT)
@@ -164,7 +162,7 @@ def test_2_rerun_of_a_finished_run_says_so_and_evaluates_only_what_is_missing(
 # 3 and 10. SIGTERM while the periodic checkpoint of that step is written; preemption's exit status
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_3_sigterm_during_the_periodic_save_exits_143_and_the_run_finishes(tmp_path):
+def test_sigterm_during_the_periodic_save_exits_143_and_the_run_finishes(tmp_path):
     workdir = tmp_path / "run"
     args = [
         TINY,
@@ -223,7 +221,7 @@ def corrupt(path: pathlib.Path) -> None:
 
 
 @pytest.mark.slow
-def test_4_skip_unreadable_is_honoured_by_evaluate(finished_run, kitti_copy, tmp_path):
+def test_skip_unreadable_is_honoured_by_evaluate(finished_run, kitti_copy, tmp_path):
     corrupt(kitti_copy / DRIVE / "image_02" / "data" / "0000000003.png")  # in test samples 2, 3, 4
     # The tiny KITTI config builds the tiny synthetic networks, so the synthetic run's weights fit.
     common = [
@@ -248,7 +246,7 @@ def test_4_skip_unreadable_is_honoured_by_evaluate(finished_run, kitti_copy, tmp
 
 
 @pytest.mark.slow
-def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(kitti_copy, tmp_path):
+def test_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(kitti_copy, tmp_path):
     images = kitti_copy / DRIVE
     workdir = tmp_path / "run"
     command = [
@@ -311,7 +309,7 @@ def test_7_missing_files_fail_at_once_and_a_corrupt_one_saves_before_stopping(ki
         ("--config.train.lr=-1e-4", "train.lr=-0.0001: must be greater than 0"),
     ],
 )
-def test_5_config_numbers_are_checked_before_anything_runs(tmp_path, override, message):
+def test_config_numbers_are_checked_before_anything_runs(tmp_path, override, message):
     proc = run("train.py", TINY, f"--workdir={tmp_path / 'run'}", override, timeout=120)
     assert_one_line_error(proc, message)
     assert not (tmp_path / "run").exists()
@@ -332,13 +330,13 @@ def test_5_config_numbers_are_checked_before_anything_runs(tmp_path, override, m
         ),
     ],
 )
-def test_9_user_errors_are_one_line(tmp_path, args, message):
+def test_user_errors_are_one_line(tmp_path, args, message):
     proc = run("train.py", *args, f"--workdir={tmp_path / 'run'}", timeout=300)
     assert_one_line_error(proc, message)
     assert not (tmp_path / "run").exists()
 
 
-def test_9_a_file_as_workdir_and_debug_shows_the_traceback(tmp_path):
+def test_a_file_as_workdir_and_debug_shows_the_traceback(tmp_path):
     a_file = tmp_path / "notes.txt"
     a_file.write_text("mine")
     proc = run("train.py", TINY, f"--workdir={a_file}")
@@ -348,11 +346,11 @@ def test_9_a_file_as_workdir_and_debug_shows_the_traceback(tmp_path):
     assert a_file.read_text() == "mine"
     proc = run("train.py", TINY, f"--workdir={a_file}", "--debug")
     assert proc.returncode == 1 and "Traceback (most recent call last)" in proc.stderr
-    assert "UserError" in proc.stderr
+    assert "errors.UsageError: --workdir" in proc.stderr
 
 
 @pytest.mark.slow
-def test_9_ctrl_c_during_start_up_is_one_line(tmp_path):
+def test_ctrl_c_during_start_up_is_one_line(tmp_path):
     workdir = tmp_path / "run"
     # SIGINT at its default, as in a terminal: pytest-xdist's workers ignore it, and a child inherits
     # that (a Ctrl-C it ignores would simply be lost).
@@ -392,7 +390,7 @@ def test_9_ctrl_c_during_start_up_is_one_line(tmp_path):
 # 6. A truncated checkpoint; evaluate.py and predict.py create nothing they do not write
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_6_truncated_checkpoint_falls_back_to_the_newest_complete_one(finished_run, tmp_path):
+def test_truncated_checkpoint_falls_back_to_the_newest_complete_one(finished_run, tmp_path):
     workdir = copy_of(finished_run, tmp_path)
     step_dir = truncate_newest_checkpoint(workdir)
     proc = run("evaluate.py", TINY, f"--workdir={workdir}", "--baselines=False")
@@ -406,7 +404,7 @@ def test_6_truncated_checkpoint_falls_back_to_the_newest_complete_one(finished_r
     proc = run("predict.py", f"--checkpoint={workdir}", image, f"--out={tmp_path / 'out'}")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads((tmp_path / "out" / "predictions.json").read_text())["step"] == 2
-    # Training resumes from step 2, keeps the bad copy aside and logs each step once (case 10).
+    # Training resumes from step 2, keeps the bad copy aside and logs each step once.
     proc = run("train.py", TINY, f"--workdir={workdir}", *SHORT, "--config.train.num_steps=6")
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr and len(error_lines(proc)) <= 2, proc.stderr[-3000:]
@@ -421,7 +419,7 @@ def test_6_truncated_checkpoint_falls_back_to_the_newest_complete_one(finished_r
     assert train_steps == [2, 4, 6], train_steps
 
 
-def test_6_evaluate_on_a_folder_without_checkpoints_creates_nothing(tmp_path):
+def test_evaluate_on_a_folder_without_checkpoints_creates_nothing(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     proc = run("evaluate.py", TINY, f"--workdir={empty}")
@@ -443,7 +441,7 @@ def test_6_evaluate_on_a_folder_without_checkpoints_creates_nothing(tmp_path):
         ("b_clip.mp4", b"not a video at all", "cannot read video"),
     ],
 )
-def test_8_predict_checks_every_input_first(tmp_path, bad_name, content, message):
+def test_predict_checks_every_input_first(tmp_path, bad_name, content, message):
     frames = tmp_path / "frames"
     frames.mkdir()
     good = frames / "a_good.png"

@@ -289,7 +289,7 @@ def test_frame_folder_is_in_natural_order(footage):
 
 
 # ----------------------------------------------------------------------------------------------
-# Frames that are not usable (issue 18, item 4)
+# Frames that are not usable
 # ----------------------------------------------------------------------------------------------
 def _folder_of(footage, tmp_path, name, count=7):
     folder = tmp_path / name

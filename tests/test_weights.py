@@ -418,7 +418,7 @@ def test_predict_on_the_authors_checkpoint_gives_torchs_depth(R, files, tmp_path
             disp, size=(h, w), mode="bilinear", align_corners=False
         )
     sigmoid = disp[:, 0].numpy().astype(np.float64)
-    expected = 1.0 / (1.0 / 100.0 + (1.0 / 0.1 - 1.0 / 100.0) * sigmoid)  # SPEC §1, by hand
+    expected = 1.0 / (1.0 / 100.0 + (1.0 / 0.1 - 1.0 / 100.0) * sigmoid)  # docs/method.md §2.4
     for name, want in zip(["single", "f0", "f1"], expected):
         got = np.load(tmp_path / "out" / f"{name}.npy").astype(np.float64)
         assert got.shape == (h, w)

@@ -2,7 +2,7 @@
 
 Host-side numpy + OpenCV only (no jax), so it runs inside grain worker processes.
 
-Conventions (SPEC §1, §6):
+Conventions (docs/method.md §2, §8.1):
 - Transforms are 4x4 float64 (float32 in sample dicts); ``T_a_b`` maps points of frame ``b`` into
   frame ``a`` (X_a = T_a_b X_b). A *target->source* transform maps target-camera points into the
   source camera, as ``fmdepth_jax.geometry.warp`` expects.
@@ -28,17 +28,13 @@ from collections.abc import Iterable, Mapping, Sequence
 import cv2
 import numpy as np
 
+from fmdepth_jax.config_base import KITTI_NORMALIZED_K, NOMINAL_STEREO_BASELINE
 from fmdepth_jax.runtime import errors
 
 _log = logging.getLogger(__name__)
 
 PathLike = str | os.PathLike
 
-# The normalised intrinsics every Monodepth2-derived code uses for all of KITTI (averages over the
-# calibration dates; the true 2011_09_26 values are 0.581 / 1.924 / 0.491 / 0.461).
-MONODEPTH2_K_NORM = np.array([[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]], np.float32)
-# The nominal stereo baseline of the training objective (SPEC §1): metric depth = 36 x predicted.
-NOMINAL_STEREO_BASELINE = 0.015
 EARTH_RADIUS = 6378137.0  # metres, the value of the KITTI devkit's Mercator projection
 
 RAW_SIDE_TO_CAMERA = {"l": 2, "r": 3}
@@ -188,7 +184,25 @@ def _require(calib: Mapping[str, np.ndarray], key: str, path: PathLike, size: in
         raise KittiDataError(
             f"calibration file {path}: key {key!r} has {value.size} numbers, expected {size}"
         )
+    if not np.isfinite(value).all():
+        raise KittiDataError(
+            f"calibration file {path}: key {key!r} holds a value that is not a finite number "
+            f"({' '.join(f'{v:g}' for v in value)}); use the unmodified KITTI calibration file"
+        )
     return value
+
+
+def _projection(calib: Mapping[str, np.ndarray], key: str, path: PathLike) -> np.ndarray:
+    """calib[key] as a [3,4] projection whose pixel intrinsics can be inverted (fx, fy > 0), else
+    KittiDataError naming the file and the key: depth and the stereo offset divide by them."""
+    P = _require(calib, key, path, 12).reshape(3, 4)
+    if not (P[0, 0] > 0 and P[1, 1] > 0 and P[2, 2] != 0):
+        raise KittiDataError(
+            f"calibration file {path}: key {key!r} has fx={P[0, 0]:g}, fy={P[1, 1]:g}, "
+            f"P[2,2]={P[2, 2]:g}; a camera's focal lengths are positive and P[2,2] is 1: use "
+            f"the unmodified KITTI calibration file"
+        )
+    return P
 
 
 def _rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -230,8 +244,13 @@ def load_raw_calibration(calib_dir: PathLike) -> KittiCalibration:
     v2c = read_calib_file(v2c_path)
     P_rect, sizes = {}, {}
     for cam in range(4):
-        P_rect[cam] = _require(c2c, f"P_rect_0{cam}", c2c_path, 12).reshape(3, 4)
+        P_rect[cam] = _projection(c2c, f"P_rect_0{cam}", c2c_path)
         w, h = _require(c2c, f"S_rect_0{cam}", c2c_path, 2)
+        if not (w >= 1 and h >= 1):  # the intrinsics are normalised by this size
+            raise KittiDataError(
+                f"calibration file {c2c_path}: key 'S_rect_0{cam}' gives an image size of "
+                f"{w:g}x{h:g}; use the unmodified KITTI calibration file"
+            )
         sizes[cam] = (int(round(w)), int(round(h)))
     R_rect = _require(c2c, "R_rect_00", c2c_path, 9).reshape(3, 3)
     T_cam0_velo = _rigid(_require(v2c, "R", v2c_path, 9), _require(v2c, "T", v2c_path, 3))
@@ -246,7 +265,7 @@ def load_object_calibration(path: PathLike) -> KittiCalibration:
     """Read an object-benchmark-format ``calib/NNNNNN.txt`` (P0..P3, R0_rect, Tr_velo_to_cam and
     optional Tr_imu_to_velo). It carries no image size: pass the image shape where one is needed."""
     calib = read_calib_file(path)
-    P_rect = {cam: _require(calib, f"P{cam}", path, 12).reshape(3, 4) for cam in range(4)}
+    P_rect = {cam: _projection(calib, f"P{cam}", path) for cam in range(4)}
     R_rect = _require(calib, "R0_rect", path, 9).reshape(3, 3)
     T_cam0_velo = np.vstack(
         [_require(calib, "Tr_velo_to_cam", path, 12).reshape(3, 4), [0, 0, 0, 1]]
@@ -277,7 +296,7 @@ def load_calibration(calib: PathLike | KittiCalibration) -> KittiCalibration:
 def read_odometry_calib(path: PathLike) -> dict[int, np.ndarray]:
     """KITTI odometry ``sequences/NN/calib.txt`` -> {camera 0..3: [3,4] P matrix}."""
     calib = read_calib_file(path)
-    return {cam: _require(calib, f"P{cam}", path, 12).reshape(3, 4) for cam in range(4)}
+    return {cam: _projection(calib, f"P{cam}", path) for cam in range(4)}
 
 
 def intrinsics_from_projection(P: np.ndarray) -> np.ndarray:
@@ -313,7 +332,7 @@ def true_stereo_transform(P_target: np.ndarray, P_partner: np.ndarray) -> np.nda
     """[4,4] target camera -> stereo partner camera from the rectified projections.
 
     For a left target the partner is ~0.54 m to its right, so T[0,3] ~ -0.54 (side_sign -1), matching
-    the sign convention of SPEC §1 with the true instead of the nominal baseline.
+    the sign convention of docs/method.md §2.5 with the true instead of the nominal baseline.
     """
     return _rigid(np.eye(3), camera_offset(P_partner) - camera_offset(P_target))
 
@@ -321,7 +340,7 @@ def true_stereo_transform(P_target: np.ndarray, P_partner: np.ndarray) -> np.nda
 def nominal_stereo_transform(
     side_sign: float, flip_sign: float = 1.0, baseline: float = NOMINAL_STEREO_BASELINE
 ) -> np.ndarray:
-    """[4,4] the training stereo transform of SPEC §1: identity with T[0,3] = side * flip * baseline."""
+    """[4,4] training stereo transform (docs/method.md §2.5): T[0,3] = side * flip * baseline."""
     T = np.eye(4)
     T[0, 3] = side_sign * flip_sign * baseline
     return T
@@ -434,7 +453,7 @@ def read_odometry_poses(path: PathLike) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# Velodyne ground truth (Eigen benchmark, SPEC §6)
+# Velodyne ground truth (Eigen benchmark, docs/method.md §8.1)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -460,8 +479,8 @@ def generate_depth_map(
 ) -> np.ndarray:
     """Sparse ground-truth depth [H,W] float32 (metres, 0 = no point) from one Velodyne scan.
 
-    The Eigen-benchmark recipe (SPEC §6, as Monodepth2 computes it): keep points with x >= 0,
-    project with P_rect_0cam · R_rect_00 · T_velo->cam, depth = the point's Velodyne forward
+    The Eigen-benchmark recipe (docs/method.md §8.1, as Monodepth2 computes it): keep points with
+    x >= 0, project with P_rect_0cam · R_rect_00 · T_velo->cam, depth = the point's Velodyne forward
     coordinate x (not camera z), pixel = (round(u) - 1, round(v) - 1), keep pixels inside the
     image, and where several points land on one pixel keep the nearest.
 
@@ -721,6 +740,9 @@ def _stack_images(paths: Sequence[str]) -> np.ndarray:
     return np.stack(images)
 
 
+_REPORTED_UNREADABLE: set[str] = set()
+
+
 class _SkippingSource:
     """Shared load-error handling: with skip_unreadable, load() logs and returns None instead.
     Subclasses define ``_load(record) -> sample``."""
@@ -742,17 +764,19 @@ class _SkippingSource:
                 raise
             self.num_skipped += 1
             self.last_skip_message = f"sample {record['index']} ({record['line']}): {err}"
-            _log.warning(
-                "skipping unreadable %s [%d skipped so far]",
-                self.last_skip_message,
-                self.num_skipped,
-            )
+            if str(err) not in _REPORTED_UNREADABLE:  # each file once per process, not per read
+                _REPORTED_UNREADABLE.add(str(err))
+                _log.warning(
+                    "skipping unreadable %s [%d skipped so far]",
+                    self.last_skip_message,
+                    self.num_skipped,
+                )
             return None
 
 
 def _k_norm(record: dict, width: int, height: int, intrinsics: str) -> np.ndarray:
     if intrinsics == "monodepth2":
-        return MONODEPTH2_K_NORM.copy()
+        return KITTI_NORMALIZED_K.copy()
     size = record["calib_size"] or (width, height)
     return normalize_intrinsics(record["K"], *size).astype(np.float32)
 
@@ -891,7 +915,7 @@ class KittiRawSource(_SkippingSource):
                     self._image_stem(entry, entry.frame + f, entry.side), self.image_ext
                 )
                 frame = entry.frame + f
-                if not exists:  # SPEC §4: a missing neighbour falls back to the centre frame
+                if not exists:  # a missing neighbour is the centre frame (docs/method.md §6)
                     path, frame = target, entry.frame
             paths.append(str(path))
             frames.append(frame)

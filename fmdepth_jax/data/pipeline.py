@@ -1,11 +1,13 @@
-"""The grain input pipeline: source samples -> resized, augmented, batched numpy -> global arrays.
+"""The grain input pipeline: source samples -> resized, augmented, batched numpy.
 
-Chain (DESIGN principle 6), built on positions ``0..len(source)-1`` of a random-access source:
+Chain (docs/design.md §4.2), built on positions ``0..len(source)-1`` of a random-access source:
 
     process slice [process_index::process_count] -> seed -> shuffle -> repeat
     -> load (``source.load``, with substitution of unreadable samples) + resize with OpenCV
     -> augmentation (``random_map``: flip, colour jitter) -> batch (drop remainder)
     -> IterDataset (threads) -> optional multiprocessing prefetch
+
+``fmdepth_jax.runtime.parallel.to_global`` places a batch on the devices as global arrays.
 
 The pipeline works on positions rather than on the records themselves because substituting an
 unreadable sample needs to know where its neighbour is in the source.
@@ -38,12 +40,10 @@ import grain
 import numpy as np
 from absl import logging
 
+from fmdepth_jax.config_base import NOMINAL_STEREO_BASELINE
 from fmdepth_jax.runtime import errors
 
-# Nominal stereo baseline of the reference (SPEC §1): metric depth = 36 x predicted depth.
-STEREO_BASELINE = 0.015
-
-# Colour-jitter ranges of SPEC §4.
+# Colour-jitter ranges (docs/method.md §6).
 BRIGHTNESS_RANGE = (0.8, 1.2)
 CONTRAST_RANGE = (0.8, 1.2)
 SATURATION_RANGE = (0.8, 1.2)
@@ -101,7 +101,7 @@ def resize_nearest(array: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------
-# Geometry of a sample (numpy, so that grain workers never import jax)
+# Geometry of a sample (numpy: per-sample host work, no device round trip)
 # ----------------------------------------------------------------------------------------------
 def pixel_intrinsics(K_norm: np.ndarray, height: int, width: int) -> np.ndarray:
     """Normalised [3,3] intrinsics -> pixel intrinsics at (height, width): row 0 x width, row 1 x height."""
@@ -128,9 +128,9 @@ def mirror_poses(poses: np.ndarray) -> np.ndarray:
 
 
 def stereo_transform_np(
-    side_sign: float, flip_sign: float, baseline: float = STEREO_BASELINE
+    side_sign: float, flip_sign: float, baseline: float = NOMINAL_STEREO_BASELINE
 ) -> np.ndarray:
-    """[4,4] target -> stereo-partner transform, a pure x translation (SPEC §1).
+    """[4,4] target -> stereo-partner transform, a pure x translation (docs/method.md §2.5).
 
     T = I with T[0,3] = side_sign * flip_sign * baseline; side_sign is -1 for a left-camera target,
     flip_sign is -1 for a flipped sample. Numpy twin of ``fmdepth_jax.geometry.stereo_transform``.
@@ -241,12 +241,12 @@ def _check_sample(sample: dict[str, Any], num_frames: int, record: Any) -> None:
     ):
         raise ValueError(
             f"source.load({record!r}) returned 'images' {images.dtype} {images.shape}; expected uint8 "
-            f"[F={num_frames},H,W,3] in the order of source.frame_ids (see CONTRACT 'Data samples')."
+            f"[F={num_frames},H,W,3] in the order of source.frame_ids (docs/design.md §4.1)."
         )
     for key in ("K_norm", "side_sign"):
         if key not in sample:
             raise ValueError(
-                f"source.load({record!r}) returned no '{key}' (required by CONTRACT 'Data samples')."
+                f"source.load({record!r}) returned no '{key}' (required: docs/design.md §4.1)."
             )
     if np.shape(sample["K_norm"]) != (3, 3):
         raise ValueError(
@@ -261,6 +261,18 @@ def _check_sample(sample: dict[str, Any], num_frames: int, record: Any) -> None:
 
 class TooManyUnreadable(errors.DataError, RuntimeError):
     """A run of unreadable samples longer than substitution may bridge."""
+
+
+_REPORTED: set = set()
+
+
+def _first_time(key) -> bool:
+    """Whether ``key`` is new to this process: an unreadable file is met again in every epoch and
+    by every sample that reads it, and one warning of it is enough."""
+    if key in _REPORTED:
+        return False
+    _REPORTED.add(key)
+    return True
 
 
 def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[dict[str, Any], int]:
@@ -283,7 +295,7 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
                 raise
             sample, error = None, e
         if sample is not None:
-            if attempt:
+            if attempt and _first_time(("replaced", pos)):
                 logging.warning(
                     "pipeline: replaced %d unreadable sample(s) before position %d", attempt, pos
                 )
@@ -293,12 +305,9 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
                 f"source.load({record!r}) at position {pos} returned None (unreadable sample); fix the "
                 "file or pass skip_unreadable=True to replace it by the next readable sample."
             )
-        logging.warning(
-            "pipeline: unreadable sample at position %d (%r): %s",
-            pos,
-            record,
-            error or "load returned None",
-        )
+        # A source that returned None has said why itself; an error is said once per process.
+        if error is not None and _first_time(("error", str(error))):
+            logging.warning("pipeline: unreadable sample at position %d: %s", pos, error)
     raise TooManyUnreadable(
         f"{_MAX_SUBSTITUTIONS} consecutive samples from position {position} of the source are unreadable; "
         "the data folder is probably incomplete or the source points at the wrong place."
@@ -409,7 +418,7 @@ def finalize_sample(
 
 @dataclasses.dataclass(frozen=True)
 class Augment(grain.transforms.RandomMap):
-    """Random flip and colour jitter of SPEC §4, one draw per sample from grain's per-element rng."""
+    """Random flip and colour jitter (docs/method.md §6), one draw per sample from grain's rng."""
 
     flip_prob: float = 0.5
     jitter_prob: float = 0.5
@@ -554,7 +563,7 @@ def make_dataset(
       batch_size: per-process batch size; incomplete batches are dropped.
       seed: pipeline seed (shuffle and augmentation); combined with ``process_index``.
       shuffle, repeat, num_epochs: epoch handling (``num_epochs=None`` repeats forever).
-      augment: flip and colour jitter (SPEC §4) with probabilities ``flip_prob``/``jitter_prob``.
+      augment: flip and colour jitter (docs/method.md §6) with ``flip_prob``, ``jitter_prob``.
       process_index, process_count: this process's slice ``[process_index::process_count]``.
       num_workers: grain worker processes (0 = threads of this process only).
       skip_unreadable: replace unreadable samples by the next readable ones (counted in
@@ -601,39 +610,3 @@ def make_dataset(
             worker_init_fn=_worker_init,
         )
     return it_ds
-
-
-# ----------------------------------------------------------------------------------------------
-# Global arrays
-# ----------------------------------------------------------------------------------------------
-def to_global_batch(
-    batch: dict[str, np.ndarray], mesh: Any, data_axis: str = "data"
-) -> dict[str, Any]:
-    """This process's batch -> global ``jax.Array``s sharded ``P(data_axis)`` on the leading axis.
-
-    Each process passes the rows it loaded (its process slice); the global batch is their
-    concatenation in process order. The local batch must split evenly over this process's devices.
-    64-bit leaves (``index``) become 32-bit unless ``jax_enable_x64`` is set, as for any jax array.
-    """
-    # Imported here so that grain worker processes, which import this module, never load jax.
-    import jax
-    from jax.sharding import NamedSharding
-    from jax.sharding import PartitionSpec as P
-
-    if data_axis not in mesh.axis_names:
-        raise ValueError(
-            f"mesh axes {mesh.axis_names} have no '{data_axis}' axis; build the mesh with it."
-        )
-    sharding = NamedSharding(mesh, P(data_axis))
-    out = {}
-    for key, value in batch.items():
-        local = np.asarray(value)
-        try:
-            out[key] = jax.make_array_from_process_local_data(sharding, local)
-        except ValueError as e:
-            raise ValueError(
-                f"batch key '{key}' of local shape {local.shape} cannot be sharded over mesh axis "
-                f"'{data_axis}' of size {mesh.shape[data_axis]} ({jax.process_count()} process(es)); make the "
-                "per-process batch size a multiple of this process's devices on that axis."
-            ) from e
-    return out

@@ -51,7 +51,8 @@ from collections.abc import Iterator, Sequence
 import cv2
 import numpy as np
 
-from fmdepth_jax.runtime import errors
+from fmdepth_jax import config_base
+from fmdepth_jax.runtime import errors, files, logs
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
@@ -349,6 +350,11 @@ def read_intrinsics_file(path: str | os.PathLike) -> tuple[float, float, float, 
             f"{found}"
         )
     M = np.asarray(values, np.float64).reshape(3, len(values) // 3)
+    if not np.isfinite(M).all():
+        raise errors.DataError(
+            f"intrinsics file {path}: it holds a value that is not a finite number (NaN or "
+            f"infinity); write the camera's fx, fy, cx, cy in pixels"
+        )
     return float(M[0, 0]), float(M[1, 1]), float(M[0, 2]), float(M[1, 2])
 
 
@@ -374,27 +380,6 @@ def find_intrinsics_file(seq: SequenceInput, root: pathlib.Path) -> pathlib.Path
         folder = folder.parent
 
 
-def parse_intrinsics_setting(text: str) -> tuple[float, float, float, float] | pathlib.Path | None:
-    """``data.intrinsics`` of a video config: "" (none), "fx,fy,cx,cy", or a file path."""
-    text = str(text).strip()
-    if not text:
-        return None
-    parts = text.replace(" ", "").split(",")
-    if len(parts) == 4 and all(_is_number(p) for p in parts):
-        values = tuple(float(p) for p in parts)
-        if values[0] <= 0 or values[1] <= 0:
-            raise errors.ConfigError(f"data.intrinsics={text!r}: fx and fy must be positive")
-        return values
-    path = pathlib.Path(text)
-    if path.is_file():
-        return path
-    raise errors.ConfigError(
-        f"data.intrinsics={text!r}: expected 'fx,fy,cx,cy' (pixels of the original frames, "
-        f"or normalised by their width and height when all are below 4) or the path of "
-        f"an intrinsics file"
-    )
-
-
 def sequence_intrinsics(
     seq: SequenceInput,
     root: pathlib.Path,
@@ -404,7 +389,7 @@ def sequence_intrinsics(
     fov_deg: float = 0.0,
 ) -> tuple[np.ndarray, str]:
     """(pixel intrinsics [3,3] of the original frames, where they came from) for one sequence."""
-    given = parse_intrinsics_setting(setting)
+    given = config_base.parse_intrinsics_setting(setting)
     if isinstance(given, tuple):
         how = "normalised" if max(map(abs, given)) < 4 else "pixels"
         return intrinsics_matrix(*given, source_hw), f"data.intrinsics ({how})"
@@ -520,6 +505,8 @@ def prepare_sequence(
     prepared = _read_prepared(folder) if folder.is_dir() else None
     if prepared is not None:
         return prepared
+    # Checked before minutes of decoding, and again at the first write that fails.
+    files.check_writable(cache_dir, "the frame cache (data.cache_dir)")
     cache_dir.mkdir(parents=True, exist_ok=True)
     # Named by host and process: the processes of a multi-host run may share the cache folder.
     partial = cache_dir / f"{key}.partial-{socket.gethostname()}-{os.getpid()}"
@@ -551,8 +538,6 @@ def prepare_sequence(
                     names.append(name)
                     segments.append(segment)
                 if progress and stated > _PROGRESS_EVERY and count % _PROGRESS_EVERY == 0:
-                    from fmdepth_jax.runtime import logs
-
                     logs.print_progress(
                         f"decoding {seq.name}", count, max(stated, count), start, "frames"
                     )
@@ -580,8 +565,12 @@ def prepare_sequence(
             partial.rename(folder)
         except OSError:  # another process finished the same sequence first: use its copy
             shutil.rmtree(partial, ignore_errors=True)
-    except BaseException:
+    except BaseException as error:
         shutil.rmtree(partial, ignore_errors=True)
+        if files.is_storage_error(error):
+            raise files.storage_error(
+                cache_dir, error, "set data.cache_dir (or FMDEPTH_CACHE) to a folder with room"
+            ) from error
         raise
     prepared = _read_prepared(folder)
     if prepared is None:
@@ -1052,7 +1041,8 @@ def check_intrinsics(K: np.ndarray, source_hw: tuple[int, int], where: str) -> N
     values of 4 or more are read as pixels and land here)."""
     h, w = source_hw
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if not (0 <= cx <= w and 0 <= cy <= h) or fx < 0.05 * w or fy < 0.05 * h:
+    finite = bool(np.isfinite([fx, fy, cx, cy]).all())
+    if not finite or not (0 <= cx <= w and 0 <= cy <= h) or fx < 0.05 * w or fy < 0.05 * h:
         raise errors.ConfigError(
             f"{where}: fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g} cannot be a camera of {h}x{w} (height x width) "
             f"frames: the principal point must lie in the frame and the focal lengths above 5 % of its size. "

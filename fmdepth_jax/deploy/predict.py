@@ -19,7 +19,7 @@ import numpy as np
 from fmdepth_jax import config_base
 from fmdepth_jax.data import video
 from fmdepth_jax.runtime import files
-from fmdepth_jax.runtime.errors import DataError, UsageError
+from fmdepth_jax.runtime.errors import DataError, StorageError, UsageError
 
 # FFmpeg's own log lines ("moov atom not found") would precede the error that names the file.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -282,6 +282,15 @@ class _DisparityMovies:
 # ----------------------------------------------------------------------------------------------
 # Prediction
 # ----------------------------------------------------------------------------------------------
+def _describe_partial(summary, names: list[str], error: BaseException) -> str:
+    """Writes predictions.json for the outputs complete before ``error``; says whether it could."""
+    try:
+        summary(f"stopped after {len(names)} frames: {type(error).__name__}: {error}")
+    except OSError:  # the disk that stopped the outputs may refuse this file too
+        return "predictions.json could not be written either"
+    return "predictions.json lists them"
+
+
 def predict_files(
     checkpoint: str | pathlib.Path,
     inputs: Sequence[str],
@@ -306,10 +315,15 @@ def predict_files(
     from fmdepth_jax.analysis import viz
     from fmdepth_jax.runtime import compiler
 
+    if batch_size is not None and int(batch_size) < 1:
+        raise UsageError(
+            f"--batch_size={batch_size}: must be at least 1 (leave it out for the config's "
+            f"eval.batch_size)"
+        )
+    files.check_run_folder(out, "--out")
     items = expand_inputs(inputs)  # fails on missing inputs before the model is loaded
     out = pathlib.Path(out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out} is a file; pass a folder (it is created when missing)")
+    files.check_writable(out, "--out")
     total = check_inputs(items, progress)
     config, nets, params, batch_stats, loaded = load_model(checkpoint, config)
     step = loaded.step
@@ -340,7 +354,10 @@ def predict_files(
         flush=True,
     )
 
-    predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
+    def predict_depth(p, s, x):  # a named function: the compile line names it
+        return system.predict_depth(nets, p, s, x)
+
+    predict = compiler.jit(predict_depth)
     bar = _Progress(total) if progress else None
     names: list[str] = []
     # (name, native size, network input, (video, the frame as the movie shows it) or None)
@@ -368,16 +385,12 @@ def predict_files(
             disp = viz.colorize_disparity(np.where(depth > 0, 1.0 / np.maximum(depth, 1e-12), 0.0))
             if movie_frame is not None:
                 movies.add(movie_frame[0], movie_frame[1], disp)
-            with files.replaced_when_done(out / f"{name}_disp.png") as tmp:
-                if not cv2.imwrite(
-                    str(tmp),
-                    cv2.cvtColor(
-                        (np.clip(disp, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR
-                    ),
-                ):
-                    raise DataError(
-                        f"cannot write {out / f'{name}_disp.png'} (disk full or not writable?)"
-                    )
+            files.write_image(
+                out / f"{name}_disp.png",
+                cv2.cvtColor(
+                    (np.clip(disp, 0, 1) * 255).round().astype(np.uint8), cv2.COLOR_RGB2BGR
+                ),
+            )
             names.append(name)
         pending.clear()
         if bar:
@@ -411,15 +424,19 @@ def predict_files(
         movies.close()
     except (
         BaseException
-    ) as error:  # a bad frame, a full disk, Ctrl-C: the folder still says what it holds
+    ) as error:  # a bad frame, a full disk, Ctrl-C: the folder says what it holds
         movies.close(keep=False)
         if bar:
             bar.close()
-        summary(f"stopped after {len(names)} frames: {type(error).__name__}: {error}")
+        described = _describe_partial(summary, names, error)
+        if isinstance(error, StorageError):
+            raise StorageError(
+                f"{error}; {len(names)} of {total} depth maps are complete in {out} ({described})",
+                error.errno,
+            ) from error
         if isinstance(error, DataError):
             raise DataError(
-                f"{error}; the {len(names)} depth maps before it are in {out} "
-                f"(predictions.json says so)"
+                f"{error}; the {len(names)} depth maps before it are in {out} ({described})"
             ) from error
         raise
     if bar:

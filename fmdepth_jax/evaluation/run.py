@@ -8,17 +8,25 @@ from __future__ import annotations
 
 import json
 import pathlib
+import sys
 import time
+import warnings
 from typing import Any
 
+import cv2
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from fmdepth_jax import config_base
+from fmdepth_jax import config_base, system, weights
+from fmdepth_jax.analysis import viz
+from fmdepth_jax.data import check_files, make_source, pipeline
 from fmdepth_jax.evaluation import depth as depth_eval
-from fmdepth_jax.runtime import compiler, errors, files, logs
+from fmdepth_jax.evaluation import drive_poses, odometry_run
+from fmdepth_jax.refinement import on_split, per_sample
+from fmdepth_jax.runtime import compiler, errors, files, lock, logs
+from fmdepth_jax.train import training
 
 # Rows of depth_examples.png.
 _PICTURE_ROWS = 4
@@ -34,8 +42,6 @@ def collect_test_set(
     With ``data.skip_unreadable``, samples that cannot be read are left out (not replaced: the
     metrics are over the readable ones), named in one line and counted in ``"num_unreadable"``.
     """
-    from fmdepth_jax.data import check_files, make_source, pipeline
-
     source = make_source(
         config.data,
         split,
@@ -145,8 +151,6 @@ def layout_prior(
     config: ml_collections.ConfigDict, shape: tuple[int, int], num: int = 256
 ) -> np.ndarray:
     """Per-pixel median of the training worlds' ground-truth depth, [H,W] (0 where never valid)."""
-    from fmdepth_jax.data import make_source
-
     source = make_source(config.data, "train")
     step = max(1, len(source) // num)
     maps = []
@@ -156,15 +160,11 @@ def layout_prior(
             continue
         gt = sample["depth_gt"].astype(np.float32)
         if gt.shape != shape:
-            import cv2
-
             gt = cv2.resize(gt, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
         maps.append(np.where(gt > 0, gt, np.nan))
     if not maps:
         raise ValueError("the training split has no ground-truth depth for a layout prior")
     with np.errstate(all="ignore"):
-        import warnings
-
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             prior = np.nanmedian(np.stack(maps), axis=0)
@@ -175,9 +175,11 @@ def predict_test_depths(
     nets, params, batch_stats, images: np.ndarray, batch_size: int
 ) -> np.ndarray:
     """Depth [N,H,W] for target images [N,H,W,3], predicted in jitted batches (the last one padded)."""
-    from fmdepth_jax.system import predict_depth
 
-    predict = compiler.jit(lambda p, s, x: predict_depth(nets, p, s, x))
+    def predict_depth(p, s, x):  # a named function: the compile line names it
+        return system.predict_depth(nets, p, s, x)
+
+    predict = compiler.jit(predict_depth)
     out = []
     start = time.time()
     n = images.shape[0]
@@ -252,34 +254,55 @@ def evaluate_checkpoint(
     """Evaluates a model as ``config.eval`` says, prints the tables and writes ``results.json``.
 
     Depth on the test split (``eval.depth``), optionally after online refinement
-    (``eval.refine_steps`` > 0, SPEC §5), and odometry on ``eval.odometry_sequences`` (SPEC §6).
+    (``eval.refine_steps`` > 0, docs/method.md §7), and odometry on ``eval.odometry_sequences``
+    (docs/method.md §8.2).
     ``state`` (a training state) is used when given, else the weights of ``checkpoint`` (any form
     of ``fmdepth_jax.weights``: a run or checkpoint folder, a converted .msgpack, the authors' or
     Monodepth2's PyTorch files), else the latest checkpoint of ``workdir``.
-    """
-    from fmdepth_jax import system, weights
 
+    ``results.json`` records the checkpoint it scored (``"checkpoint": {"path", "step", "form"}``);
+    one that records a newer step of the same checkpoints is kept, and these results go beside it
+    as ``results.step_<N>.json`` (one line says so). One process at a time writes into a
+    ``workdir`` (``runtime.lock``); a folder that cannot take the results is refused first.
+    """
+    files.check_run_folder(workdir, "--workdir")
     workdir = pathlib.Path(workdir)
+    files.check_own_run_folder(workdir, "--workdir")
     if config is not None:
         config_base.check(config)
-    files.check_run_folder(workdir, "--workdir")
+    if state is None and checkpoint is None and not workdir.exists():  # before the lock makes it
+        raise weights.WeightsError(f"{workdir}: no such file or folder; {weights.ACCEPTED}.")
+    writer = jax.process_index() == 0
+    if writer:
+        files.check_writable(workdir, "--workdir")
+    with lock.held(workdir, "evaluate.py", active=writer), files.storage_errors():
+        return _evaluate_checkpoint(config, workdir, nets, state, checkpoint, baselines)
+
+
+def _evaluate_checkpoint(config, workdir: pathlib.Path, nets, state, checkpoint, baselines) -> dict:
+    """``evaluate_checkpoint`` in a checked run folder that this process holds."""
     opt_state = None
     if state is None:
         source = checkpoint or workdir
-        config, nets, params, batch_stats, _ = weights.load_for_inference(
+        config, nets, params, batch_stats, loaded = weights.load_for_inference(
             source,
             config,
             needs=networks_needed(config),
             what="--checkpoint" if checkpoint else "evaluation",
         )
+        scored = scored_checkpoint(loaded)
         if _split_refinement(config):
-            from fmdepth_jax.refinement import on_split
-
             opt_state = on_split.saved_optimizer_state(config, nets, params, batch_stats, source)
     else:
         nets = nets or system.build_networks(config)
         params, batch_stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
         opt_state = state.get("opt_state")
+        scored = {
+            "path": str(workdir / "checkpoints"),
+            "folder": str((workdir / "checkpoints").absolute()),
+            "step": int(jax.device_get(state["step"])) if "step" in state else None,
+            "form": "training state",
+        }
 
     results: dict[str, Any] = {}
     if config.eval.depth:
@@ -287,8 +310,6 @@ def evaluate_checkpoint(
             _evaluate_depth(config, nets, params, batch_stats, workdir, baselines, opt_state)
         )
     if config.eval.odometry_sequences:
-        from fmdepth_jax.evaluation import odometry_run
-
         odo = odometry_run.evaluate_config_sequences(
             config, nets, params, batch_stats, workdir / "odometry"
         )
@@ -302,13 +323,59 @@ def evaluate_checkpoint(
         raise ValueError(
             "nothing to evaluate: eval.depth is False and eval.odometry_sequences is empty"
         )
+    results["checkpoint"] = scored
     if jax.process_index() == 0:
         workdir.mkdir(parents=True, exist_ok=True)
-        files.write_text(
-            workdir / "results.json", json.dumps(results, indent=2, default=_json_default)
-        )
-        print(f"wrote {workdir / 'results.json'}", flush=True)
+        target = results_path(workdir, scored)
+        files.write_text(target, json.dumps(results, indent=2, default=_json_default))
+        print(f"wrote {target}", flush=True)
     return results
+
+
+def scored_checkpoint(loaded: weights.Weights) -> dict[str, Any]:
+    """What ``results.json`` records of the weights it scored: ``{"path", "folder" (the orbax
+    folder of step folders, or None), "step" (or None), "form"}``."""
+    folder = loaded.checkpoint_dir
+    return {
+        "path": str(loaded.source),
+        "folder": str(folder.absolute()) if folder is not None else None,
+        "step": loaded.step,
+        "form": loaded.form,
+    }
+
+
+def recorded_checkpoint(path: pathlib.Path) -> dict | None:
+    """The ``"checkpoint"`` record of a results.json, or None (missing, unreadable, older format)."""
+    try:
+        record = json.loads(path.read_text()).get("checkpoint")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def results_path(workdir: pathlib.Path, scored: dict) -> pathlib.Path:
+    """``results.json``, unless it holds the results of a newer step of the same checkpoints (a
+    newest checkpoint that could not be read this time): then ``results.step_<N>.json`` beside it,
+    said in one line on stderr, so that a run's final numbers are never silently replaced."""
+    target = workdir / "results.json"
+    kept = recorded_checkpoint(target) if target.is_file() else None
+    step = scored.get("step")
+    if (
+        kept is None
+        or step is None
+        or not isinstance(kept.get("step"), int)
+        or kept.get("folder") != scored.get("folder")
+        or kept["step"] <= step
+    ):
+        return target
+    beside = workdir / f"results.step_{step}.json"
+    print(
+        f"{target} keeps the results of step {kept['step']}, newer than step {step} scored now "
+        f"(the newest checkpoint could not be read: see above); these go to {beside}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return beside
 
 
 def networks_needed(config: ml_collections.ConfigDict) -> tuple[str, ...]:
@@ -317,7 +384,8 @@ def networks_needed(config: ml_collections.ConfigDict) -> tuple[str, ...]:
     needs = ["depth"] if config.eval.depth else []
     refining = config.eval.depth and (_sample_refinement(config) or _split_refinement(config))
     self_supervised = config.eval.depth and _without_ground_truth(config)
-    if config.eval.odometry_sequences or refining or self_supervised:
+    drive_poses = config.eval.depth and config.eval.get("drive_poses", False)
+    if config.eval.odometry_sequences or refining or self_supervised or drive_poses:
         needs.append("pose")
     if (refining and config.loss.use_feature_metric) or (
         self_supervised and (config.loss.use_feature_metric or config.train.feature_mode == "joint")
@@ -356,10 +424,6 @@ def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathli
     """Own footage without ground truth: the training objective's terms on the held-out frames
     (running statistics, no augmentation) and a picture of their predicted disparity. No depth
     metric is printed: without ground truth every one would be made up."""
-    from fmdepth_jax import system
-    from fmdepth_jax.data import make_source, pipeline
-    from fmdepth_jax.train import training
-
     d = config.data
     source = make_source(d, "test")
     dataset = pipeline.make_dataset(
@@ -448,8 +512,6 @@ def _evaluate_depth(
     steps = int(config.eval.refine_steps)
     refinement = {}
     if _split_refinement(config):
-        from fmdepth_jax.refinement import on_split
-
         epochs = int(config.eval.refine_epochs)
         print(
             f"Refining on the test split as the authors' code does: {epochs} epochs, Adam "
@@ -473,8 +535,6 @@ def _evaluate_depth(
             "seconds": info["seconds"],
         }
     if _sample_refinement(config):
-        from fmdepth_jax.refinement import per_sample
-
         refined = per_sample.refine_split(
             nets,
             params,
@@ -532,14 +592,14 @@ def _evaluate_depth(
     if (workdir / "tensorboard").is_dir():
         where += f"; training curves: tensorboard --logdir {workdir / 'tensorboard'}"
     print(where + ".", flush=True)
-    drive_poses = {}
+    pose_results = {}
     if config.eval.get("drive_poses", False) and nets.temporal_ids:
-        drive_poses = _evaluate_drive_poses(config, nets, params, batch_stats)
+        pose_results = _evaluate_drive_poses(config, nets, params, batch_stats)
     return {
         "depth": settings,
         "num_test_images": int(len(gts)),
         "ground_truth": truth,
-        **({"drive_poses": drive_poses} if drive_poses else {}),
+        **({"drive_poses": pose_results} if pose_results else {}),
         **({"refinement": refinement} if refinement else {}),
         "num_unreadable_skipped": int(test["num_unreadable"]),
     }
@@ -547,9 +607,6 @@ def _evaluate_depth(
 
 def _evaluate_drive_poses(config, nets, params, batch_stats) -> dict:
     """PoseNet's 5-frame ATE over the test split's window of each KITTI raw drive (printed)."""
-    from fmdepth_jax.data import make_source
-    from fmdepth_jax.evaluation import drive_poses
-
     results = drive_poses.evaluate_drive_poses(
         config, nets, params, batch_stats, make_source(config.data, "test")
     )
@@ -574,10 +631,6 @@ def _write_pictures(
     one colour scale; sparse ground truth (lidar) is drawn as dilated points."""
     if jax.process_index() != 0:
         return
-    import cv2
-
-    from fmdepth_jax.analysis import viz
-
     rows = []
     for i in range(min(count, len(images))):
         h, w = images[i].shape[:2]
@@ -608,4 +661,4 @@ def _write_pictures(
         rows.append(np.concatenate(cells, axis=1))
     picture = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
     workdir.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(workdir / "depth_examples.png"), cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    files.write_image(workdir / "depth_examples.png", cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))

@@ -25,6 +25,19 @@ class DataError(UserError, ValueError):
     and the split line where there is one)."""
 
 
+class StorageError(UserError, OSError):
+    """A file or folder that cannot be written: a full disk or quota, a read-only place, missing
+    permissions (the message names the path and says what to do). ``errno`` is the cause's."""
+
+    def __init__(self, message: str, code: int | None = None):
+        super().__init__(message)
+        self.errno = code
+
+
+class WorkdirInUse(UserError):
+    """Another process holds the lock of a run folder (the message names that process)."""
+
+
 #: Built-in errors that, raised by our code, are about the user's files (the message names them).
 FILE_ERRORS = (
     FileNotFoundError,

@@ -1,6 +1,6 @@
 """Training: state, optimiser and schedule, the pure train step, and the loop around it.
 
-The state is an explicit pytree (DESIGN.md §4)::
+The state is an explicit pytree (docs/design.md §6.1)::
 
     {"step": int32[], "params": {"depth", "pose", "feature"}, "batch_stats": {...same keys},
      "opt_state": optax state, "rng": uint32[2], "nonfinite": int32[]}
@@ -31,10 +31,10 @@ import numpy as np
 import optax
 from absl import logging
 
-from fmdepth_jax.runtime import compiler, files, parallel
+from fmdepth_jax.runtime import compile_watch, compiler, files, parallel
 from fmdepth_jax.runtime.errors import ConfigError, DataError, UserError
 
-# The system's names stay importable from here (DESIGN.md's public API and older notebooks).
+# The system's names stay importable from here (older notebooks import them from this module).
 from fmdepth_jax.system import (  # noqa: F401
     MODEL_INPUT_KEYS,
     Batch,
@@ -63,7 +63,8 @@ def learning_rate_schedule(
     decay_epochs: tuple[int, ...] = (20, 30),
     decay_factor: float = 0.5,
 ) -> optax.Schedule:
-    """SPEC §4: linear warm-up from lr/3 over ``warmup_steps``, then halved at each decay epoch."""
+    """The schedule of docs/method.md §6: linear warm-up from lr/3 over ``warmup_steps``, then
+    halved at each decay epoch."""
     # Boundaries past int32 can never be reached (and would overflow the step counter's dtype).
     boundaries = {
         int(e * steps_per_epoch): decay_factor
@@ -367,7 +368,9 @@ RESUMABLE_CHANGES = (
 
 
 def _flat_json(tree: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(tree, dict):
+    """``{"a.b.c": value}`` of a parsed JSON tree; an empty group is a value (``{}``), so that
+    filling it (``model.depth_kwargs``) counts as a change."""
+    if isinstance(tree, dict) and tree:
         out = {}
         for key, value in tree.items():
             out.update(_flat_json(value, f"{prefix}{key}."))
@@ -375,53 +378,137 @@ def _flat_json(tree: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: tree}
 
 
-def config_changes(saved: dict, config: ml_collections.ConfigDict) -> list[tuple[str, Any, Any]]:
-    """``(field, saved value, new value)`` of every field outside ``RESUMABLE_CHANGES`` in which a
-    run's saved ``config.json`` (parsed) and ``config`` differ. Fields the saved file lacks (an
-    older version's run) are not compared."""
+def _resumable(key: str) -> bool:
+    return any(key == f or (f.endswith(".") and key.startswith(f)) for f in RESUMABLE_CHANGES)
+
+
+def identity_fields(config: ml_collections.ConfigDict) -> dict[str, Any]:
+    """The run's identity: ``{"a.b": JSON value}`` of every config field outside
+    ``RESUMABLE_CHANGES``; every checkpoint records it (``checkpointing.config_identity``)."""
     import json
 
+    flat = _flat_json(json.loads(config.to_json_best_effort()))
+    return {key: value for key, value in sorted(flat.items()) if not _resumable(key)}
+
+
+_UNSET = "(not set)"
+
+
+def config_changes(saved: dict, config: ml_collections.ConfigDict) -> list[tuple[str, Any, Any]]:
+    """``(field, saved value, new value)`` of every field outside ``RESUMABLE_CHANGES`` in which a
+    run's saved config (``config.json`` parsed, or a checkpoint's flat ``identity_fields``) and
+    ``config`` differ. Fields the saved config lacks (an older version's run) are not compared,
+    unless it holds their group empty."""
     old = _flat_json(saved)
-    new = _flat_json(json.loads(config.to_json_best_effort()))
-    return [
-        (key, old[key], value)
-        for key, value in sorted(new.items())
-        if key in old
-        and old[key] != value
-        and not any(key == f or (f.endswith(".") and key.startswith(f)) for f in RESUMABLE_CHANGES)
+    new = identity_fields(config)
+
+    def inside_empty_group(key: str, other: dict) -> bool:
+        parts = key.split(".")
+        return any(other.get(".".join(parts[:i])) == {} for i in range(1, len(parts)))
+
+    changes = [
+        (key, old.get(key, _UNSET), new.get(key, _UNSET))
+        for key in sorted(set(old) | set(new))
+        if not _resumable(key)
+        and (
+            (key in old and key in new and old[key] != new[key])
+            or (key not in old and inside_empty_group(key, old))
+            or (key not in new and key in old and inside_empty_group(key, new))
+        )
     ]
+    return changes
+
+
+def _recorded_identity(workdir: pathlib.Path) -> tuple[dict, int] | None:
+    """``(identity_fields, step)`` as the newest checkpoint with a readable meta records them, or
+    None for checkpoints of versions that recorded none."""
+    from fmdepth_jax.train import checkpointing
+
+    reader = checkpointing.Checkpointer(workdir / "checkpoints", read_only=True)
+    try:
+        for step in sorted(reader.all_steps(), reverse=True):
+            try:
+                meta = reader.read_meta(step)
+            except checkpointing.CheckpointError:  # a damaged step: the restore passes over it too
+                continue
+            fields = meta.get("config")
+            if not isinstance(fields, dict):
+                return None
+            if checkpointing.config_identity(fields)["config_fingerprint"] != meta.get(
+                "config_fingerprint"
+            ):
+                raise ConfigError(
+                    f"checkpoint {workdir / 'checkpoints' / str(step)}: its record of the run's "
+                    f"config does not match its fingerprint (the meta was edited or damaged); "
+                    f"start a fresh --workdir, or resume on purpose with "
+                    f"--config.train.allow_config_change=True"
+                )
+            return fields, step
+    finally:
+        reader.close()
+    return None
+
+
+def _config_json_problem(saved_file: pathlib.Path) -> tuple[dict | None, str | None]:
+    """``(parsed config.json, None)``, or ``(None, what is wrong with it)``."""
+    import json
+
+    from fmdepth_jax.runtime.errors import first_line
+
+    if not saved_file.is_file():
+        return None, "missing"
+    try:
+        saved = json.loads(saved_file.read_text())
+    except (OSError, ValueError) as error:
+        return None, f"unreadable ({first_line(error, 200)})"
+    if not isinstance(saved, dict):
+        return None, f"not a JSON object (a {type(saved).__name__})"
+    return saved, None
 
 
 def _check_resume(
     config: ml_collections.ConfigDict, workdir: pathlib.Path, step: int
 ) -> list[tuple[str, Any, Any]]:
     """Stops before anything is written when the run in ``workdir`` was made with another config;
-    returns the changes that ``train.allow_config_change`` lets through (``config_changes``)."""
-    import json
+    returns the changes that ``train.allow_config_change`` lets through (``config_changes``).
 
+    The config record of the newest checkpoint decides, whatever state ``config.json`` is in
+    (missing, unreadable, edited); only checkpoints of versions that recorded none are compared
+    with ``config.json``."""
     saved_file = workdir / "config.json"
-    if not saved_file.is_file():
+    allowed = bool(config.train.allow_config_change)
+    recorded = None if allowed else _recorded_identity(workdir)
+    json_config, problem = _config_json_problem(saved_file)
+    if recorded is not None:
+        saved, where = recorded[0], f"as its checkpoint of step {recorded[1]} records it"
+    elif problem is None:
+        saved, where = json_config, f"as {saved_file} records it"
+    elif problem == "missing":
         return []
-    try:
-        saved = json.loads(saved_file.read_text())
-    except (OSError, ValueError) as error:
-        if config.train.allow_config_change:
-            return [("config.json", "unreadable", "replaced")]
+    elif allowed:
+        return [("config.json", problem, "replaced")]
+    else:
         raise ConfigError(
-            f"{saved_file} cannot be read ({error}); it describes the checkpoints of "
-            f"this run: restore it, or pass --config.train.allow_config_change=True to "
-            f"replace it with this config"
-        ) from error
+            f"{saved_file} is {problem}; it describes the checkpoints of this run: restore it, "
+            f"or pass --config.train.allow_config_change=True to replace it with this config"
+        )
     changes = config_changes(saved, config)
-    if changes and not config.train.allow_config_change:
+    if changes and not allowed:
         shown = "; ".join(
             f"{k}: {v_old!r} there, {v_new!r} here" for k, v_old, v_new in changes[:6]
         )
         more = f"; and {len(changes) - 6} more" if len(changes) > 6 else ""
         raise ConfigError(
-            f"--workdir {workdir} holds a run (checkpoint at step {step}) made with another config: "
-            f"{shown}{more}. Nothing was changed. Start a fresh run with another --workdir, or resume "
-            f"with the new values on purpose with --config.train.allow_config_change=True."
+            f"--workdir {workdir} holds a run (checkpoint at step {step}) made with another config "
+            f"({where}): {shown}{more}. Nothing was changed. Start a fresh run with another "
+            f"--workdir, or resume with the new values on purpose with "
+            f"--config.train.allow_config_change=True."
+        )
+    if recorded is not None and problem is not None:
+        print(
+            f"{saved_file} is {problem}; this config matches the run's own record in its "
+            f"checkpoint of step {recorded[1]}, so config.json is written again.",
+            flush=True,
         )
     return changes
 
@@ -557,16 +644,34 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     the run's saved ``config.json``), every file of the training split has been found and the
     checkpoint has been restored; a signal at any moment leaves a run that the same call finishes.
     The evaluation on the test split after training is ``experiment.train_and_evaluate``'s.
+
+    One process at a time trains in a ``workdir`` (``runtime.lock``): another one stops at once
+    with ``WorkdirInUse`` naming the holder (the lock file is the one thing written early; it goes,
+    with any folder it made, when start-up fails). A folder that cannot hold a run (an empty path, a link
+    to nothing, another run's checkpoints, a ``checkpoints`` that is a file, no write access) is
+    refused before anything is written.
     """
     from fmdepth_jax import config_base
+    from fmdepth_jax.runtime import lock
+
+    files.check_run_folder(workdir, "--workdir")
+    workdir = pathlib.Path(workdir)
+    files.check_own_run_folder(workdir, "--workdir")
+    config_base.check(config)
+    parallel.maybe_initialize_distributed(True if config.distributed else None)
+    writer = jax.process_index() == 0  # the other processes of a multi-host run write nothing
+    if writer:
+        files.check_writable(workdir, "--workdir")
+    with lock.held(workdir, "train.py", active=writer), files.storage_errors():
+        return _train(config, workdir)
+
+
+def _train(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
+    """``train`` in a checked run folder that this process holds."""
     from fmdepth_jax.data import check_files, make_source
     from fmdepth_jax.runtime import logs
     from fmdepth_jax.train import checkpointing
 
-    workdir = pathlib.Path(workdir)
-    files.check_run_folder(workdir, "--workdir")
-    config_base.check(config)
-    parallel.maybe_initialize_distributed(True if config.distributed else None)
     mesh = data_mesh(config)
     local_batch = parallel.check_batch_size(config.train.batch_size, mesh)
     num_steps = int(config.train.num_steps)
@@ -581,23 +686,21 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
     if val_source is not None:
         check_files(val_source, "val", skip_unreadable=d.skip_unreadable)
     nets = build_networks(config)
-    params, batch_stats = initial_variables(config, nets, sources=saved_step is None)
     rng = jax.random.PRNGKey(config.seed)
-
-    # --- Data -----------------------------------------------------------------------------
-    data_iter = iter(training_dataset(config, source, local_batch, config.seed))
-    val_batches = _validation_batches(config, nets, val_source)
+    tx, train_step, eval_step = train_functions(config, nets, spe, mesh)
 
     # --- State: fresh, or restored from the workdir ------------------------------------------
-    tx, train_step, eval_step = train_functions(config, nets, spe, mesh)
-    state = jax.device_put(
-        create_state(params, batch_stats, tx, rng, config.train.feature_mode),
-        parallel.replicated(mesh),
-    )
     history: list[dict] = []
     resumed_step = None
-    if saved_step is not None:
-        state, data_state, meta, unreadable = _restore(checkpointing, workdir, state)
+    if saved_step is None:
+        params, batch_stats = initial_variables(config, nets)
+        state = jax.device_put(
+            create_state(params, batch_stats, tx, rng, config.train.feature_mode),
+            parallel.replicated(mesh),
+        )
+    else:  # restored into shapes alone: a resumed or finished run compiles no initialisation
+        template = state_template(config, nets, tx, rng, mesh)
+        state, data_state, meta, unreadable = _restore(checkpointing, workdir, template)
         resumed_step = int(state["step"])
         if (
             resumed_step >= num_steps
@@ -608,12 +711,18 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                 flush=True,
             )
             return {"step": resumed_step, "stopped_by": None, "val": None, "finished_before": True}
+
+    # --- Data -----------------------------------------------------------------------------
+    data_iter = iter(training_dataset(config, source, local_batch, config.seed))
+    val_batches = _validation_batches(config, nets, val_source)
+    if resumed_step is not None:
         history = list(meta.get("partial_history") or [])  # the steps since the last progress line
         if data_state:
             data_iter.set_state(data_state)
+    check_first_batch(data_iter, int(state["step"]))
+    if resumed_step is not None:
         _set_aside(workdir, unreadable)
         print(f"Resumed from {workdir / 'checkpoints'} at step {resumed_step}.", flush=True)
-    _save_config(config, workdir, resumed_step, changed=bool(changes))
 
     n_params = sum(x.size for x in jax.tree.leaves(state["params"]))
     print(
@@ -622,17 +731,38 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
         f"{n_params / 1e6:.1f} M parameters; workdir {workdir}",
         flush=True,
     )
+    # Every program the loop runs is compiled before anything is written: Ctrl-C during a compile
+    # (compile_watch) leaves the folder as it was, and the loop's speed and ETA count steps only.
+    compile_watch.compile_ahead(
+        train_step, state, batch_template(config, nets, source, mesh), label="the train step"
+    )
+    if val_batches:
+        compile_watch.compile_ahead(eval_step, state, val_batches[0], label="the validation step")
+    if _writes_a_picture(config, int(state["step"])):
+        compile_watch.compile_ahead(
+            picture_function(nets),
+            state["params"],
+            state["batch_stats"],
+            jax.ShapeDtypeStruct((1, d.height, d.width, 3), jnp.float32),
+            label="the TensorBoard picture",
+        )
+    _save_config(config, workdir, resumed_step, changed=bool(changes))
 
     # --- Loop -------------------------------------------------------------------------------
     start_step = int(state["step"])
     last_saved = resumed_step
     last_val = None
     consecutive_nonfinite = 0
-    t_last, step_last = time.time(), start_step
+    step_seconds, step_last = 0.0, start_step  # the ETA's clock runs during steps only
+
+    identity = checkpointing.config_identity(identity_fields(config))  # checked on resume
 
     def save(step: int, data_state: dict, force: bool = False) -> None:
         nonlocal last_saved
-        meta = {"partial_history": [{k: float(v) for k, v in h.items()} for h in history]}
+        meta = {
+            "partial_history": [{k: float(v) for k, v in h.items()} for h in history],
+            **identity,
+        }
         if ckpt.save(
             step,
             state,
@@ -653,6 +783,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
         writer = logs.MetricWriter(workdir, resume_step=resumed_step or 0)
         try:
             for step in range(start_step, num_steps):
+                step_start = time.time()
                 data_state = data_iter.get_state()
                 try:
                     batch = next(data_iter)
@@ -668,6 +799,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                     state, parallel.to_global(model_inputs(batch, nets), mesh)
                 )
                 metrics = jax.device_get(metrics)
+                ckpt.check()  # an asynchronous save that failed stops the run at the next step
+                step_seconds += time.time() - step_start
                 history.append(metrics)
                 consecutive_nonfinite = consecutive_nonfinite + 1 if metrics["skipped"] else 0
                 if consecutive_nonfinite >= config.train.max_consecutive_nonfinite:
@@ -679,8 +812,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                     )
                 done = step + 1
                 if done % config.train.log_every == 0 or done == num_steps:
-                    now = time.time()
-                    rate = (done - step_last) / max(now - t_last, 1e-9)
+                    rate = (done - step_last) / max(step_seconds, 1e-9)
                     means = mean_metrics(history)
                     means["nonfinite_total"] = float(int(state["nonfinite"]))
                     print(
@@ -690,7 +822,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
                         flush=True,
                     )
                     writer.scalars(done, means)
-                    history, t_last, step_last = [], now, done
+                    history, step_seconds, step_last = [], 0.0, done
                 if val_batches and (done % config.train.val_every == 0 or done == num_steps):
                     last_val = _validate(eval_step, state, val_batches)
                     writer.scalars(done, last_val, prefix="val")
@@ -712,6 +844,30 @@ def train(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dic
             ckpt.close()  # waits for an asynchronous save to be on disk
             writer.close()
     return {"step": done, "stopped_by": stop.signal_name, "val": last_val, "finished_before": False}
+
+
+def check_first_batch(data_iter, step: int) -> None:
+    """Reads the next batch once and puts the iterator back: a NaN or infinity in it (images,
+    intrinsics, poses) raises DataError naming the field before anything is written or trained;
+    non-finite inputs would only make every step a skipped one."""
+    state = data_iter.get_state()
+    try:
+        batch = next(data_iter)
+    except StopIteration:
+        return
+    except (DataError, OSError, ValueError):
+        data_iter.set_state(state)  # the loop reads it again and reports it with its step
+        return
+    data_iter.set_state(state)
+    for key, value in batch.items():
+        array = np.asarray(value)
+        if array.dtype.kind in "fc" and not np.isfinite(array).all():
+            bad = int(array.size - np.count_nonzero(np.isfinite(array)))
+            raise DataError(
+                f"the batch of step {step + 1} holds {bad} non-finite values (NaN or infinity) in "
+                f"{key!r} {tuple(array.shape)}; check what it is made from (the images, and the "
+                f"calibration or intrinsics files of its samples)"
+            )
 
 
 def data_mesh(config: ml_collections.ConfigDict) -> jax.sharding.Mesh:
@@ -773,6 +929,13 @@ def _restore(
         restored = reader.restore(state)
     finally:
         reader.close()
+    variables = {"params": restored[0]["params"], "batch_stats": restored[0]["batch_stats"]}
+    bad = checkpointing.first_nonfinite(variables)
+    if bad is not None:
+        raise checkpointing.CheckpointError(
+            f"checkpoint {workdir / 'checkpoints' / str(reader.restored_step)}: {bad}; training "
+            f"cannot go on from it: move that step folder away to resume from an earlier one"
+        )
     return (*restored, reader.unreadable_steps)
 
 
@@ -840,19 +1003,81 @@ def _validate(eval_step: Callable, state: State, batches: list[dict]) -> dict:
     return {k: float(np.mean([r[k] for r in results])) for k in results[0]}
 
 
+def _writes_a_picture(config: ml_collections.ConfigDict, start_step: int) -> bool:
+    """Whether a step after ``start_step`` up to ``train.num_steps`` is a multiple of
+    ``train.image_every`` (the loop then writes a TensorBoard picture)."""
+    every = int(config.train.image_every)
+    return every > 0 and (start_step // every + 1) * every <= int(config.train.num_steps)
+
+
+def picture_function(nets: Networks) -> Callable:
+    """``(params, batch_stats, image [1,H,W,3]) -> {"depth" [1,H,W], "reconstruction" (joint
+    FeatureNet only) [1,H,W,3]}``, jitted once per networks: one program instead of an eager
+    operation at a time."""
+
+    def picture(params, batch_stats, image):
+        out = {"depth": predict_depth(nets, params, batch_stats, image)}
+        if nets.feature_mode == "joint":
+            _, recs = nets.feature.apply(
+                {"params": params["feature"], "batch_stats": batch_stats["feature"]},
+                image,
+                train=False,
+            )
+            out["reconstruction"] = recs[0]
+        return out
+
+    return _kept(("picture", nets), lambda: compiler.jit(picture))
+
+
 def _picture_row(nets: Networks, state: State, batch: dict) -> dict:
     """Target, predicted disparity (magma-like) and, when FeatureNet is trained, its reconstruction."""
     from fmdepth_jax.analysis import viz
 
     image = np.asarray(batch["images"][:1, 0], np.float32)
-    params, stats = jax.device_get(state["params"]), jax.device_get(state["batch_stats"])
-    depth = np.asarray(predict_depth(nets, params, stats, jnp.asarray(image)))[0]
-    pictures = {"target": image[0], "disparity": viz.colorize_disparity(1.0 / depth)}
-    if nets.feature_mode == "joint":
-        _, recs = nets.feature.apply(
-            {"params": params["feature"], "batch_stats": stats["feature"]},
-            jnp.asarray(image),
-            train=False,
-        )
-        pictures["reconstruction"] = np.asarray(recs[0][0])
+    out = jax.device_get(picture_function(nets)(state["params"], state["batch_stats"], image))
+    pictures = {"target": image[0], "disparity": viz.colorize_disparity(1.0 / out["depth"][0])}
+    if "reconstruction" in out:
+        pictures["reconstruction"] = np.asarray(out["reconstruction"][0])
     return pictures
+
+
+def state_template(
+    config: ml_collections.ConfigDict,
+    nets: Networks,
+    tx: optax.GradientTransformation,
+    rng: jax.Array,
+    mesh: jax.sharding.Mesh,
+) -> State:
+    """``create_state``'s shapes as ``jax.ShapeDtypeStruct`` leaves, replicated on ``mesh``: what a
+    checkpoint is restored into, traced without compiling anything."""
+    d = config.data
+    sizes = (int(d.height), int(d.width), int(d.pose_height), int(d.pose_width))
+    params, batch_stats = _kept(("shapes", nets) + sizes, lambda: variable_shapes(nets, d))
+    shapes = jax.eval_shape(
+        lambda p, b, r: create_state(p, b, tx, r, config.train.feature_mode),
+        params,
+        batch_stats,
+        rng,
+    )
+    sharding = parallel.replicated(mesh)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+
+
+def batch_template(
+    config: ml_collections.ConfigDict, nets: Networks, source, mesh: jax.sharding.Mesh
+) -> dict:
+    """``model_inputs`` of one global batch as ``jax.ShapeDtypeStruct`` (the data pipeline's
+    shapes: F = len(source.frame_ids) frames, the batch across every process), sharded as
+    ``parallel.to_global`` places it: a program compiled for other shardings is not the one that
+    jax's call of the train step looks up."""
+    d, b, f = config.data, int(config.train.batch_size), len(source.frame_ids)
+    shapes = {
+        "images": (b, f, d.height, d.width, 3),
+        "images_aug": (b, f, d.height, d.width, 3),
+        "pose_images_aug": (b, f, d.pose_height, d.pose_width, 3),
+        "K": (b, 3, 3),
+        "stereo_T": (b, 4, 4),
+    }
+    keys = [k for k in MODEL_INPUT_KEYS if k != "stereo_T" or nets.stereo]
+    sharding = parallel.batch_sharded(mesh)
+    return {k: jax.ShapeDtypeStruct(shapes[k], jnp.float32, sharding=sharding) for k in keys}

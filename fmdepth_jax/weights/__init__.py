@@ -49,10 +49,6 @@ class WeightsError(errors.UserError, ValueError):
     """Weights that cannot be read, or that do not fit the sub-tree they are asked to fill."""
 
 
-#: What the entry points print as a message rather than a traceback (all are ``errors.USER_ERRORS``).
-USER_ERRORS = errors.USER_ERRORS
-
-
 @dataclasses.dataclass
 class Weights:
     """What one file or folder holds.
@@ -65,6 +61,7 @@ class Weights:
       encoder: a bare ResNet's variables (torchvision layout, 3 input channels), for any encoder.
       config: the run config that trained it (run folders), else None.
       step: the checkpoint step (orbax forms), else None.
+      checkpoint_dir: the orbax folder of step folders it was read from (orbax forms), else None.
     """
 
     source: pathlib.Path
@@ -73,6 +70,7 @@ class Weights:
     encoder: Variables | None = None
     config: Any = None
     step: int | None = None
+    checkpoint_dir: pathlib.Path | None = None
 
     def describe(self) -> str:
         """What the file holds, e.g. ``depth (ResNet-50 ... + featdepth decoder), pose (...)``."""
@@ -86,18 +84,52 @@ class Weights:
 # Reading
 # ------------------------------------------------------------------------------------------------
 def read(path: str | pathlib.Path) -> Weights:
-    """Reads weights in any accepted form (module docstring); raises WeightsError / ConversionError."""
+    """Reads weights in any accepted form (module docstring); raises WeightsError / ConversionError.
+
+    Every tensor is checked once here: a weights file holding NaN or infinity (a run that
+    diverged, a damaged copy) is refused naming the file and the tensor, so that nothing trains
+    from it, predicts with it or exports it.
+    """
     p = pathlib.Path(path)
+    if not str(path).strip():
+        raise WeightsError(f"the weights path is empty; {ACCEPTED}.")
     if not p.exists():
         raise WeightsError(f"{p}: no such file or folder; {ACCEPTED}.")
     if p.is_dir():
-        return _read_folder(p)
-    suffix = p.suffix.lower()
-    if suffix == ".msgpack":
-        return _read_msgpack(p)
-    if suffix in TORCH_FILE_SUFFIXES:
-        return _read_torch_file(p)
-    raise WeightsError(f"{p}: unknown weights file type {suffix!r}; {ACCEPTED}.")
+        weights = _read_folder(p)
+    elif p.suffix.lower() == ".msgpack":
+        weights = _read_msgpack(p)
+    elif p.suffix.lower() in TORCH_FILE_SUFFIXES:
+        weights = _read_torch_file(p)
+    else:
+        raise WeightsError(f"{p}: unknown weights file type {p.suffix.lower()!r}; {ACCEPTED}.")
+    check_values(weights)
+    return weights
+
+
+def check_values(weights: Weights) -> None:
+    """Raises WeightsError naming the file and the first tensor that is not numeric or holds a
+    non-finite value (NaN, infinity)."""
+    trees = {name: variables for name, variables in weights.networks.items()}
+    if weights.encoder is not None:
+        trees["encoder"] = weights.encoder
+    at = f" (step {weights.step})" if weights.step is not None else ""
+    for name, tree in trees.items():
+        for leaf_path, value in _flat(tree).items():
+            array = np.asarray(value)
+            where = _path((name, *leaf_path))
+            if array.dtype.kind not in "biufc":
+                raise WeightsError(
+                    f"{weights.source}{at}: {where} holds {array.dtype} values, not numbers; "
+                    f"the file is damaged or not weights of this project"
+                )
+            if array.dtype.kind in "fc" and not np.isfinite(array).all():
+                bad = int(array.size - np.count_nonzero(np.isfinite(array)))
+                raise WeightsError(
+                    f"{weights.source}{at}: {where} holds {bad} non-finite values (NaN or "
+                    f"infinity) of {array.size}; these weights are damaged or come from a run "
+                    f"that diverged: use an earlier checkpoint or other weights"
+                )
 
 
 #: Orbax's step folders, complete ("12") or cut short by a crash ("12.orbax-checkpoint-tmp-...").
@@ -156,6 +188,7 @@ def _read_orbax(
         networks,
         config=config,
         step=int(step),
+        checkpoint_dir=directory,
     )
 
 
@@ -238,11 +271,16 @@ def config_from_json(path: str | pathlib.Path):
     path = pathlib.Path(path)
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as error:
+    except (OSError, ValueError) as error:  # UnicodeDecodeError too
         raise WeightsError(
-            f"cannot read the run config {path} ({error}); pass --config=configs/<file>.py"
-            f"[:variant] instead."
+            f"cannot read the run config {path} ({errors.first_line(error, 200)}); pass "
+            f"--config=configs/<file>.py[:variant] instead."
         ) from error
+    if not isinstance(data, dict):
+        raise WeightsError(
+            f"the run config {path} is not a JSON object (a {type(data).__name__}); pass "
+            f"--config=configs/<file>.py[:variant] instead."
+        )
     return ml_collections.ConfigDict(_tuples(data))
 
 
@@ -513,7 +551,9 @@ def fill(
                 new_stats[net][target[1]] = values["batch_stats"]
         count = len(_flat(values["params"])) + len(_flat(values["batch_stats"]))
         filled.append(f"{_path(target)} ({count} tensors)")
-    step = f" step {weights.step}" if weights.step is not None else ""
+    step = (
+        f" step {weights.step}" if weights.step is not None and "step" not in weights.form else ""
+    )
     line = f"{what}: filled {', '.join(filled)} from {weights.source} ({weights.form}{step})"
     if announce:
         print(line, flush=True)
