@@ -14,7 +14,7 @@ import pytest
 from fmdepth_jax.data import kitti
 from fmdepth_jax.evaluation import depth as depth_eval
 from fmdepth_jax.evaluation import drive_poses
-from suite_env import ROOT, subprocess_env
+from suite_env import ROOT, missing, subprocess_env
 
 DRIVE = "2011_09_26/2011_09_26_drive_0005_sync"
 
@@ -23,7 +23,7 @@ DRIVE = "2011_09_26/2011_09_26_drive_0005_sync"
 def drive(shared_data):
     root = shared_data / "kitti_raw_0005"
     if not root.is_dir():
-        pytest.skip(f"{root} is absent")
+        missing(f"{root} is absent", "add the drive to the real-data folder")
     return root
 
 
@@ -179,6 +179,30 @@ def test_the_drive_job_at_test_size(drive, tmp_path):
     assert poses["frames"] == [96, 123]
     window_speeds = _integrated_speed_distance(drive / DRIVE, range(96, 124))
     assert abs(poses["path_length_m"] - window_speeds) < 0.05 * window_speeds
-    print(out[out.index("Depth on the test split") :])
     assert poses["constant velocity"]["num_snippets"] == 24
     assert (workdir / "depth_examples.png").is_file()
+    # evaluate.py reads the networks back from the checkpoint (PoseNet included) and scores the same.
+    again = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "evaluate.py"),
+            "--config=configs/kitti_drive.py:tiny",
+            "--config.num_devices=1",
+            f"--workdir={tmp_path / 'eval'}",
+            f"--checkpoint={workdir}",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    reread = json.loads((tmp_path / "eval" / "results.json").read_text())
+    for key in ("model (median scaling)", "row prior (median scaling)"):
+        assert reread["depth"][key]["abs_rel"] == pytest.approx(
+            results["depth"][key]["abs_rel"], rel=1e-4
+        )
+    assert reread["drive_poses"][DRIVE]["model"]["ate_mean"] == pytest.approx(
+        poses["model"]["ate_mean"], rel=1e-4
+    )

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from fmdepth_jax.data import kitti
-from fmdepth_jax.evaluation import odometry
+from fmdepth_jax.evaluation import odometry, odometry_run
 
 SNIPPET_LENGTH = 5
 
@@ -133,8 +133,6 @@ def evaluate_drive_poses(
     Returns {drive folder: {"frames": [first, last], "path_length_m", "model": {ate_mean, ate_std,
     num_snippets}, "constant velocity": {...}}}.
     """
-    from fmdepth_jax.evaluation import odometry_run
-
     results = {}
     for folder, frames in scored_windows(source).items():
         if len(frames) < SNIPPET_LENGTH:
