@@ -24,7 +24,7 @@ The CPU recipe's choices and their measurements are in docs/results.md.
 
 import os
 
-from fmdepth_jax.config_base import base_config
+from fmdepth_jax.config_base import base_config, take_tiny_programs
 
 
 def shared_drive_root() -> str:
@@ -74,17 +74,7 @@ def get_config(variant: str | None = None):
     # P_rect_03: 0.5327 m) over the 0.015 of the training stereo transform.
     c.eval.stereo_scale = 0.5327 / 0.015
     if variant == "tiny":  # every field that shapes a compiled program taken from synthetic.py:tiny
-        from fmdepth_jax.config_base import load_config
-
-        tiny = load_config(
-            os.path.join(os.path.dirname(os.path.abspath(__file__)), "synthetic.py:tiny")
-        )
-        c.model = tiny.model
-        for field in ("height", "width", "pose_height", "pose_width"):
-            c.data[field] = tiny.data[field]
-        for field in ("batch_size", "lr", "warmup_steps", "lr_decay_epochs", "async_checkpoints"):
-            c.train[field] = tiny.train[field]
-        c.eval.batch_size = tiny.eval.batch_size
+        take_tiny_programs(c)
         c.train.num_steps = 2
         c.train.log_every = c.train.checkpoint_every = 2
     return c

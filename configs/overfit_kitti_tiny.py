@@ -12,7 +12,7 @@ networks, sizes and schedule of ``configs/synthetic.py:tiny``, so both compile t
 
 import os
 
-from fmdepth_jax.config_base import base_config
+from fmdepth_jax.config_base import base_config, take_tiny_programs
 
 DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
 
@@ -53,17 +53,7 @@ def get_config(variant: str | None = None):
     c.train.image_every = 100000
     c.eval.batch_size = 5
     if variant == "tiny":  # every field that shapes a compiled program taken from synthetic.py:tiny
-        from fmdepth_jax.config_base import load_config
-
-        tiny = load_config(
-            os.path.join(os.path.dirname(os.path.abspath(__file__)), "synthetic.py:tiny")
-        )
-        c.model = tiny.model
-        for field in ("height", "width", "pose_height", "pose_width"):
-            c.data[field] = tiny.data[field]
-        for field in ("batch_size", "lr", "warmup_steps", "lr_decay_epochs", "async_checkpoints"):
-            c.train[field] = tiny.train[field]
-        c.eval.batch_size = tiny.eval.batch_size
+        take_tiny_programs(c)
         c.train.num_steps, c.train.val_batches = 4, 1
         c.train.log_every = c.train.val_every = c.train.checkpoint_every = 2
     return c

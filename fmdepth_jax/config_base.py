@@ -437,3 +437,17 @@ def load_config(spec: str | os.PathLike) -> ml_collections.ConfigDict:
     if not hasattr(module, "get_config"):
         raise AttributeError(f"config file {file} defines no get_config(variant)")
     return module.get_config(variant or None)
+
+
+def take_tiny_programs(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """``config`` with every field that shapes a compiled program (networks, input sizes, batch,
+    optimiser schedule, save mode) taken from ``configs/synthetic.py:tiny``: test variants of other
+    configs then compile (or load from the cache) the same programs as the smoke run."""
+    tiny = load_config("configs/synthetic.py:tiny")
+    config.model = tiny.model
+    for field in ("height", "width", "pose_height", "pose_width"):
+        config.data[field] = tiny.data[field]
+    for field in ("batch_size", "lr", "warmup_steps", "lr_decay_epochs", "async_checkpoints"):
+        config.train[field] = tiny.train[field]
+    config.eval.batch_size = tiny.eval.batch_size
+    return config

@@ -7,7 +7,6 @@ The trained runs are the tiny synthetic config (the same compiled programs as te
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import pathlib
@@ -21,43 +20,10 @@ import cv2
 import numpy as np
 import pytest
 
+from entry_points import KITTI_TINY, ROOT, SHORT, TINY, run, snapshot
 from fmdepth_jax.train import checkpointing
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-TINY = f"--config={ROOT / 'configs' / 'synthetic.py'}:tiny"
-KITTI_TINY = f"--config={ROOT / 'configs' / 'overfit_kitti_tiny.py'}:tiny"
 DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
-# A short run: checkpoints at steps 2 and 4, a progress line and a validation at each.
-SHORT = [
-    "--config.num_devices=1",
-    "--config.train.num_steps=4",
-    "--config.train.checkpoint_every=2",
-    "--config.train.log_every=2",
-    "--config.train.val_every=2",
-    "--config.eval.at_end=False",
-]
-
-
-def run(
-    script: str, *args, timeout: float = 600, env: dict | None = None
-) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(ROOT / script), *map(str, args)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env=env or dict(os.environ),
-    )
-
-
-def snapshot(folder: pathlib.Path) -> dict[str, str]:
-    """relative path -> sha256 of every file under ``folder``."""
-    return {
-        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(folder.rglob("*"))
-        if p.is_file()
-    }
 
 
 # A warning a KITTI run from random weights rightly prints (configs/overfit_kitti_tiny.py:tiny).
