@@ -21,7 +21,8 @@ if __name__ == "__main__":
 
 from absl import flags, logging
 
-from fmdepth_jax.runtime import cli
+from fmdepth_jax import config_base
+from fmdepth_jax.runtime import cli, files
 
 _CONFIG, _CHECKPOINT = cli.define_model_flags()
 _WORKDIR = flags.DEFINE_string(
@@ -39,13 +40,10 @@ _BASELINES = flags.DEFINE_bool(
 def main(argv):
     cli.no_arguments(argv)
     logging.set_verbosity(logging.WARNING)
-    from fmdepth_jax import config_base
-    from fmdepth_jax.runtime import files
-
     files.check_run_folder(_WORKDIR.value, "--workdir")
     config = cli.config_or_saved(_CONFIG.value, _CHECKPOINT.value, _WORKDIR.value)
     config_base.check(config)  # before jax is imported: a wrong number fails at once
-    from fmdepth_jax.evaluation import run as eval_run
+    from fmdepth_jax.evaluation import run as eval_run  # imported after the checks: it loads jax
 
     with cli.naming_the_trained_config(_CONFIG.value, _CHECKPOINT.value or _WORKDIR.value):
         eval_run.evaluate_checkpoint(

@@ -16,10 +16,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from absl import flags, logging
+
+from fmdepth_jax.runtime import cli
+
 
 def main(argv: Sequence[str]) -> None:
-    from absl import logging
-
+    # Imported once cli.run has set what jaxlib reads when it loads (this import loads jax).
     from fmdepth_jax.deploy import export
 
     logging.set_verbosity(logging.WARNING)
@@ -37,10 +40,6 @@ def main(argv: Sequence[str]) -> None:
 
 
 if __name__ == "__main__":
-    from absl import flags
-
-    from fmdepth_jax.runtime import cli
-
     _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "The file to write (required): *.onnx or *.jaxexport.")
     _HEIGHT = flags.DEFINE_integer(

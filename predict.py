@@ -18,10 +18,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from absl import flags, logging
+
+from fmdepth_jax.runtime import cli
+
 
 def main(argv: Sequence[str]) -> None:
-    from absl import logging
-
+    # Imported once cli.run has set what jaxlib reads when it loads (this import loads jax).
     from fmdepth_jax.deploy import predict
 
     logging.set_verbosity(logging.WARNING)
@@ -39,10 +42,6 @@ def main(argv: Sequence[str]) -> None:
 
 
 if __name__ == "__main__":
-    from absl import flags
-
-    from fmdepth_jax.runtime import cli
-
     _CONFIG, _CHECKPOINT = cli.define_model_flags()
     _OUT = flags.DEFINE_string("out", None, "Output folder (required; created).")
     _BATCH_SIZE = flags.DEFINE_integer(

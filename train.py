@@ -20,7 +20,8 @@ import sys
 
 from absl import flags, logging
 
-from fmdepth_jax.runtime import cli
+from fmdepth_jax import config_base
+from fmdepth_jax.runtime import cli, files
 
 _CONFIG = cli.define_config_flag("Experiment config file[:variant] (required).")
 _WORKDIR = flags.DEFINE_string(
@@ -31,12 +32,9 @@ _WORKDIR = flags.DEFINE_string(
 def main(argv):
     cli.no_arguments(argv)
     logging.set_verbosity(logging.WARNING)
-    from fmdepth_jax import config_base
-    from fmdepth_jax.runtime import files
-
     config_base.check(_CONFIG.value)  # before jax is imported: a wrong number fails at once
     files.check_run_folder(_WORKDIR.value, "--workdir")
-    from fmdepth_jax.train import experiment
+    from fmdepth_jax.train import experiment  # imported after the checks: it loads jax (seconds)
 
     result = experiment.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     if result["stopped_by"]:  # preempted, not done: a scheduler can tell the two apart

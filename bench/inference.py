@@ -43,28 +43,27 @@ def build_model(height: int, width: int, depth_layers: int):
     """(config, nets, params, batch_stats) of the networks with random weights at height x width."""
     import jax
 
-    from fmdepth_jax import config_base
+    from fmdepth_jax import config_base, system
     from fmdepth_jax.runtime import compiler
-    from fmdepth_jax.train import training
 
     config = config_base.base_config()
     config.data.height, config.data.width = height, width
     config.data.pose_height, config.data.pose_width = height, width
     config.model.depth_layers = depth_layers
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     params, stats = compiler.jit(
-        lambda r: training.init_variables(nets, r, height, width, height, width)
+        lambda r: system.init_variables(nets, r, height, width, height, width)
     )(jax.random.PRNGKey(0))
     return config, nets, params, stats
 
 
 def build(height: int, width: int, depth_layers: int):
     """(jitted predict, params, batch_stats) for a DepthNet at height x width."""
+    from fmdepth_jax import system
     from fmdepth_jax.runtime import compiler
-    from fmdepth_jax.train import training
 
     _, nets, params, stats = build_model(height, width, depth_layers)
-    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     return predict, params, stats
 
 
@@ -96,10 +95,9 @@ def deploy_rows(
     import jax
     import numpy as np
 
-    from fmdepth_jax import weights
+    from fmdepth_jax import system, weights
     from fmdepth_jax.deploy import export as E
     from fmdepth_jax.runtime import compiler
-    from fmdepth_jax.train import training
 
     config, nets, params, stats = built
     model = E.Model(config, nets, params, stats, weights.Weights(Path("random"), "random weights"))
@@ -130,7 +128,7 @@ def deploy_rows(
         "jaxexport_xla_defaults": jax.jit(exported.call),
     }
 
-    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     for batch in batches:
         images = (
             np.random.default_rng(batch).uniform(size=(batch, height, width, 3)).astype(np.float32)
@@ -238,8 +236,8 @@ def main() -> None:
     import jax.numpy as jnp
     import numpy as np
 
+    from fmdepth_jax import system
     from fmdepth_jax.runtime import compiler
-    from fmdepth_jax.train import training
 
     result = {
         "bench": "inference",
@@ -260,7 +258,7 @@ def main() -> None:
         height, width = (int(v) for v in size.lower().split("x"))
         built = build_model(height, width, args.depth_layers)
         _, nets, params, stats = built
-        predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+        predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
         images = jnp.asarray(
             np.random.default_rng(0).uniform(size=(args.batch, height, width, 3)), jnp.float32
         )

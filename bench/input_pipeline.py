@@ -24,8 +24,7 @@ HEIGHT, WIDTH = 96, 320
 
 def samples_per_second(source, *, num_workers: int, batches: int, batch_size: int) -> float:
     """Steady-state samples/s of the augmented training pipeline over ``batches`` batches."""
-    ds = pipeline.make_dataset(
-        source,
+    options = pipeline.PipelineOptions(
         height=HEIGHT,
         width=WIDTH,
         pose_height=HEIGHT,
@@ -34,6 +33,7 @@ def samples_per_second(source, *, num_workers: int, batches: int, batch_size: in
         seed=0,
         num_workers=num_workers,
     )
+    ds = pipeline.make_dataset(source, options)
     it = iter(ds)
     try:
         for _ in range(max(1, num_workers)):  # warm-up: every worker has started and delivered

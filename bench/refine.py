@@ -41,10 +41,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base  # noqa: E402
+from fmdepth_jax import config_base, system  # noqa: E402
 from fmdepth_jax.refinement import per_sample  # noqa: E402
 from fmdepth_jax.runtime import compiler  # noqa: E402
-from fmdepth_jax.train import training  # noqa: E402
 
 STRATEGIES = {
     "default": {},
@@ -59,18 +58,7 @@ def test_samples(config, count: int) -> dict:
 
     d = config.data
     source = make_source(d, "test")
-    dataset = pipeline.make_dataset(
-        source,
-        height=d.height,
-        width=d.width,
-        pose_height=d.pose_height,
-        pose_width=d.pose_width,
-        batch_size=count,
-        seed=0,
-        shuffle=False,
-        repeat=False,
-        augment=False,
-    )
+    dataset = pipeline.make_dataset(source, pipeline.PipelineOptions.one_pass(d, batch_size=count))
     return next(iter(dataset))
 
 
@@ -79,7 +67,7 @@ def loop_form(nets, params, stats, samples, *, steps, lr, rng):
     fns = per_sample.make_refine_step(nets, lr=lr)
     update = compiler.jit(fns.update)
     init = compiler.jit(fns.init)
-    predict = compiler.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = compiler.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     feature = params["feature"]
     n = samples["images"].shape[0]
     on_device = {k: jnp.asarray(v) for k, v in samples.items()}
@@ -143,9 +131,9 @@ def main() -> None:
 
     config = config_base.load_config(args.config)
     d, m = config.data, config.model
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     params, stats = compiler.jit(
-        lambda r: training.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
+        lambda r: system.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
     )(jax.random.PRNGKey(0))
     keys = per_sample.select_inputs(test_samples(config, args.samples), nets)
     samples = {k: np.asarray(v, np.float32) for k, v in keys.items()}

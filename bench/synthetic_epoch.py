@@ -19,6 +19,7 @@ import numpy as np
 
 from fmdepth_jax import config_base
 from fmdepth_jax.data import make_source, synthetic
+from fmdepth_jax.data.synthetic import source as synthetic_source
 
 
 def load_all(source, order) -> dict:
@@ -65,9 +66,9 @@ def main() -> None:
         "samples": len(order),
     }
     without = make_source(data, "train")
-    without._views = synthetic._ViewCache(0)  # as view_cache_bytes=0
+    without._views = synthetic_source._ViewCache(0)  # as view_cache_bytes=0
     out["without_cache"] = load_all(without, order)
-    synthetic._cached_world.cache_clear()  # the second pass builds its streets again, as the first did
+    synthetic_source._cached_world.cache_clear()  # the second pass builds its streets again, as the first did
     out["with_cache"] = load_all(make_source(data, "train"), order)
     out["cpu_ratio"] = round(out["with_cache"]["cpu_s"] / out["without_cache"]["cpu_s"], 3)
     print(json.dumps(out))

@@ -49,7 +49,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base, geometry
+from fmdepth_jax import config_base, geometry, system
 from fmdepth_jax.models.ops import conv  # noqa: E402
 from fmdepth_jax.runtime import compiler, parallel  # noqa: E402
 from fmdepth_jax.train import training
@@ -146,10 +146,10 @@ def setup(config):
     ``fresh_state()`` is a new copy on the mesh (the step donates its state), ``host_batch`` a
     random numpy batch at the config's sizes."""
     d = config.data
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     rng = jax.random.PRNGKey(0)
     params, stats = compiler.jit(
-        lambda r: training.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
+        lambda r: system.init_variables(nets, r, d.height, d.width, d.pose_height, d.pose_width)
     )(rng)
     tx, schedule = training.make_optimizer(config, 1000, params)
     mesh = parallel.make_data_mesh()

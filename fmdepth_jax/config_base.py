@@ -72,7 +72,7 @@ def base_config() -> ml_collections.ConfigDict:
     # every image; docs/method.md §2.1) or "calibrated" (each date's K from its calibration files).
     d.intrinsics = "fixed"
     d.cameras = "auto"  # kitti_odom: "gray" (image_0/1, the authors'), "color" (image_2/3), auto: colour if present
-    # Own footage (data.name="video", configs/video.py, fmdepth_jax/data/video.py). data.intrinsics
+    # Own footage (data.name="video", configs/video.py, fmdepth_jax/data/video/). data.intrinsics
     # there is "" (an intrinsics.txt / calib.txt beside the frames, else data.fov_deg), "fx,fy,cx,cy"
     # or a file.
     d.frame_stride = 1  # neighbours frame_ids x stride frames apart (a 60 fps clip: 3-6)

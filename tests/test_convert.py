@@ -32,6 +32,7 @@ import pytest
 
 from fmdepth_jax.models import DepthNet, FeatureNet, PoseNet, ResNetEncoder
 from fmdepth_jax.weights import convert as C
+from fmdepth_jax.weights.convert.mapping import _flatten, _torch_shape
 
 B, H, W = 2, 64, 64
 RTOL = 1e-4
@@ -598,7 +599,7 @@ def _numpy_resnet18_state_dict(seed=0):
     template = C.encoder_template(18)
     sd = {}
     for key, target in C.mapping_for(template, {"": ("", C.resnet_module_name)}).items():
-        shape = C._torch_shape(tuple(C._flatten(template)[target.path].shape), target.transform)
+        shape = _torch_shape(tuple(_flatten(template)[target.path].shape), target.transform)
         sd[key] = rs.rand(*shape).astype(np.float32) + (0.5 if key.endswith("running_var") else 0.0)
         if key.endswith("running_mean"):
             sd[key[: -len("running_mean")] + "num_batches_tracked"] = np.array(7, np.int64)

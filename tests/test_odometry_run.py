@@ -11,10 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base
+from fmdepth_jax import config_base, system
 from fmdepth_jax.data import synthetic
 from fmdepth_jax.evaluation import odometry, odometry_run
-from fmdepth_jax.train import training
 
 CONFIG_FILE = pathlib.Path(__file__).resolve().parents[1] / "configs" / "synthetic.py"
 NUM_FRAMES = 40
@@ -46,7 +45,7 @@ def drive(world):
 @pytest.fixture(scope="module")
 def model():
     config = tiny_config()
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     d = config.data
     # Only PoseNet is used here. Its variables are drawn with numpy in the shapes Flax reports
     # (He-normal kernels, zero biases, identity BatchNorm): compiling Flax's initialisers costs
@@ -122,7 +121,7 @@ def test_pose_path_matches_training_predict_poses(model, world):
     # Training's path for frame_ids (0, 1): target i, source i+1, same network call.
     nets01 = dataclasses.replace(nets, frame_ids=(0, 1))
     pose_images = jnp.asarray(np.stack([frames[:-1], frames[1:]], axis=1))
-    expected, _ = jax.jit(lambda p, s, x: training.predict_poses(nets01, p, s, x, train=False))(
+    expected, _ = jax.jit(lambda p, s, x: system.predict_poses(nets01, p, s, x, train=False))(
         params, stats, pose_images
     )
     np.testing.assert_allclose(got, np.asarray(expected)[:, 0], atol=1e-5)

@@ -16,7 +16,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base
+from fmdepth_jax import config_base, system
 from fmdepth_jax.evaluation import run as eval_run
 from fmdepth_jax.train import training
 
@@ -36,7 +36,7 @@ def overfit_config(shared_data):
 @pytest.mark.slow
 def test_overfitting_real_frames_lowers_the_lidar_error(shared_data, tmp_path):
     config = overfit_config(shared_data)
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     untrained_params, untrained_stats = training.initial_variables(
         config, nets
     )  # what train() starts from

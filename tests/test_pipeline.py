@@ -85,13 +85,13 @@ class FakeSource:
 def _make(source, **kw):
     args = dict(height=H, width=W, pose_height=H, pose_width=W, batch_size=2, seed=0)
     args.update(kw)
-    return pl.make_dataset(source, **args)
+    return pl.make_dataset(source, pl.PipelineOptions(**args))
 
 
 def _map(source, **kw):
     args = dict(height=H, width=W, pose_height=H, pose_width=W, batch_size=2, seed=0)
     args.update(kw)
-    return pl.make_map_dataset(source, **args)
+    return pl.make_map_dataset(source, pl.PipelineOptions(**args))
 
 
 def _take(ds_or_it, n):
@@ -467,7 +467,7 @@ def test_to_global_shards_leading_axis():
 
 
 # ----------------------------------------------------------------------------------------------
-# The synthetic source of fmdepth_jax/data/synthetic.py
+# The synthetic source of fmdepth_jax/data/synthetic/
 # ----------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def synthetic_source():

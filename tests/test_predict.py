@@ -128,15 +128,16 @@ def test_command_line_writes_depth_and_pictures(run):
     )  # MPEG-4's loss, not another picture
 
     # Independent expectation: restore the checkpoint here, resize as the pipeline does, predict.
+    from fmdepth_jax import system
     from fmdepth_jax.data import pipeline
-    from fmdepth_jax.train import checkpointing, training
+    from fmdepth_jax.train import checkpointing
 
     raw = checkpointing.Checkpointer(run["workdir"] / "checkpoints", async_save=False).restore_raw()
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     image = cv2.cvtColor(cv2.imread(str(run["inputs"] / "b.png")), cv2.COLOR_BGR2RGB)
     resized = pipeline.resize_frames(image[None], h, w).astype(np.float32) / 255.0
     expected = np.asarray(
-        training.predict_depth(nets, raw["params"], raw["batch_stats"], jnp.asarray(resized))
+        system.predict_depth(nets, raw["params"], raw["batch_stats"], jnp.asarray(resized))
     )[0]
     np.testing.assert_allclose(np.load(out / "b.npy"), 36.0 * expected, rtol=1e-4)
 

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from jax import monitoring
 
-from fmdepth_jax import weights
+from fmdepth_jax import system, weights
 from fmdepth_jax.evaluation import depth as depth_eval
 from fmdepth_jax.evaluation import run as eval_run
 from fmdepth_jax.train import checkpointing, training
 from fmdepth_jax.weights import convert as C
+from fmdepth_jax.weights.convert.mapping import _flatten, _torch_shape
 from tiny import tiny_config
 
 _COMPILES: list[str] = []
@@ -59,7 +60,7 @@ def test_pretrain_then_frozen_feature_net_then_evaluate(tmp_path, capsys):
     chex.assert_trees_all_equal(final["params"]["feature"], first["params"]["feature"])
     chex.assert_trees_all_equal(final["batch_stats"]["feature"], first["batch_stats"]["feature"])
     # ... and it was trained in stage 1 (not a fresh random one that both happened to share).
-    fresh, _ = training.initial_variables(_stage1(), training.build_networks(_stage1()))
+    fresh, _ = training.initial_variables(_stage1(), system.build_networks(_stage1()))
     assert any(
         np.any(np.asarray(a) != np.asarray(b))
         for a, b in zip(
@@ -71,7 +72,7 @@ def test_pretrain_then_frozen_feature_net_then_evaluate(tmp_path, capsys):
     # The evaluation scored stage 2's final weights on the test images: their depth of each test
     # target (frame 0), median-scaled against the rendered ground truth, gives the same row.
     test = eval_run.collect_test_set(_stage2(stage1))
-    nets = training.build_networks(_stage2(stage1))
+    nets = system.build_networks(_stage2(stage1))
     preds = eval_run.predict_test_depths(
         nets, final["params"], final["batch_stats"], test["images"][:, 0], 8
     )
@@ -100,9 +101,9 @@ def _torchvision_resnet18_state_dict() -> dict[str, np.ndarray]:
     """Random tensors under torchvision's ResNet-18 keys and shapes (from the converter's rules)."""
     rs = np.random.RandomState(0)
     template = C.encoder_template(18)
-    shapes = C._flatten(template)
+    shapes = _flatten(template)
     return {
-        key: rs.rand(*C._torch_shape(tuple(shapes[t.path].shape), t.transform)).astype(np.float32)
+        key: rs.rand(*_torch_shape(tuple(shapes[t.path].shape), t.transform)).astype(np.float32)
         for key, t in C.mapping_for(template, {"": ("", C.resnet_module_name)}).items()
     }
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fmdepth_jax import config_base
+from fmdepth_jax import config_base, system
 from fmdepth_jax.data import pipeline, synthetic
 from fmdepth_jax.evaluation import depth as depth_eval
 from fmdepth_jax.refinement import per_sample
@@ -39,7 +39,7 @@ def tiny_config():
 def setup():
     config = tiny_config()
     d = config.data
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     params, stats = training.initial_variables(config, nets)  # seed 0: train()'s (cached) program
     source = synthetic.SyntheticSource(
         "test",
@@ -51,25 +51,16 @@ def setup():
         frames_per_world=1,
     )
     dataset = pipeline.make_dataset(
-        source,
-        height=d.height,
-        width=d.width,
-        pose_height=d.pose_height,
-        pose_width=d.pose_width,
-        batch_size=NUM_SAMPLES,
-        seed=0,
-        shuffle=False,
-        repeat=False,
-        augment=False,
+        source, pipeline.PipelineOptions.one_pass(d, batch_size=NUM_SAMPLES)
     )
     batch = next(iter(dataset))
     rng = jax.random.PRNGKey(7)
-    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = jax.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
     # The objective as training computes it (not through per_sample.py), FeatureNet's own losses left
     # out as refinement does (they do not depend on depth or pose parameters).
     frozen = dataclasses.replace(nets, feature_mode="frozen")
     objective = jax.jit(
-        lambda p, s, x, r: training.batch_objective(frozen, p, s, x, r, train=False)[0]
+        lambda p, s, x, r: system.batch_objective(frozen, p, s, x, r, train=False)[0]
     )
 
     # Sequential reference: sample i alone, key fold_in(rng, i) (the documented per-sample key).
@@ -264,7 +255,7 @@ def _cheap_inputs():
         "stereo_T": np.eye(4, dtype=np.float32)[None],
         "depth_gt": np.zeros((1, d.height, d.width), np.float32),  # ignored
     }
-    return training.build_networks(config), sample
+    return system.build_networks(config), sample
 
 
 def test_zero_steps_returns_the_given_params_and_inputs_are_checked():

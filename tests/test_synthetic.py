@@ -1,4 +1,4 @@
-"""Tests of the procedural street (fmdepth_jax/data/synthetic.py).
+"""Tests of the procedural street (fmdepth_jax/data/synthetic/).
 
 Expectations are independent of the renderer: a numpy reprojection written here, the plane /
 box equations of the layout, finite image differences, the real KITTI calibration format.

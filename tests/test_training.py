@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fmdepth_jax import system
 from fmdepth_jax.data import make_source, pipeline
 from fmdepth_jax.evaluation import depth as depth_eval
 from fmdepth_jax.evaluation import run as eval_run
@@ -21,18 +22,10 @@ from tiny import CONFIG_FILE, tiny_config
 
 def batches(config, count, batch_size=None):
     d = config.data
-    ds = pipeline.make_dataset(
-        make_source(d, "train"),
-        height=d.height,
-        width=d.width,
-        pose_height=d.pose_height,
-        pose_width=d.pose_width,
-        batch_size=batch_size or config.train.batch_size,
-        seed=config.seed,
-        shuffle=True,
-        repeat=True,
-        augment=d.augment,
+    options = pipeline.PipelineOptions.from_data(
+        d, batch_size=batch_size or config.train.batch_size, seed=config.seed, augment=d.augment
     )
+    ds = pipeline.make_dataset(make_source(d, "train"), options)
     it = iter(ds)
     return [next(it) for _ in range(count)]
 
@@ -47,7 +40,7 @@ def setup():
     cache. The step donates its state: pass it a copy of ``state``.
     """
     config = tiny_config()
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     params, stats = training.initial_variables(config, nets)
     mesh = parallel.make_data_mesh(jax.devices()[:1])
     tx, jitted, _ = training.train_functions(config, nets, 32, mesh)
@@ -59,7 +52,7 @@ def setup():
         ),
         parallel.replicated(mesh),
     )
-    data = [training.model_inputs(b, nets) for b in batches(config, 30)]
+    data = [system.model_inputs(b, nets) for b in batches(config, 30)]
     _, schedule = training.make_optimizer(config, 32)
     return dict(
         config=config,
@@ -89,12 +82,12 @@ def test_train_keeps_its_jitted_functions_for_the_same_settings():
     """A second train() in the process gets the same jitted step (jax then reuses its trace and
     compilation), and any setting the step depends on gives new ones. Nothing is compiled here."""
     config = tiny_config()
-    nets = training.build_networks(config)
+    nets = system.build_networks(config)
     mesh = parallel.make_data_mesh(jax.devices()[:1])
     first = training.train_functions(config, nets, 32, mesh)
     again = training.train_functions(
         tiny_config(),
-        training.build_networks(tiny_config()),
+        system.build_networks(tiny_config()),
         32,
         parallel.make_data_mesh(jax.devices()[:1]),
     )
@@ -105,7 +98,7 @@ def test_train_keeps_its_jitted_functions_for_the_same_settings():
         training.train_functions(config, nets, 32, parallel.make_data_mesh(jax.devices()[:2])),
         training.train_functions(
             config,
-            training.build_networks(tiny_config(**{"train.feature_mode": "frozen"})),
+            system.build_networks(tiny_config(**{"train.feature_mode": "frozen"})),
             32,
             mesh,
         ),
@@ -156,7 +149,7 @@ def test_loss_goes_down_and_compiles_once(setup, trained):
     state, metrics = trained["state"], trained["metrics"]
     assert np.all(np.isfinite([m["total"] for m in metrics]))
     assert int(state["step"]) == 30 and int(state["nonfinite"]) == 0
-    held_out = [training.model_inputs(b, setup["nets"]) for b in batches(setup["config"], 35)[30:]]
+    held_out = [system.model_inputs(b, setup["nets"]) for b in batches(setup["config"], 35)[30:]]
     before = probe_losses(setup, setup["state"], held_out)
     after = probe_losses(setup, state, held_out)
     print(f"held-out objective before {np.round(before, 4)}, after 30 steps {np.round(after, 4)}")
@@ -173,7 +166,7 @@ def test_depth_does_not_collapse(setup, trained):
     better yet: abs_rel 0.60 untrained, 0.65 at 30 steps, 0.43 at 100, measured on this config)."""
     config, nets = setup["config"], setup["nets"]
     test = eval_run.collect_test_set(config)
-    predict = jax.jit(lambda p, s, x: training.predict_depth(nets, p, s, x))
+    predict = jax.jit(lambda p, s, x: system.predict_depth(nets, p, s, x))
 
     def evaluate(state):
         pred = np.asarray(predict(state["params"], state["batch_stats"], test["images"][:, 0]))
@@ -183,7 +176,7 @@ def test_depth_does_not_collapse(setup, trained):
         )["abs_rel"]
         return np.median(metric, axis=(1, 2)), abs_rel
 
-    more = [training.model_inputs(b, nets) for b in batches(config, 100)[30:]]
+    more = [system.model_inputs(b, nets) for b in batches(config, 100)[30:]]
     resumed, _ = run_steps(setup, jax.tree.map(jnp.array, trained["state"]), more)
     medians_before, abs_rel_before = evaluate(setup["state"])
     medians_after, abs_rel_after = evaluate(resumed)
@@ -204,7 +197,7 @@ def test_frozen_feature_net_is_untouched(tmp_path):
     config = tiny_config(
         **{"train.feature_mode": "frozen", "train.num_steps": 1, "train.val_batches": 0}
     )
-    params, stats = training.initial_variables(config, training.build_networks(config))
+    params, stats = training.initial_variables(config, system.build_networks(config))
     training.train(config, tmp_path)
     final = checkpointing.Checkpointer(
         tmp_path / "checkpoints", async_save=False, read_only=True

@@ -1,4 +1,4 @@
-"""Own footage (fmdepth_jax/data/video.py, configs/video.py): the 7 real KITTI raw frames written into
+"""Own footage (fmdepth_jax/data/video/, configs/video.py): the 7 real KITTI raw frames written into
 an MP4 and into a folder with other names, the 11 greyscale odometry frames as a second sequence.
 
 Intrinsics given each way must agree with KITTI's calibration carried through the crop and resize
@@ -21,6 +21,7 @@ import pytest
 
 from fmdepth_jax import config_base
 from fmdepth_jax.data import make_source, video
+from fmdepth_jax.data.video.source import _SOURCES
 from fmdepth_jax.runtime import errors
 from suite_env import subprocess_env
 
@@ -44,7 +45,7 @@ def _config(root, cache, **data):
 
 
 def _source(config, split="train"):
-    video._SOURCES.clear()  # each test builds its own (the cache on disk is what is shared)
+    _SOURCES.clear()  # each test builds its own (the cache on disk is what is shared)
     return make_source(config.data, split, gt_root=str(config.eval.gt_root))
 
 

@@ -460,68 +460,140 @@ def process_seed(seed: int, process_index: int) -> int:
     return int(np.random.SeedSequence([int(seed), int(process_index)]).generate_state(1)[0])
 
 
-def make_map_dataset(
-    source: Any,
-    *,
-    height: int,
-    width: int,
-    pose_height: int,
-    pose_width: int,
-    batch_size: int,
-    seed: int,
-    shuffle: bool = True,
-    repeat: bool = True,
-    num_epochs: int | None = None,
-    augment: bool = True,
-    process_index: int = 0,
-    process_count: int = 1,
-    skip_unreadable: bool = False,
-    keep_gt_native: bool = False,
-    flip_prob: float = 0.5,
-    jitter_prob: float = 0.5,
-    drop_unreadable: bool = False,
-) -> grain.MapDataset:
+@dataclasses.dataclass(frozen=True)
+class PipelineOptions:
+    """What ``make_dataset`` makes of a source, for one process.
+
+    A run's pipelines come from its config's ``data`` block: ``training`` (shuffled, repeated,
+    augmented as ``data.augment`` says) and ``one_pass`` (every sample once, in order, as read);
+    ``from_data`` takes the block's sizes and any other field by keyword.
+
+    Fields:
+      height, width: resolution of ``images``/``images_aug``/``K`` (losses and depth network).
+      pose_height, pose_width: resolution of ``pose_images_aug``.
+      batch_size: per-process batch size; incomplete batches are dropped.
+      seed: pipeline seed (shuffle and augmentation); combined with ``process_index``.
+      shuffle, repeat, num_epochs: epoch handling (``num_epochs=None`` repeats forever).
+      augment: flip and colour jitter (docs/method.md §6) with ``flip_prob``, ``jitter_prob``.
+      process_index, process_count: this process's slice ``[process_index::process_count]``.
+      skip_unreadable: replace unreadable samples by the next readable ones (counted in
+        ``num_unreadable``) instead of failing.
+      keep_gt_native: keep ``depth_gt``/``textureless`` at the source's size (evaluation).
+      drop_unreadable: (evaluation, batch_size=1, no augmentation) an unreadable sample becomes the
+        batch ``{"unreadable": [why], "index": [position]}`` instead of an error or a substitute.
+      num_workers: grain worker processes (0 = threads of this process only).
+      read_threads, prefetch_batches: threads and batch buffer of each reading process.
+    """
+
+    height: int
+    width: int
+    pose_height: int
+    pose_width: int
+    batch_size: int
+    seed: int = 0
+    shuffle: bool = True
+    repeat: bool = True
+    num_epochs: int | None = None
+    augment: bool = True
+    flip_prob: float = 0.5
+    jitter_prob: float = 0.5
+    process_index: int = 0
+    process_count: int = 1
+    skip_unreadable: bool = False
+    keep_gt_native: bool = False
+    drop_unreadable: bool = False
+    num_workers: int = 0
+    read_threads: int = 2
+    prefetch_batches: int = 4
+
+    @classmethod
+    def from_data(cls, data: Any, *, batch_size: int, **fields: Any) -> PipelineOptions:
+        """The sizes of a config's ``data`` block (``height``, ``width``, ``pose_height``,
+        ``pose_width``), then ``fields``."""
+        return cls(
+            height=data.height,
+            width=data.width,
+            pose_height=data.pose_height,
+            pose_width=data.pose_width,
+            batch_size=batch_size,
+            **fields,
+        )
+
+    @classmethod
+    def training(
+        cls,
+        data: Any,
+        *,
+        batch_size: int,
+        seed: int,
+        process_index: int = 0,
+        process_count: int = 1,
+    ) -> PipelineOptions:
+        """A run's training stream: shuffled, repeated, ``data.augment``, ``data.num_workers``
+        reading processes, ``data.skip_unreadable``, this process's slice."""
+        return cls.from_data(
+            data,
+            batch_size=batch_size,
+            seed=seed,
+            augment=data.augment,
+            process_index=process_index,
+            process_count=process_count,
+            num_workers=data.num_workers,
+            skip_unreadable=data.skip_unreadable,
+        )
+
+    @classmethod
+    def one_pass(cls, data: Any, *, batch_size: int, **fields: Any) -> PipelineOptions:
+        """Every sample once, in order, not augmented (validation, evaluation); ``fields`` as in
+        ``from_data``."""
+        return cls.from_data(
+            data, batch_size=batch_size, shuffle=False, repeat=False, augment=False, **fields
+        )
+
+
+def make_map_dataset(source: Any, options: PipelineOptions) -> grain.MapDataset:
     """Random-access dataset of batches (element i = batch i of this process); see ``make_dataset``."""
-    if not 0 <= process_index < process_count:
+    o = options
+    if not 0 <= o.process_index < o.process_count:
         raise ValueError(
-            f"process_index={process_index} must lie in [0, process_count={process_count})."
+            f"process_index={o.process_index} must lie in [0, process_count={o.process_count})."
         )
-    if batch_size < 1:
+    if o.batch_size < 1:
         raise ValueError(
-            f"batch_size={batch_size} must be positive (it is the per-process batch size)."
+            f"batch_size={o.batch_size} must be positive (it is the per-process batch size)."
         )
-    if drop_unreadable and (batch_size != 1 or augment):
+    if o.drop_unreadable and (o.batch_size != 1 or o.augment):
         raise ValueError("drop_unreadable (evaluation) needs batch_size=1 and augment=False")
-    local = len(range(process_index, len(source), process_count))
+    local = len(range(o.process_index, len(source), o.process_count))
     if local == 0:
         raise ValueError(
-            f"the source has {len(source)} samples, too few for process {process_index} of {process_count}."
+            f"the source has {len(source)} samples, too few for process {o.process_index} of {o.process_count}."
         )
-    if not repeat and local < batch_size:
+    if not o.repeat and local < o.batch_size:
         raise ValueError(
-            f"process {process_index} holds {local} samples, fewer than batch_size={batch_size}; with "
+            f"process {o.process_index} holds {local} samples, fewer than batch_size={o.batch_size}; with "
             "drop_remainder and repeat=False it would yield no batch. Lower batch_size or set repeat=True."
         )
-    ds = grain.MapDataset.range(len(source))[process_index::process_count]
-    ds = ds.seed(process_seed(seed, process_index))
-    if shuffle:
+    ds = grain.MapDataset.range(len(source))[o.process_index :: o.process_count]
+    ds = ds.seed(process_seed(o.seed, o.process_index))
+    if o.shuffle:
         ds = ds.shuffle()
-    if repeat:
-        ds = ds.repeat(num_epochs)
+    if o.repeat:
+        ds = ds.repeat(o.num_epochs)
     ds = ds.map(
         LoadAndResize(
             source=source,
-            height=height,
-            width=width,
-            pose_height=pose_height,
-            pose_width=pose_width,
-            keep_gt_native=keep_gt_native,
-            skip_unreadable=skip_unreadable,
-            drop_unreadable=drop_unreadable,
+            height=o.height,
+            width=o.width,
+            pose_height=o.pose_height,
+            pose_width=o.pose_width,
+            keep_gt_native=o.keep_gt_native,
+            skip_unreadable=o.skip_unreadable,
+            drop_unreadable=o.drop_unreadable,
         )
     )
-    ds = ds.random_map(Augment(flip_prob, jitter_prob)) if augment else ds.map(NoAugment())
-    return ds.batch(batch_size, drop_remainder=True, batch_fn=stack_batch)
+    ds = ds.random_map(Augment(o.flip_prob, o.jitter_prob)) if o.augment else ds.map(NoAugment())
+    return ds.batch(o.batch_size, drop_remainder=True, batch_fn=stack_batch)
 
 
 def _worker_init(worker_index: int, worker_count: int) -> None:
@@ -530,82 +602,24 @@ def _worker_init(worker_index: int, worker_count: int) -> None:
     cv2.setNumThreads(1)
 
 
-def make_dataset(
-    source: Any,
-    *,
-    height: int,
-    width: int,
-    pose_height: int,
-    pose_width: int,
-    batch_size: int,
-    seed: int,
-    shuffle: bool = True,
-    repeat: bool = True,
-    num_epochs: int | None = None,
-    augment: bool = True,
-    process_index: int = 0,
-    process_count: int = 1,
-    num_workers: int = 0,
-    skip_unreadable: bool = False,
-    keep_gt_native: bool = False,
-    flip_prob: float = 0.5,
-    jitter_prob: float = 0.5,
-    read_threads: int = 2,
-    prefetch_batches: int = 4,
-    drop_unreadable: bool = False,
-) -> grain.IterDataset:
-    """Iterable dataset of batch dicts (module docstring) for one process.
+def make_dataset(source: Any, options: PipelineOptions) -> grain.IterDataset:
+    """Iterable dataset of batch dicts (module docstring) of ``source`` (``__len__``,
+    ``__getitem__``, ``load``, ``frame_ids``) for one process, as ``options`` says.
 
-    Args:
-      source: random-access source (``__len__``, ``__getitem__``, ``load``, ``frame_ids``).
-      height, width: resolution of ``images``/``images_aug``/``K`` (losses and depth network).
-      pose_height, pose_width: resolution of ``pose_images_aug``.
-      batch_size: per-process batch size; incomplete batches are dropped.
-      seed: pipeline seed (shuffle and augmentation); combined with ``process_index``.
-      shuffle, repeat, num_epochs: epoch handling (``num_epochs=None`` repeats forever).
-      augment: flip and colour jitter (docs/method.md §6) with ``flip_prob``, ``jitter_prob``.
-      process_index, process_count: this process's slice ``[process_index::process_count]``.
-      num_workers: grain worker processes (0 = threads of this process only).
-      skip_unreadable: replace unreadable samples by the next readable ones (counted in
-        ``num_unreadable``) instead of failing.
-      keep_gt_native: keep ``depth_gt``/``textureless`` at the source's size (evaluation).
-      drop_unreadable: (evaluation, batch_size=1, no augmentation) an unreadable sample becomes the
-        batch ``{"unreadable": [why], "index": [position]}`` instead of an error or a substitute.
-      read_threads, prefetch_batches: threads and batch buffer of each reading process.
-    Returns:
-      A ``grain.IterDataset``; ``iter(ds)`` has ``get_state()``/``set_state(state)``, and a restored
-      iterator yields exactly the batches that followed the saved state.
+    Returns a ``grain.IterDataset``; ``iter(ds)`` has ``get_state()``/``set_state(state)``, and a
+    restored iterator yields exactly the batches that followed the saved state.
     """
-    ds = make_map_dataset(
-        source,
-        height=height,
-        width=width,
-        pose_height=pose_height,
-        pose_width=pose_width,
-        batch_size=batch_size,
-        seed=seed,
-        shuffle=shuffle,
-        repeat=repeat,
-        num_epochs=num_epochs,
-        augment=augment,
-        process_index=process_index,
-        process_count=process_count,
-        skip_unreadable=skip_unreadable,
-        keep_gt_native=keep_gt_native,
-        flip_prob=flip_prob,
-        jitter_prob=jitter_prob,
-        drop_unreadable=drop_unreadable,
-    )
-    it_ds = ds.to_iter_dataset(
+    it_ds = make_map_dataset(source, options).to_iter_dataset(
         grain.ReadOptions(
-            num_threads=read_threads, prefetch_buffer_size=max(prefetch_batches, read_threads)
+            num_threads=options.read_threads,
+            prefetch_buffer_size=max(options.prefetch_batches, options.read_threads),
         )
     )
-    if num_workers > 0:
+    if options.num_workers > 0:
         it_ds = it_ds.mp_prefetch(
             grain.MultiprocessingOptions(
-                num_workers=num_workers,
-                per_worker_buffer_size=max(1, prefetch_batches // num_workers),
+                num_workers=options.num_workers,
+                per_worker_buffer_size=max(1, options.prefetch_batches // options.num_workers),
             ),
             worker_init_fn=_worker_init,
         )

@@ -30,17 +30,24 @@ the ``.json`` written beside a ``.jaxexport``.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import logging
 import os
 import pathlib
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import export as jax_export
+from jax import lax
 
-from fmdepth_jax.runtime import errors
+from fmdepth_jax import config_base, geometry, system, weights
+from fmdepth_jax.runtime import compiler, errors, files
 
 FORMATS = {".onnx": "onnx", ".jaxexport": "jaxexport"}
 WHATS = ("depth", "pose", "both")
@@ -130,8 +137,6 @@ def upsample2x_linear(x):
     there, which is the same). Written with slices and a reshape because jax2onnx converts
     ``jax.image.resize`` only at a fixed batch size; this form also exports with a dynamic batch.
     """
-    import jax.numpy as jnp
-    from jax import lax
 
     def along(y, axis: int):
         n = y.shape[axis]
@@ -150,14 +155,12 @@ def upsample2x_linear(x):
 
 
 def upsample_to(x, height: int, width: int, method: str):
-    """[B,h,w] -> [B,height,width] bilinear, half-pixel (``training.predict_depth``'s resize).
+    """[B,h,w] -> [B,height,width] bilinear, half-pixel (``system.predict_depth``'s resize).
 
     method "resize": ``jax.image.resize`` (what predict.py runs); "slices": ``upsample2x_linear``
     where the factor is 2 (the FeatDepth decoder's finest disparity is at half resolution), a copy
     where it is 1 (Monodepth2's is at full resolution), ``jax.image.resize`` otherwise.
     """
-    import jax
-
     b, h, w = x.shape
     if method == "slices" and (h, w) == (height, width):
         return x
@@ -174,10 +177,6 @@ def depth_outputs(
     """``{"disparity": [B,H,W], "depth": [B,H,W]}`` of images [B,H,W,3] in [0,1]:
     ``system.predict_disparity`` (predict.py's function) with the upsampling ``method`` of
     ``upsample_to``, and the stereo scale predict.py multiplies by (1 for a monocular model)."""
-    import jax.numpy as jnp
-
-    from fmdepth_jax import system
-
     disparity, depth = system.predict_disparity(
         nets, params, batch_stats, images, upsample=lambda x, h, w: upsample_to(x, h, w, upsample)
     )
@@ -190,10 +189,6 @@ def pose_output(nets, params: Mapping, batch_stats: Mapping, frame_a, frame_b, *
     ``evaluation.odometry_run.pair_poses`` with the translation times ``scale`` (metres for a
     stereo-trained model, the units of the exported depth).
     """
-    import jax.numpy as jnp
-
-    from fmdepth_jax import geometry
-
     pair = jnp.concatenate([frame_a, frame_b], axis=-1)
     axis_angle, translation = nets.pose.apply(
         {"params": params["pose"], "batch_stats": batch_stats["pose"]}, pair, train=False
@@ -216,7 +211,6 @@ class Model:
         """Metres per unit of predicted depth for a stereo-trained model, else 1 (as predict.py)."""
         if not self.nets.stereo:
             return 1.0
-        from fmdepth_jax import config_base
 
         return config_base.stereo_scale(
             self.config
@@ -256,8 +250,6 @@ class Predictor:
 def load_model(checkpoint: str | os.PathLike, config=None, *, what: str = "depth") -> Model:
     """The networks ``what`` needs from ``checkpoint`` (any form predict.py / evaluate.py take);
     UsageError when a pose export is asked of a file without a PoseNet."""
-    from fmdepth_jax import weights
-
     needs = {"depth": ("depth",), "pose": ("pose",), "both": ("depth", "pose")}[check_what(what)]
     try:
         loaded = weights.load_for_inference(checkpoint, config, needs=needs, what="--checkpoint")
@@ -366,10 +358,6 @@ def metadata(
 def input_specs(pred: Predictor, batch: int | None) -> list:
     """``jax.ShapeDtypeStruct`` per input, [B,H,W,3]; one symbol ``b`` shared by all of them
     when ``batch`` is None (the pair of a pose export must have equal batches)."""
-    import jax
-    import jax.numpy as jnp
-    from jax import export as jax_export
-
     if batch is None:
         scope = jax_export.SymbolicScope()
         shapes = [
@@ -417,6 +405,7 @@ def fuse_select_max(graph) -> int:
 
 def onnx_model(pred: Predictor, batch: int | None):
     """The ``onnx.ModelProto`` of ``pred`` (jax2onnx), tensors named, Max fused, metadata set."""
+    # The ONNX tools are the optional export extra (docs/deploy.md): imported where used.
     import jax2onnx
     import onnx
 
@@ -453,9 +442,7 @@ def onnx_model(pred: Predictor, batch: int | None):
 
 def export_onnx(pred: Predictor, path: str | os.PathLike, batch: int | None) -> pathlib.Path:
     """Writes ``pred`` as one self-contained ONNX file (weights inside, no ``.data`` sidecar)."""
-    import onnx
-
-    from fmdepth_jax.runtime import files
+    import onnx  # optional: the export extra
 
     path = pathlib.Path(path)
     model = onnx_model(pred, batch)
@@ -471,7 +458,7 @@ def export_onnx(pred: Predictor, path: str | os.PathLike, batch: int | None) -> 
 
 def onnx_session(path: str | os.PathLike, threads: int | None = None):
     """An onnxruntime CPU session of ``path`` (``threads``: intra-op threads, default ORT's)."""
-    import onnxruntime
+    import onnxruntime  # optional: the export extra
 
     options = onnxruntime.SessionOptions()
     if threads:
@@ -492,9 +479,6 @@ def run_onnx(path: str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> dict[
 # ------------------------------------------------------------------------------------------------
 def exported(pred: Predictor, batch: int | None, platforms: Sequence[str] = PLATFORMS):
     """The ``jax.export.Exported`` of ``pred``: weights as constants, outputs a dict by name."""
-    import jax
-    from jax import export as jax_export
-
     try:
         return jax_export.export(jax.jit(pred.fn), platforms=tuple(platforms))(
             *input_specs(pred, batch)
@@ -528,8 +512,6 @@ def export_jax(
     platforms: Sequence[str] = PLATFORMS,
 ) -> pathlib.Path:
     """Writes ``pred`` as ``Exported.serialize()`` bytes, and its metadata as ``<path>.json``."""
-    from fmdepth_jax.runtime import files
-
     path = pathlib.Path(path)
     artefact = exported(pred, batch, platforms)
     with files.replaced_when_done(path) as tmp:
@@ -548,15 +530,11 @@ def export_jax(
 
 def load_jax(path: str | os.PathLike):
     """The deserialised artefact (``jax.export.Exported``): ``jax.export`` and nothing of this package."""
-    from jax import export as jax_export
-
     return jax_export.deserialize(bytearray(pathlib.Path(path).read_bytes()))
 
 
 def run_jax(path: str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """``{output name: array}`` of a ``.jaxexport`` file; inputs by name, as ``Predictor.inputs``."""
-    import jax
-
     artefact = load_jax(path)
     meta_file = sidecar_path(path)
     order = (
@@ -606,8 +584,6 @@ def reference_outputs(
     reference: Predictor, inputs: Mapping[str, np.ndarray]
 ) -> dict[str, np.ndarray]:
     """The JAX function's outputs (jitted with the library's compiler options, as predict.py)."""
-    from fmdepth_jax.runtime import compiler
-
     out = compiler.jit(reference.fn)(*(inputs[name] for name in reference.inputs))
     return {k: np.asarray(v) for k, v in out.items()}
 
@@ -682,8 +658,6 @@ def export(
     file size and seconds. Raises UsageError for options that cannot work (naming the supported
     ones) and ExportError when the written file disagrees with the model (the file is deleted).
     """
-    import sys
-
     start = time.perf_counter()
     out = pathlib.Path(out)
     fmt = format_for(out)  # every option is checked before the checkpoint is read
@@ -697,7 +671,6 @@ def export(
         )
     if fmt == "onnx":
         _require("onnx", "jax2onnx", "onnxruntime")
-    from fmdepth_jax.runtime import files
 
     files.check_writable(out, "--out", is_file=True)  # before the minutes of tracing, not after
 
@@ -761,8 +734,6 @@ def export(
 
 def _require(*modules: str) -> None:
     """UsageError naming the extra to install when one of ``modules`` cannot be imported."""
-    import importlib
-
     missing = []
     for name in modules:
         try:

@@ -14,11 +14,14 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 
+import cv2
+import jax.numpy as jnp
 import numpy as np
 
-from fmdepth_jax import config_base
-from fmdepth_jax.data import video
-from fmdepth_jax.runtime import files
+from fmdepth_jax import config_base, system, weights
+from fmdepth_jax.analysis import viz
+from fmdepth_jax.data import pipeline, video
+from fmdepth_jax.runtime import compiler, files, logs
 from fmdepth_jax.runtime.errors import DataError, StorageError, UsageError
 
 # FFmpeg's own log lines ("moov atom not found") would precede the error that names the file.
@@ -33,8 +36,6 @@ VIDEO_EXTENSIONS = video.VIDEO_EXTENSIONS
 # ----------------------------------------------------------------------------------------------
 def config_from_json(path: str | pathlib.Path):
     """The run config saved by training (``<workdir>/config.json``) as a ConfigDict."""
-    from fmdepth_jax import weights
-
     return weights.config_from_json(path)
 
 
@@ -42,8 +43,6 @@ def load_model(checkpoint: str | pathlib.Path, config=None):
     """(config, nets, params, batch_stats, weights) of a trained model in any form that
     ``fmdepth_jax.weights.read`` takes; the config is the given one, else the run's, else built
     from the architecture the file holds."""
-    from fmdepth_jax import weights
-
     return weights.load_for_inference(checkpoint, config, needs=("depth",), what="--checkpoint")
 
 
@@ -88,8 +87,6 @@ def iterate_frames(
 ) -> Iterator[tuple[str, np.ndarray]]:
     """(name, RGB uint8 [H,W,3]) of every image and video frame; names are made unique. With
     ``with_source``: (name, RGB, (kind, path) of the input it came from)."""
-    import cv2
-
     seen: dict[str, int] = {}
 
     def unique(name: str) -> str:
@@ -124,8 +121,6 @@ def iterate_frames(
 def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = True) -> int:
     """Decodes every image and the first frame of every video once, before anything is written;
     returns the number of frames to predict. Raises DataError naming the first input that fails."""
-    import cv2
-
     start, total = time.time(), 0
     for i, (kind, path) in enumerate(items):
         if kind == "image":
@@ -147,8 +142,6 @@ def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = Tru
             finally:
                 cap.release()
         if progress and len(items) > 200 and ((i + 1) % 200 == 0 or i + 1 == len(items)):
-            from fmdepth_jax.runtime import logs
-
             logs.print_progress("predict: checking inputs", i + 1, len(items), start, "files")
     return total
 
@@ -156,10 +149,6 @@ def check_inputs(items: Sequence[tuple[str, pathlib.Path]], progress: bool = Tru
 def _resize_rgb(rgb: np.ndarray, height: int, width: int, data=None) -> np.ndarray:
     """uint8 [h,w,3] -> float32 [height,width,3] in [0,1], as the data pipeline resizes (a video
     config's ``data`` block: cut and fitted as its training frames were, aspect ratio kept)."""
-    import cv2
-
-    from fmdepth_jax.data import pipeline
-
     if data is not None and data.name == "video":
         return video.apply_geometry(
             rgb, _video_geometry(rgb.shape[:2], height, width, data)
@@ -179,8 +168,6 @@ def _video_geometry(source_hw: tuple[int, int], height: int, width: int, data):
 
 def _resize_depth(depth: np.ndarray, height: int, width: int) -> np.ndarray:
     """Depth resized through its disparity (bilinear), as the benchmark resizes predictions."""
-    import cv2
-
     if depth.shape == (height, width):
         return depth
     disp = cv2.resize(1.0 / depth, (width, height), interpolation=cv2.INTER_LINEAR)
@@ -223,8 +210,6 @@ class _DisparityMovies:
 
     def add(self, video_path: pathlib.Path, image: np.ndarray, disparity: np.ndarray) -> None:
         """image float [h,w,3] in [0,1] (network input), disparity colour float [H,W,3] in [0,1]."""
-        import cv2
-
         if video_path != self._path:
             self.close()
             self._open(video_path, image.shape[:2], disparity.shape[:2])
@@ -239,8 +224,6 @@ class _DisparityMovies:
         self._writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
 
     def _open(self, video_path: pathlib.Path, image_hw, disparity_hw) -> None:
-        import cv2
-
         capture = cv2.VideoCapture(str(video_path))
         fps = capture.get(cv2.CAP_PROP_FPS) or 10.0
         capture.release()
@@ -308,13 +291,6 @@ def predict_files(
     Returns the summary also written to ``out/predictions.json``: units, scale, resolution, step and
     the list of written names.
     """
-    import cv2
-    import jax.numpy as jnp
-
-    from fmdepth_jax import system
-    from fmdepth_jax.analysis import viz
-    from fmdepth_jax.runtime import compiler
-
     if batch_size is not None and int(batch_size) < 1:
         raise UsageError(
             f"--batch_size={batch_size}: must be at least 1 (leave it out for the config's "

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from fmdepth_jax.data import kitti
+from fmdepth_jax.data.kitti.sources import _find_image
 from fmdepth_jax.evaluation import odometry, odometry_run
 
 SNIPPET_LENGTH = 5
@@ -143,9 +144,7 @@ def evaluate_drive_poses(
         date = folder.split("/")[0]
         drive = source.data_root / folder
         gt = drive_camera_poses(drive, source.calibration(date), frames)
-        paths = [
-            kitti._find_image(drive / "image_02" / "data" / f"{f:010d}", "auto")[0] for f in frames
-        ]
+        paths = [_find_image(drive / "image_02" / "data" / f"{f:010d}", "auto")[0] for f in frames]
         images = odometry_run.read_sequence_frames(
             paths, config.data.pose_height, config.data.pose_width
         )

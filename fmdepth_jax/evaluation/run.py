@@ -50,20 +50,10 @@ def collect_test_set(
     )
     d = config.data
     check_files(source, split, skip_unreadable=d.skip_unreadable)
-    dataset = pipeline.make_dataset(
-        source,
-        height=d.height,
-        width=d.width,
-        pose_height=d.pose_height,
-        pose_width=d.pose_width,
-        batch_size=1,
-        seed=0,
-        shuffle=False,
-        repeat=False,
-        augment=False,
-        keep_gt_native=True,
-        drop_unreadable=d.skip_unreadable,
+    options = pipeline.PipelineOptions.one_pass(
+        d, batch_size=1, keep_gt_native=True, drop_unreadable=d.skip_unreadable
     )
+    dataset = pipeline.make_dataset(source, options)
     rows: dict[str, list] = {}
     unreadable: list[str] = []
     for batch in dataset:
@@ -420,42 +410,57 @@ def _json_default(value):
     raise TypeError(f"results.json: cannot write {type(value).__name__}")
 
 
+def split_objective(
+    config: ml_collections.ConfigDict,
+    nets: system.Networks,
+    params: dict,
+    batch_stats: dict,
+    split: str,
+    *,
+    keep_images: int = 0,
+    eval_step=None,
+) -> tuple[dict[str, float], np.ndarray, int]:
+    """The training objective's terms averaged over every sample of ``split``, with running
+    statistics and no augmentation: ``(mean terms, the first keep_images targets [k, H, W, 3],
+    the number of samples)``.
+
+    On frames the networks never trained on this is the held-out loss; beside the same figure on
+    the training frames it measures over-fitting without any ground truth. ``eval_step``: a jitted
+    ``training.make_eval_step(nets)`` to reuse over several checkpoints.
+    """
+    d = config.data
+    source = make_source(d, split)
+    dataset = pipeline.make_dataset(source, pipeline.PipelineOptions.one_pass(d, batch_size=1))
+    eval_step = eval_step or compiler.jit(training.make_eval_step(nets))
+    state = {"params": params, "batch_stats": batch_stats, "rng": jax.random.PRNGKey(config.seed)}
+    terms: list[dict] = []
+    images = []
+    start = time.time()
+    for i, batch in enumerate(dataset):
+        terms.append(jax.device_get(eval_step(state, system.model_inputs(batch, nets))))
+        if len(images) < keep_images:
+            images.append(np.asarray(batch["images"][0, 0]))
+        logs.print_progress(f"{split} loss", i + 1, len(source), start, "samples")
+    mean = {k: float(np.mean([t[k] for t in terms])) for k in terms[0]}
+    kept = np.stack(images) if images else np.zeros((0, d.height, d.width, 3), np.float32)
+    return mean, kept, len(terms)
+
+
 def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathlib.Path) -> dict:
     """Own footage without ground truth: the training objective's terms on the held-out frames
     (running statistics, no augmentation) and a picture of their predicted disparity. No depth
     metric is printed: without ground truth every one would be made up."""
     d = config.data
-    source = make_source(d, "test")
-    dataset = pipeline.make_dataset(
-        source,
-        height=d.height,
-        width=d.width,
-        pose_height=d.pose_height,
-        pose_width=d.pose_width,
-        batch_size=1,
-        seed=0,
-        shuffle=False,
-        repeat=False,
-        augment=False,
+    # The first few targets, for the picture: the held-out part of a long video is large.
+    mean, targets, num_frames = split_objective(
+        config, nets, params, batch_stats, "test", keep_images=_PICTURE_ROWS
     )
-    eval_step = compiler.jit(training.make_eval_step(nets))
-    state = {"params": params, "batch_stats": batch_stats, "rng": jax.random.PRNGKey(config.seed)}
-    terms: list[dict] = []
-    images = []  # the first few, for the picture: the held-out part of a long video is large
-    start = time.time()
-    for i, batch in enumerate(dataset):
-        terms.append(jax.device_get(eval_step(state, system.model_inputs(batch, nets))))
-        if len(images) < _PICTURE_ROWS:
-            images.append(np.asarray(batch["images"][0, 0]))
-        logs.print_progress("held-out loss", i + 1, len(source), start, "frames")
-    mean = {k: float(np.mean([t[k] for t in terms])) for k in terms[0]}
-    targets = np.stack(images)
     preds = predict_test_depths(
         nets, params, batch_stats, targets, min(config.eval.batch_size, len(targets))
     )
     rows = "\n".join(f"| {k} | {v:.5f} |" for k, v in sorted(mean.items()))
     print(
-        f"\nSelf-supervised loss on the {len(terms)} held-out frames of {d.root} (no ground truth: "
+        f"\nSelf-supervised loss on the {num_frames} held-out frames of {d.root} (no ground truth: "
         f"eval.gt_root is empty, so no depth metric is computed)\n| term | mean |\n|---|---|\n{rows}",
         flush=True,
     )
@@ -465,7 +470,7 @@ def _evaluate_self_supervised(config, nets, params, batch_stats, workdir: pathli
         f"--config.eval.gt_root=<folder of depth maps> (README 'Train on your own video').",
         flush=True,
     )
-    return {"self_supervised": mean, "num_test_images": len(terms), "ground_truth": "none"}
+    return {"self_supervised": mean, "num_test_images": num_frames, "ground_truth": "none"}
 
 
 def _evaluate_depth(

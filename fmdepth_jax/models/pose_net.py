@@ -3,7 +3,7 @@
 Torch -> flax names (weight -> kernel with OIHW -> HWIO; bias -> bias). The encoder is a
 `ResNetEncoder` with num_input_images=2 (table in resnet.py); its conv1 takes 6 channels. An
 ImageNet checkpoint provides a 3-channel conv1: the reference tiles it twice along the input
-channels and halves it (convert.py's job).
+channels and halves it (the job of weights/convert/mapping.py).
 
 Decoder (reference mono/model/mono_fm/pose_decoder.py; plain nn.Conv2d modules, zero padding):
     reduce.{weight,bias}                     decoder/reduce/{kernel,bias}      1x1, 512 -> 256

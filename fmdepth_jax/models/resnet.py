@@ -1,7 +1,7 @@
 """ResNet encoders in the torchvision layout, plus the torch-style layer helpers the decoders share.
 
 Parameter names mirror torchvision's module names with '.'-indices folded into '_' so that an
-imported PyTorch state dict maps by rule (convert.py):
+imported PyTorch state dict maps by rule (`weights/convert/mapping.py`):
 
     torch key                              flax path (under the net's `encoder`)
     conv1.weight                           params/conv1/kernel         OIHW -> HWIO

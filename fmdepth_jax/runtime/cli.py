@@ -36,9 +36,12 @@ import signal
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
+import ml_collections
 from absl import app, flags
+from ml_collections import config_flags
 
-from fmdepth_jax.runtime import errors
+from fmdepth_jax import config_base
+from fmdepth_jax.runtime import compile_cache, compile_watch, errors
 
 EXIT_ERROR = 1
 EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130, as a shell reports a process that Ctrl-C ended
@@ -90,8 +93,6 @@ def debug_requested(argv: Sequence[str]) -> bool:
 
 def define_config_flag(help_text: str):
     """``--config=FILE[:variant]`` with ``--config.a.b=value`` overrides (ml_collections)."""
-    from ml_collections import config_flags
-
     return config_flags.DEFINE_config_file("config", None, help_text, lock_config=True)
 
 
@@ -163,7 +164,6 @@ def _started(main: Callable[[list[str]], None], required: Sequence[str]):
         if missing:
             flag = flags.FLAGS[missing[0]]
             raise errors.UsageError(f"--{flag.name} is required: {flag.help}")
-        from fmdepth_jax.runtime import compile_cache, compile_watch
 
         compile_cache.enable()
         compile_watch.install_when_jax_loads()
@@ -209,6 +209,7 @@ def config_or_saved(config, *sources: str | None, flag: str = "--workdir"):
     for source in sources:
         saved = saved_config_file(source)
         if saved is not None:
+            # Imported here: weights loads jax, which must wait for run()'s settings and flag checks.
             from fmdepth_jax import weights
 
             return weights.config_from_json(saved)
@@ -316,7 +317,6 @@ def config_flag_problem(argv: Sequence[str]) -> str | None:
         names = sorted(p.name for p in shipped.glob("*.py")) if shipped.is_dir() else []
         listing = f"; the repository's configs/ holds {', '.join(names)}" if names else ""
         return f"--config={spec}: no config file {path} (looked from {os.getcwd()}){listing}"
-    from fmdepth_jax import config_base
 
     try:
         config = config_base.load_config(spec)
@@ -333,8 +333,6 @@ def config_flag_problem(argv: Sequence[str]) -> str | None:
 
 def _missing_field(config, dotted: str) -> str | None:
     """What is missing on the path ``a.b.c`` of a ConfigDict, or None when it exists."""
-    import ml_collections
-
     node = config
     parts = dotted.split(".")
     for depth, part in enumerate(parts):

@@ -82,6 +82,6 @@ def enable() -> str | None:
 
 def folder() -> str | None:
     """The folder jax keeps compiled programs in now, or None (no persistent cache)."""
-    import jax
+    import jax  # imported here: this module runs before jax loads and sets what jax reads then
 
     return jax.config.jax_compilation_cache_dir or None

@@ -33,6 +33,8 @@ import threading
 import time
 from collections.abc import Iterator
 
+from fmdepth_jax.runtime import compile_cache
+
 BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 #: A compilation still running after this many seconds gets its ``compiling ...`` line.
@@ -87,8 +89,6 @@ def _say(line: str) -> None:
 
 
 def _cache_note() -> str:
-    from fmdepth_jax.runtime import compile_cache
-
     if compile_cache.folder():
         return "once per machine: later runs load it from the compilation cache"
     return f"the compilation cache is off ({compile_cache.ENV_SWITCH}=0): every run compiles it"
@@ -284,7 +284,7 @@ def install(out=None) -> None:
         _out = out
     if _installed:
         return
-    import jax.monitoring
+    import jax.monitoring  # imported here: install runs once jax has loaded, never loads it
 
     jax.monitoring.register_scalar_listener(_on_start)
     jax.monitoring.register_event_duration_secs_listener(_on_duration)

@@ -11,6 +11,8 @@ import pathlib
 import tempfile
 from collections.abc import Iterator
 
+import cv2
+
 from fmdepth_jax.runtime import errors
 
 #: errno values that mean "this place cannot take the write", not "a bug".
@@ -51,8 +53,6 @@ def write_image(path: str | os.PathLike, bgr) -> None:
     """``cv2.imwrite(path, bgr)``, atomically, and with the cause of a failure: OpenCV only returns
     False, so the image is encoded in memory and the bytes are written by Python (a full disk
     or a read-only place raises ``StorageError`` naming ``path``)."""
-    import cv2
-
     path = pathlib.Path(path)
     ok, encoded = cv2.imencode(path.suffix, bgr)
     if not ok:

@@ -16,6 +16,8 @@ from collections.abc import Mapping
 import jax
 import numpy as np
 
+from fmdepth_jax.runtime import files
+
 
 class MetricWriter:
     """Writes ``<workdir>/metrics.jsonl`` and TensorBoard events under ``<workdir>/tensorboard``.
@@ -91,8 +93,6 @@ def drop_records_after(path: pathlib.Path, step: int) -> int:
         else:
             dropped += 1
     if dropped:
-        from fmdepth_jax.runtime import files
-
         files.write_text(path, "".join(f"{line}\n" for line in kept))
     return dropped
 

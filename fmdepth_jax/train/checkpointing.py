@@ -30,6 +30,7 @@ import warnings
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from absl import logging as absl_logging
 from orbax.checkpoint import checkpoint_managers
@@ -305,8 +306,6 @@ class Checkpointer:
 def first_nonfinite(tree: Any) -> str | None:
     """``"params/depth/...: 12 non-finite values (NaN or infinity) of 864"`` for the first leaf of
     ``tree`` (nested dicts of arrays, on devices or the host) that holds one, or None."""
-    import numpy as np
-
     for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
         array = np.asarray(jax.device_get(leaf))
         if array.dtype.kind in "fc" and not np.isfinite(array).all():

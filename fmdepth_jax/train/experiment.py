@@ -7,10 +7,14 @@ itself builds on ``system``); notebooks call ``train_and_evaluate`` for the same
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import ml_collections
 
+from fmdepth_jax.data import video
+from fmdepth_jax.evaluation import run as eval_run
+from fmdepth_jax.runtime import lock
 from fmdepth_jax.train import training
 
 #: Runs shorter than this train too little to show the method: they check the installation.
@@ -26,8 +30,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     Re-running a finished run trains nothing; it evaluates only when ``results.json`` is missing,
     unreadable or of another step (a run stopped during its final evaluation). The run folder's
     lock is held from the start of training to the end of the evaluation."""
-    from fmdepth_jax.runtime import lock
-
     with lock.kept(workdir):
         result = training.train(config, workdir)
         if not result["stopped_by"]:
@@ -40,8 +42,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
 def _results_problem(results_file: pathlib.Path, step: int) -> str | None:
     """What keeps ``results.json`` from being the evaluation of the final ``step``, or None
     (results of older versions, which record no checkpoint, are taken as they are)."""
-    import json
-
     if not results_file.is_file():
         return "is missing"
     try:
@@ -72,9 +72,6 @@ def _evaluate_at_end(config: ml_collections.ConfigDict, workdir, result: dict) -
         )
         return result
     if config.eval.at_end and not result["stopped_by"]:
-        from fmdepth_jax.data import video
-        from fmdepth_jax.evaluation import run as eval_run
-
         try:
             result["eval"] = eval_run.evaluate_checkpoint(config, workdir)
         except video.NoHeldOutTargets as error:  # own footage too short to hold frames out

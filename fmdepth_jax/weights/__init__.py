@@ -26,8 +26,11 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import jax
+import ml_collections
 import numpy as np
 
+from fmdepth_jax import config_base, system
 from fmdepth_jax.runtime import errors
 from fmdepth_jax.train import checkpointing
 from fmdepth_jax.weights import convert
@@ -266,8 +269,6 @@ def _guess_kind(variables: Mapping[str, Any], p: pathlib.Path) -> str:
 
 def config_from_json(path: str | pathlib.Path):
     """The run config saved by training (``<workdir>/config.json``) as a ConfigDict."""
-    import ml_collections
-
     path = pathlib.Path(path)
     try:
         data = json.loads(path.read_text())
@@ -594,8 +595,6 @@ def config_for(weights: Weights, config=None):
         return config
     if weights.config is not None:
         return weights.config
-    from fmdepth_jax import config_base
-
     config = config_base.base_config()
     config.data.frame_ids = (0, -1, 1)
     for field, value in architecture(weights).items():
@@ -616,10 +615,6 @@ def load_for_inference(
     ``needs``: the networks that will run (each must be in the file, whole, except FeatureNet, of
     which refinement uses only the encoder); the others are zeros of the right shapes.
     """
-    import jax
-
-    from fmdepth_jax import system
-
     weights = read(path)
     config = config_for(weights, config)
     nets = system.build_networks(config)

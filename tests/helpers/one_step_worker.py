@@ -32,7 +32,7 @@ os.environ["JAX_PLATFORMS"] = "cpu"
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fmdepth_jax import config_base  # noqa: E402
+from fmdepth_jax import config_base, system  # noqa: E402
 from fmdepth_jax.runtime import parallel  # noqa: E402
 from fmdepth_jax.train import training  # noqa: E402
 
@@ -54,21 +54,12 @@ config = config_base.load_config(f"{config_file}:tiny")
 
 from fmdepth_jax.data import make_source, pipeline  # noqa: E402
 
-nets = training.build_networks(config)
+nets = system.build_networks(config)
 d = config.data
 dataset = pipeline.make_dataset(
-    make_source(d, "train"),
-    height=d.height,
-    width=d.width,
-    pose_height=d.pose_height,
-    pose_width=d.pose_width,
-    batch_size=4,
-    seed=0,
-    shuffle=True,
-    repeat=True,
-    augment=True,
+    make_source(d, "train"), pipeline.PipelineOptions.from_data(d, batch_size=4, seed=0)
 )
-global_batch = training.model_inputs(next(iter(dataset)), nets)
+global_batch = system.model_inputs(next(iter(dataset)), nets)
 rows = 4 // jax.process_count()
 local = {
     k: v[jax.process_index() * rows : (jax.process_index() + 1) * rows]
