@@ -10,6 +10,13 @@ figures on stdout: per step abs_rel and δ1 (and their stereo-scaled values).
 
 ``--split=train`` needs ground truth on the training split (the shared drive has lidar only on its
 validation frames; point data.root at a drive with ``proj_depth`` or Velodyne scans for it).
+Without it, over-fitting shows in the training objective itself:
+
+    python bench/checkpoint_curve.py --run=runs/drive --objective
+
+adds, per checkpoint, the objective's terms (running statistics, no augmentation) averaged over
+every training sample and every validation sample: a loss that keeps falling on the training
+frames while it stalls or rises on the held-out ones is a model learning its frames by heart.
 """
 
 from __future__ import annotations
@@ -26,6 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 from fmdepth_jax import config_base, system, weights  # noqa: E402
 from fmdepth_jax.evaluation import run as eval_run  # noqa: E402
+from fmdepth_jax.runtime import compiler  # noqa: E402
+from fmdepth_jax.train import training  # noqa: E402
 
 
 def checkpoint_steps(run: pathlib.Path) -> list[int]:
@@ -40,6 +49,11 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, help="a train.py --workdir")
     parser.add_argument("--split", default="test", choices=("test", "train", "val"))
+    parser.add_argument(
+        "--objective",
+        action="store_true",
+        help="also the training objective's terms on the train and val splits per checkpoint",
+    )
     args = parser.parse_args()
     run = pathlib.Path(args.run)
     config = weights.config_from_json(run / "config.json")
@@ -50,10 +64,14 @@ def main() -> None:
     scale = config_base.stereo_scale(config) if nets.stereo else None
     curve, start = [], time.time()
     steps = checkpoint_steps(run)
+    eval_step = compiler.jit(training.make_eval_step(nets)) if args.objective else None
+    # The objective runs every network it trains; the depth table needs DepthNet alone.
+    uses_feature = config.train.feature_mode == "joint" or config.loss.use_feature_metric
+    needs = ("depth", "pose") + ("feature",) * uses_feature if args.objective else ("depth",)
     for i, step in enumerate(steps):
         with contextlib.redirect_stdout(sys.stderr):  # its report line: stdout is the JSON line
             _, nets, params, stats, _ = weights.load_for_inference(
-                run / "checkpoints" / str(step), config
+                run / "checkpoints" / str(step), config, needs=needs
             )
         preds = eval_run.predict_test_depths(nets, params, stats, images, config.eval.batch_size)
         results = eval_run.depth_results(gts, preds, stereo_scale=scale, crop=crop)
@@ -63,6 +81,13 @@ def main() -> None:
                 stereo_abs_rel=results["stereo_scale"]["abs_rel"],
                 stereo_a1=results["stereo_scale"]["a1"],
             )
+        if args.objective:
+            for split in ("train", "val"):
+                with contextlib.redirect_stdout(sys.stderr):
+                    terms, _, count = eval_run.split_objective(
+                        config, nets, params, stats, split, eval_step=eval_step
+                    )
+                row[f"{split}_objective"] = {"num_samples": count, **terms}
         curve.append(row)
         print(
             f"checkpoint {i + 1}/{len(steps)} (step {step}): abs_rel {row['abs_rel']:.4f}, δ1 {row['a1']:.3f} "

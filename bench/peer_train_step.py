@@ -16,7 +16,8 @@ once more at the end), so a drift of the machine's speed hits both alike. A proc
 side uses torch on all cores and counts its FLOPs with ``torch.utils.flop_counter`` (forward and
 backward of one iteration); ours reads XLA's cost analysis. Each side measures the float32 matmul
 rate of its own framework in the same process, so the JSON line gives both FLOP counts, both
-fractions of the matmul, both medians (over every timed step of every round) and their ratio.
+fractions of the matmul, both medians (over every timed step of every round), their ratio, and
+each side's peak resident memory (``ru_maxrss`` of its own process, the largest over the rounds).
 
 Needs torch and the authors' code at ``../shared/reference/featdepth`` (FMDEPTH_REFERENCE: its
 parent folder).
@@ -28,6 +29,7 @@ import argparse
 import json
 import os
 import pathlib
+import resource
 import subprocess
 import sys
 import time
@@ -149,6 +151,7 @@ def theirs(args) -> dict:
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
         "loss": loss,
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
 
 
@@ -253,6 +256,9 @@ def main() -> None:
                 "ours_fraction_of_matmul": round(ours_gflop / ours_s / ours_matmul, 3),
                 "theirs_fraction_of_matmul": round(theirs_gflop / theirs_s / theirs_matmul, 3),
                 "ours_compile_seconds": [r["compile_seconds"] for r in ours_runs],
+                # Each process's own peak resident memory (its max over the rounds), in MB.
+                "ours_peak_rss_mb": max(r["peak_rss_mb"] for r in ours_runs),
+                "theirs_peak_rss_mb": max(r["peak_rss_mb"] for r in their_runs),
                 "wall_seconds": round(time.perf_counter() - started, 1),
             }
         )

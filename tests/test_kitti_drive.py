@@ -93,6 +93,27 @@ def test_row_prior_by_hand():
     assert prior.shape == (4, 3) and np.all(prior == prior[:, :1])
 
 
+def test_low_texture_mask_by_hand():
+    # Left half: a horizontal ramp of 0.004 per pixel (grey); right half: a vertical ramp of 0.03
+    # per pixel. The Sobel/8 magnitude of a ramp is its slope, so with the 0.01 threshold the left
+    # half is low-texture and the right half is not; the seam reaches 5 pixels each way (Sobel's 1, the 9-wide window's 4).
+    h, w = 20, 40
+    image = np.zeros((h, w, 3), np.float32)
+    image[:, : w // 2] = (0.004 * np.arange(w // 2))[None, :, None]
+    image[:, w // 2 :] = (0.03 * np.arange(h))[:, None, None] * np.ones((1, w // 2, 1))
+    mask = depth_eval.low_texture_mask(image[None], threshold=0.01)[0]
+    assert mask.shape == (h, w)
+    assert mask[:, : w // 2 - 5].all()
+    assert not mask[1:-1, w // 2 + 5 :].any()
+    # Nearest resizing to a ground-truth shape keeps the halves.
+    native = depth_eval.low_texture_mask(image[None], (40, 80), threshold=0.01)[0]
+    assert native[:, :30].all() and not native[2:-2, 48:].any()
+    # A threshold below the left slope marks nothing there.
+    assert not depth_eval.low_texture_mask(image[None], threshold=0.003)[0][
+        1:-1, 2 : w // 2 - 4
+    ].any()
+
+
 def test_constant_velocity_is_exact_on_a_steady_drive_and_ate_ignores_scale():
     # A car turning at a constant rate and speed: every step is the same, so the constant-velocity
     # baseline reproduces it and its ATE is zero; a prediction at a third of the scale is fitted.

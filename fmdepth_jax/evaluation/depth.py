@@ -317,6 +317,44 @@ def row_prior(
     return np.repeat(rows[nearest][:, None], gts.shape[2], axis=1).astype(np.float32)
 
 
+# Low-texture pixels of a real image: the mean Sobel gradient magnitude (intensity in [0, 1] per
+# pixel) over a window at the network's input size. At 96x320 on a KITTI city drive 0.01 over 9x9
+# selects the road surface, walls and sky: about an eighth of the pixels and of the lidar points.
+LOW_TEXTURE_WINDOW = 9
+LOW_TEXTURE_THRESHOLD = 0.01
+
+
+def low_texture_mask(
+    images: np.ndarray,
+    out_shape: tuple[int, int] | None = None,
+    *,
+    window: int = LOW_TEXTURE_WINDOW,
+    threshold: float = LOW_TEXTURE_THRESHOLD,
+) -> np.ndarray:
+    """Where an image has little texture: bool [N,H,W] (or [N,*out_shape], nearest-resized).
+
+    images: [N,H,W,3] in [0, 1]. A pixel is low-texture when the gradient magnitude of the grey
+    image (Sobel, divided by 8 so that a ramp of slope g per pixel reads g), averaged over a
+    ``window`` x ``window`` box, is below ``threshold``: the textureless pixels of real footage,
+    defined from the image alone, where the photometric loss has the least to go on.
+    """
+    images = np.asarray(images, np.float32)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"low_texture_mask needs images [N,H,W,3], got shape {images.shape}")
+    masks = []
+    for image in images:
+        grey = image.mean(axis=-1)
+        gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE) / 8
+        gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE) / 8
+        energy = cv2.blur(np.sqrt(gx**2 + gy**2), (window, window), borderType=cv2.BORDER_REPLICATE)
+        mask = energy < threshold
+        if out_shape is not None:
+            h, w = out_shape
+            mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        masks.append(mask)
+    return np.stack(masks)
+
+
 def comparison_sentence(
     results_by_setting: Mapping[str, Mapping[str, float]],
     model: str = "model (median scaling)",
