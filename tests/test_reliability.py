@@ -549,6 +549,24 @@ def test_a_run_resumes_past_a_missing_config_json_and_a_log_with_bytes_that_are_
     assert steps == [2, 2, 4, 4, 6, 6], steps  # train and val records; the broken line dropped
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("damage", ["missing", "garbage"])
+def test_a_finished_run_writes_its_missing_or_broken_config_json_again(
+    finished_run, tmp_path, damage
+):
+    workdir = copy_of(finished_run, tmp_path)
+    recorded = json.loads((workdir / "config.json").read_text())
+    if damage == "missing":
+        (workdir / "config.json").unlink()
+    else:
+        (workdir / "config.json").write_bytes(b"\xff\xfe not json")
+    proc = run("train.py", TINY, f"--workdir={workdir}", *SHORT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "config.json is written again" in proc.stdout
+    assert "already trained" in proc.stdout
+    assert json.loads((workdir / "config.json").read_text()) == recorded
+
+
 def _fake_run(folder: pathlib.Path) -> pathlib.Path:
     """A run folder as far as its layout goes: config.json, metrics.jsonl, checkpoints/4."""
     (folder / "checkpoints" / "4" / "state").mkdir(parents=True)

@@ -32,6 +32,7 @@ from fmdepth_jax.train.training.compiled import (
 from fmdepth_jax.train.training.initial import initial_variables
 from fmdepth_jax.train.training.run_folder import (
     _check_resume,
+    _config_json_problem,
     _restore,
     _save_config,
     _set_aside,
@@ -169,6 +170,10 @@ def _train(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
                 f"and train.num_steps={num_steps}; nothing to train (raise train.num_steps to go on).",
                 flush=True,
             )
+            if _config_json_problem(workdir / "config.json")[1] is not None or changes:
+                # _check_resume has said config.json is written again (missing, unreadable or
+                # replaced on purpose): a finished run keeps that promise too.
+                _save_config(config, workdir, resumed_step, changed=bool(changes))
             return {"step": resumed_step, "stopped_by": None, "val": None, "finished_before": True}
 
     # --- Data -----------------------------------------------------------------------------
