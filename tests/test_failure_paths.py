@@ -289,7 +289,14 @@ def test_config_numbers_are_checked_before_anything_runs(tmp_path, override, mes
             "--config.train.nope: train has no field 'nope'; its fields are "
             "allow_config_change, async_checkpoints, batch_size",
         ),
-        (["--config=configs/nope.py"], "no config file configs/nope.py"),
+        (
+            ["--config=configs/nope.py"],
+            ("no config file configs/nope.py (looked from", "configs/ holds autoencoder_kitti.py,"),
+        ),
+        (
+            ["--config.train.lr=0.1"],
+            "--config.train.lr overrides a field of a config, but no --config=FILE names one",
+        ),
         (
             [TINY, "--config.num_devices=8", "--config.train.batch_size=3"],
             "train.batch_size=3 is not divisible by the 8 devices",
@@ -298,7 +305,7 @@ def test_config_numbers_are_checked_before_anything_runs(tmp_path, override, mes
 )
 def test_user_errors_are_one_line(tmp_path, args, message):
     proc = run("train.py", *args, f"--workdir={tmp_path / 'run'}", timeout=300)
-    assert_one_line_error(proc, message)
+    assert_one_line_error(proc, *([message] if isinstance(message, str) else message))
     assert not (tmp_path / "run").exists()
 
 

@@ -302,21 +302,32 @@ def _flag_values(argv: Sequence[str], name: str) -> list[tuple[str, str | None]]
     return found
 
 
+def _shipped_listing() -> str:
+    """``"; the repository's configs/ holds a.py, b.py"`` (empty outside a checkout)."""
+    shipped = pathlib.Path(__file__).resolve().parents[2] / "configs"
+    names = sorted(p.name for p in shipped.glob("*.py")) if shipped.is_dir() else []
+    return f"; the repository's configs/ holds {', '.join(names)}" if names else ""
+
+
 def config_flag_problem(argv: Sequence[str]) -> str | None:
     """A one-line description of what is wrong with ``--config`` and its overrides, or None.
 
     The config file must exist and load; every ``--config.a.b`` override must name a field of it.
     """
-    specs = [value for key, value in _flag_values(argv, "config") if key == "config" and value]
+    flags = _flag_values(argv, "config")
+    specs = [value for key, value in flags if key == "config" and value]
     if not specs:
+        overrides = [key for key, _ in flags if key != "config"]
+        if overrides:  # absl would only say that the flag is unknown
+            return (
+                f"--{overrides[0]} overrides a field of a config, but no --config=FILE names one; "
+                f"add it, e.g. --config=configs/synthetic.py{_shipped_listing()}"
+            )
         return None
     spec = specs[-1]
     path = spec.partition(":")[0]
     if not pathlib.Path(path).is_file():
-        shipped = pathlib.Path(__file__).resolve().parents[1] / "configs"
-        names = sorted(p.name for p in shipped.glob("*.py")) if shipped.is_dir() else []
-        listing = f"; the repository's configs/ holds {', '.join(names)}" if names else ""
-        return f"--config={spec}: no config file {path} (looked from {os.getcwd()}){listing}"
+        return f"--config={spec}: no config file {path} (looked from {os.getcwd()}){_shipped_listing()}"
 
     try:
         config = config_base.load_config(spec)
