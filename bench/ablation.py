@@ -30,6 +30,7 @@ already there, and a run interrupted midway resumes from its last checkpoint.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -249,14 +250,16 @@ def main() -> None:
         t = time.time()
         config = run_config(args.config, setting, seed, args.steps)
         run_dir = workdir / f"{setting}_seed{seed}"
-        result = experiment.train_and_evaluate(config, run_dir)
+        with contextlib.redirect_stdout(sys.stderr):  # the runs' reports: stdout is the JSON line
+            result = experiment.train_and_evaluate(config, run_dir)
         if result["stopped_by"]:
             raise SystemExit(f"[ablation] {run_dir} stopped by {result['stopped_by']}: run again")
         if args.config == "synthetic":
             rows = synthetic_rows(result)
         else:
-            scorer = scorer or DriveScorer(config)
-            rows = scorer(config, run_dir)
+            with contextlib.redirect_stdout(sys.stderr):
+                scorer = scorer or DriveScorer(config)
+                rows = scorer(config, run_dir)
         record = {
             "config": args.config,
             "setting": setting,
@@ -274,7 +277,8 @@ def main() -> None:
         print(f"[ablation] {line}", file=sys.stderr, flush=True)
     out = {"bench": "ablation", "config": args.config, "steps": steps, "seeds": args.seeds}
     if args.config == "kitti_drive":
-        scorer = scorer or DriveScorer(run_config(args.config, BASELINE, 0, args.steps))
+        with contextlib.redirect_stdout(sys.stderr):
+            scorer = scorer or DriveScorer(run_config(args.config, BASELINE, 0, args.steps))
         out["low_texture"] = {
             "window": depth_eval.LOW_TEXTURE_WINDOW,
             "threshold": depth_eval.LOW_TEXTURE_THRESHOLD,

@@ -123,10 +123,15 @@ def table(summary: dict) -> str:
             for sweep, by_loss in by_sweep.items():
                 ph, fm = by_loss["photometric"], by_loss["feature_metric"]
                 lines.append(
-                    f"{setting:<10}{pixels:<13}{sweep:<13}{ph['mean']:>16.4f}"
-                    f"{fm['mean']:>14.4f} ± {fm['std']:.4f}"
+                    f"{setting:<10}{pixels:<13}{sweep:<13}{ph['mean']:>15.4f}{_mark(ph)}"
+                    f"{fm['mean']:>13.4f}{_mark(fm)} ± {fm['std']:.4f}"
                 )
+    lines.append("+: at least one seed's basin reaches the end of the sweep (a lower bound)")
     return "\n".join(lines)
+
+
+def _mark(cell: dict) -> str:
+    return "+" if cell["censored"] else " "
 
 
 def main() -> None:
