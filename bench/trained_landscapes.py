@@ -139,6 +139,10 @@ def main() -> None:
     parser.add_argument("--workdir", required=True, help="bench/ablation.py's --workdir")
     parser.add_argument("--settings", default="rec,rec_dis,full")
     parser.add_argument("--pairs", type=int, default=8, help="test pairs (distinct streets)")
+    parser.add_argument("--rotation", type=float, default=0.2, help="ry swept over +-this (rad)")
+    parser.add_argument(
+        "--translation", type=float, default=2.0, help="tx, tz swept over +-this (m)"
+    )
     args = parser.parse_args()
     workdir = Path(args.workdir)
     settings = [s.strip() for s in args.settings.split(",") if s.strip()]
@@ -156,8 +160,8 @@ def main() -> None:
     pairs = test_pairs(d.height, d.width, args.pairs)
     grids = {
         "log_scales": landscape.log_scale_grid(0.5, 2.0, 33),
-        "rotation_offsets": landscape.offset_grid(-0.2, 0.2, 33),
-        "translation_offsets": landscape.offset_grid(-2.0, 2.0, 33),
+        "rotation_offsets": landscape.offset_grid(-args.rotation, args.rotation, 33),
+        "translation_offsets": landscape.offset_grid(-args.translation, args.translation, 33),
     }
     for name, mask in pairs["masks"].items():
         print(f"{name}: {mask.mean():.1%} of the pixels of {args.pairs} pairs", file=sys.stderr)
@@ -182,6 +186,11 @@ def main() -> None:
                 "workdir": str(workdir),
                 "pairs": args.pairs,
                 "margin_pixels": MARGIN,
+                "sweeps": {
+                    "log_depth_scale": [-0.693, 0.693],
+                    "ry_rad": args.rotation,
+                    "t_m": args.translation,
+                },
                 "seeds": {s: [f.name for f in folders] for s, folders in runs.items()},
                 "pixel_fraction": {k: round(float(m.mean()), 4) for k, m in pairs["masks"].items()},
                 "widths": summary,
