@@ -228,10 +228,11 @@ def main() -> None:
     log = workdir / "runs.jsonl"
     done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
     done = [r for r in done if r["steps"] == steps and r.get("config", "synthetic") == args.config]
+    # Seed by seed, so that an ablation stopped early leaves complete pairs.
     todo = [
         (s, seed)
-        for s in args.settings
         for seed in args.seeds
+        for s in args.settings
         if not any(r["setting"] == s and r["seed"] == seed for r in done)
     ]
     scorer = None
