@@ -95,8 +95,8 @@ def paired_difference(values: list[float], baseline: list[float], level: float =
     half = scipy_stats.t.ppf(0.5 + level / 2, n - 1) * diffs.std(ddof=1) / math.sqrt(n)
     return {
         "mean": round(mean, 4),
-        "low": round(mean - half, 4),
-        "high": round(mean + half, 4),
+        "low": round(float(mean - half), 4),
+        "high": round(float(mean + half), 4),
         "n": n,
         "established": bool(mean - half > 0 or mean + half < 0),
     }
