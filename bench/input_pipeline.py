@@ -10,8 +10,14 @@ read from /proc: a figure that does not depend on how many cores the host has, w
 projection to a larger host needs. ``--synthetic`` adds the procedural source at 96x320 (its cost
 is rendering). Prints one JSON line; exits 2 without the shared drive.
 
-  python bench/input_pipeline.py [--batches 12 --warmup 3 --batch_size 4 --workers 0,1,2]
-      [--height 192 --width 640] [--cv2_threads N] [--synthetic]
+  python bench/input_pipeline.py [--batches 20 --warmup 3 --batch_size 4 --workers 0,1,2]
+      [--height 192 --width 640] [--cv2_threads N] [--half_size_jpeg] [--synthetic]
+  python bench/input_pipeline.py --stages [--height 192 --width 640]
+  python bench/input_pipeline.py --decode_check 96x320
+
+``--stages`` prints instead the CPU milliseconds of each stage of one sample (``stage_profile``);
+``--decode_check HxW`` how far half-size JPEG decoding lands from the full decode at that size,
+beside how far bilinear resizing lands from area resizing (``decode_check``).
 """
 
 from __future__ import annotations
@@ -73,6 +79,12 @@ def tree_cpu_seconds() -> float:
     return ticks / _TICKS
 
 
+def _own_cpu_seconds() -> float:
+    """User + system CPU seconds of this process's threads alone."""
+    t = os.times()
+    return t.user + t.system
+
+
 def drive_config(height: int, width: int):
     """The kitti_drive config at ``height`` x ``width`` for images and pose inputs, MS frames."""
     config = load_config(CONFIG)
@@ -89,10 +101,11 @@ def measure(source, options: pipeline.PipelineOptions, *, warmup: int, batches: 
     try:
         for _ in range(warmup + options.num_workers):  # every worker has started and delivered
             next(it)
-        cpu0, wall0 = tree_cpu_seconds(), time.perf_counter()
+        cpu0, own0, wall0 = tree_cpu_seconds(), _own_cpu_seconds(), time.perf_counter()
         for _ in range(batches):
             next(it)
         wall, cpu = time.perf_counter() - wall0, tree_cpu_seconds() - cpu0
+        own = _own_cpu_seconds() - own0
     finally:
         it.close()
     samples = batches * options.batch_size
@@ -101,6 +114,7 @@ def measure(source, options: pipeline.PipelineOptions, *, warmup: int, batches: 
         "samples_per_cpu_s": round(samples / cpu, 2),
         "wall_s": round(wall, 2),
         "cpu_s": round(cpu, 2),
+        "cpu_s_this_process": round(own, 2),
     }
 
 
@@ -110,7 +124,13 @@ def kitti_block(args) -> dict:
     out = {"config": CONFIG, "num_samples": len(source), "frame_ids": list(FRAME_IDS)}
     for n in args.workers:
         options = pipeline.PipelineOptions.from_data(
-            config.data, batch_size=args.batch_size, seed=0, augment=True, num_workers=n
+            config.data,
+            batch_size=args.batch_size,
+            seed=0,
+            augment=True,
+            num_workers=n,
+            opencv_threads=args.cv2_threads,
+            half_size_jpeg=args.half_size_jpeg,
         )
         out[f"workers_{n}"] = measure(source, options, warmup=args.warmup, batches=args.batches)
     return out
@@ -130,9 +150,40 @@ def synthetic_block(args) -> dict:
             pose_width=width,
             batch_size=args.batch_size,
             num_workers=n,
+            opencv_threads=args.cv2_threads,
         )
         out[f"workers_{n}"] = measure(source, options, warmup=args.warmup, batches=args.batches)
     return out
+
+
+def stage_profile(source, height: int, width: int, *, repeats: int = 10) -> dict:
+    """CPU milliseconds of each stage for one sample (four frames) of ``source``, in this process:
+    decoding (``source.load``), decoding + resizing (``LoadAndResize``, pose size = image size),
+    ``finalize_sample`` with flip and colour jitter and with the flip alone, and each jitter
+    operation on the sample's resized frames."""
+    record = source[0]
+    load = pipeline.LoadAndResize(source, height, width, height, width)
+    element = load.map(0)
+    frames = element["images"].astype(np.float32) / np.float32(255.0)
+    params = pipeline.JitterParams(brightness=1.1, contrast=1.1, saturation=1.1, hue=0.05)
+
+    def cpu_ms(fn) -> float:
+        fn()
+        start = time.process_time()
+        for _ in range(repeats):
+            fn()
+        return round(1000 * (time.process_time() - start) / repeats, 2)
+
+    return {
+        "decode": cpu_ms(lambda: source.load(record)),
+        "decode_and_resize": cpu_ms(lambda: load.map(0)),
+        "finalize_flip_jitter": cpu_ms(lambda: pipeline.finalize_sample(element, True, params)),
+        "finalize_flip": cpu_ms(lambda: pipeline.finalize_sample(element, True, None)),
+        "brightness": cpu_ms(lambda: pipeline.adjust_brightness(frames, 1.1)),
+        "contrast": cpu_ms(lambda: pipeline.adjust_contrast(frames, 1.1)),
+        "saturation": cpu_ms(lambda: pipeline.adjust_saturation(frames, 1.1)),
+        "hue": cpu_ms(lambda: pipeline.adjust_hue(frames, 0.05)),
+    }
 
 
 def decode_check(root: str, height: int, width: int) -> dict:
@@ -169,7 +220,7 @@ def decode_check(root: str, height: int, width: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batches", type=int, default=12)
+    parser.add_argument("--batches", type=int, default=20)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--batch_size", type=int, default=4)
     parser.add_argument(
@@ -178,9 +229,21 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=192)
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument(
-        "--cv2_threads", type=int, default=None, help="cv2.setNumThreads before reading"
+        "--cv2_threads",
+        type=int,
+        default=pipeline.OPENCV_THREADS,
+        help="OpenCV threads of each reading process (PipelineOptions.opencv_threads; "
+        "0: none, -1: OpenCV's default of one per core)",
     )
     parser.add_argument("--synthetic", action="store_true", help="add the synthetic source")
+    parser.add_argument(
+        "--half_size_jpeg",
+        action="store_true",
+        help="PipelineOptions.half_size_jpeg (only takes effect at sizes up to half of 375x1242)",
+    )
+    parser.add_argument(
+        "--stages", action="store_true", help="only the CPU milliseconds of each stage of a sample"
+    )
     parser.add_argument(
         "--decode_check",
         type=lambda s: [int(v) for v in s.split("x")],
@@ -192,20 +255,25 @@ def main() -> None:
     root = drive_config(args.height, args.width).data.root
     if not os.path.isdir(root):
         print(
-            f"input_pipeline: the shared KITTI drive {root} is absent; set FMDEPTH_SHARED_DATA to "
-            "the folder that holds kitti_raw_0005",
+            f"input_pipeline: the shared KITTI drive {os.path.abspath(root)} is absent; set "
+            "FMDEPTH_SHARED_DATA to the folder that holds kitti_raw_0005",
             file=sys.stderr,
         )
         sys.exit(2)
     if args.decode_check:
+        cv2.setNumThreads(args.cv2_threads)  # CPU per frame as a reading process spends it
         print(
             json.dumps(
                 {"bench": "input_pipeline.decode_check", **decode_check(root, *args.decode_check)}
             )
         )
         return
-    if args.cv2_threads is not None:
+    if args.stages:
         cv2.setNumThreads(args.cv2_threads)
+        source = data.make_source(drive_config(args.height, args.width).data, "train")
+        stages = stage_profile(source, args.height, args.width)
+        print(json.dumps({"bench": "input_pipeline.stages", "unit": "CPU ms per sample", **stages}))
+        return
     defaults = pipeline.PipelineOptions(
         height=1, width=1, pose_height=1, pose_width=1, batch_size=1
     )
@@ -215,12 +283,13 @@ def main() -> None:
         "batch_size": args.batch_size,
         "warmup_batches": args.warmup,
         "batches_timed": args.batches,
-        "cv2_threads": cv2.getNumThreads(),
+        "half_size_jpeg": args.half_size_jpeg,
         "read_threads": defaults.read_threads,
         "cpu_count": os.cpu_count(),
         "loadavg_before": [round(v, 2) for v in os.getloadavg()],
     }
     out["kitti_drive"] = kitti_block(args)
+    out["cv2_threads"] = cv2.getNumThreads()  # as make_dataset set it for this process's reads
     if args.synthetic:
         out["synthetic"] = synthetic_block(args)
     out["loadavg_after"] = [round(v, 2) for v in os.getloadavg()]

@@ -26,12 +26,15 @@ Batch dict (numpy; B = per-process batch size, F = len(source.frame_ids)):
   index           int64   [B]           sample index reported by the source
   num_unreadable  int32   [B]           only with skip_unreadable: how many unreadable samples this
                                         one replaced (sum over batches = count of skipped samples)
-The optional keys appear only when the source provides them.
+The optional keys appear only when the source provides them. A batch is read-only: keys may share
+one array (``pose_images_aug`` is ``images_aug`` when the pose size is the image size, and
+``images_aug`` is ``images`` in a batch that no jitter drew; ``stack_batch``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -57,6 +60,13 @@ _MAX_SUBSTITUTIONS = 16
 
 # Mirroring the x axis of both cameras conjugates a rigid transform by this matrix.
 _MIRROR_X = np.diag(np.array([-1.0, 1.0, 1.0, 1.0], np.float32))
+
+# OpenCV's own threads per reading process. The pipeline already reads in parallel (grain's read
+# threads and worker processes, one sample each), and OpenCV's thread pool on top of them only adds
+# hand-offs: on a 2-core host one thread read 13.7 samples per CPU-second at 0 workers against 11.2
+# with OpenCV's default of one thread per core, and 24-29 against 24-26 once the resize and jitter
+# were cheaper (bench/input_pipeline.py, docs/performance.md).
+OPENCV_THREADS = 1
 
 
 # ----------------------------------------------------------------------------------------------
@@ -161,51 +171,96 @@ def greyscale(images: np.ndarray) -> np.ndarray:
     return images @ _GREY_WEIGHTS
 
 
+def _frames(images: np.ndarray) -> np.ndarray:
+    """[...,H,W,3] -> a C-contiguous float32 [N,H,W,3] view (a copy only when it must)."""
+    return np.ascontiguousarray(images, np.float32).reshape(-1, *images.shape[-3:])
+
+
+def _clip_unit(x: np.ndarray) -> np.ndarray:
+    """Clips ``x`` to [0,1] in place (no second array of the size of a sample) and returns it."""
+    return np.clip(x, 0.0, 1.0, out=x)
+
+
 def adjust_brightness(images: np.ndarray, factor: float) -> np.ndarray:
     """[...,H,W,3] in [0,1]: multiply by ``factor``, clip to [0,1]."""
-    return np.clip(images * np.float32(factor), 0.0, 1.0)
+    return _clip_unit(np.multiply(images, np.float32(factor), dtype=np.float32))
 
 
 def adjust_contrast(images: np.ndarray, factor: float) -> np.ndarray:
-    """[F,H,W,3] in [0,1]: blend each frame with the mean of its own greyscale image, clip."""
-    mean = greyscale(images).mean(axis=(-2, -1), keepdims=True)[..., None]
+    """[F,H,W,3] in [0,1]: blend each frame with the mean of its own greyscale image, clip.
+
+    The greyscale mean is the luma of the channel means (the mean is linear), which spares a
+    greyscale image; the blend is one 3x4 ``cv2.transform`` per frame (f I and the frame's offset),
+    a single pass where numpy's broadcasts take three.
+    """
+    frames = _frames(images)
     f = np.float32(factor)
-    return np.clip(f * images + (1.0 - f) * mean, 0.0, 1.0)
+    out = np.empty_like(frames)
+    for frame, dst in zip(frames, out):
+        mean = float(np.dot(_GREY_WEIGHTS, cv2.mean(frame)[:3]))
+        m = np.zeros((3, 4), np.float32)
+        m[:, :3] = np.eye(3, dtype=np.float32) * f
+        m[:, 3] = (1.0 - f) * mean
+        cv2.transform(frame, m, dst=dst)
+    return _clip_unit(out).reshape(images.shape)
+
+
+def _saturation_matrix(factor: float) -> np.ndarray:
+    """[3,3] float32: row c is f e_c + (1 - f) w, i.e. f x + (1 - f) grey(x) as one product."""
+    f = np.float32(factor)
+    return (f * np.eye(3, dtype=np.float32) + (1.0 - f) * _GREY_WEIGHTS[None, :]).astype(np.float32)
 
 
 def adjust_saturation(images: np.ndarray, factor: float) -> np.ndarray:
-    """[...,H,W,3] in [0,1]: blend each pixel with its greyscale value, clip."""
-    grey = greyscale(images)[..., None]
-    f = np.float32(factor)
-    return np.clip(f * images + (1.0 - f) * grey, 0.0, 1.0)
+    """[...,H,W,3] in [0,1]: blend each pixel with its greyscale value, clip.
+
+    One 3x3 ``cv2.transform``: numpy's greyscale product over [...,3] and the two broadcasts cost
+    about 10x as much on a sample's frames.
+    """
+    frames = _frames(images)
+    tall = frames.reshape(-1, frames.shape[-2], 3)
+    out = cv2.transform(tall, _saturation_matrix(factor))
+    return _clip_unit(out).reshape(images.shape)
 
 
 def adjust_hue(images: np.ndarray, shift: float) -> np.ndarray:
     """[...,H,W,3] in [0,1]: rotate the HSV hue by ``shift`` turns (shift in [-0.5, 0.5]).
 
     OpenCV converts float RGB to H in degrees [0,360), S and V in [0,1]; the pixels of every frame
-    are stacked into one tall image so that one conversion handles them all.
+    are stacked into one tall image so that one conversion handles them all. The shifted hue lies
+    in [-180, 540), so a wrap by one turn, in one direction only, is ``mod(h, 360)``: the same
+    float32 results (h - 360 is exact there, h + 360 is rounded as mod rounds it) without
+    ``np.mod``'s floating remainder, which took most of this function's time.
     """
     shape = images.shape
-    tall = np.ascontiguousarray(images.reshape(-1, shape[-2], 3), dtype=np.float32)
+    tall = _frames(images).reshape(-1, shape[-2], 3)
     hsv = cv2.cvtColor(tall, cv2.COLOR_RGB2HSV)
-    hsv[..., 0] = np.mod(hsv[..., 0] + np.float32(shift * 360.0), 360.0)
+    hue = hsv[..., 0]
+    hue += np.float32(shift * 360.0)
+    turn = np.float32(360.0)
+    if shift > 0:
+        np.subtract(hue, turn, out=hue, where=hue >= turn)
+    elif shift < 0:
+        np.add(hue, turn, out=hue, where=hue < 0)
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-    return np.clip(rgb, 0.0, 1.0).reshape(shape)
+    return _clip_unit(rgb).reshape(shape)
 
 
 def color_jitter(images: np.ndarray, params: JitterParams) -> np.ndarray:
-    """Applies one parameter draw identically to every frame of [F,H,W,3] float32 in [0,1]."""
+    """Applies one parameter draw identically to every frame of [F,H,W,3] float32 in [0,1].
+
+    Returns a new array: every operation writes a fresh one, so ``images`` is never modified.
+    """
     ops = (
         lambda x: adjust_brightness(x, params.brightness),
         lambda x: adjust_contrast(x, params.contrast),
         lambda x: adjust_saturation(x, params.saturation),
         lambda x: adjust_hue(x, params.hue),
     )
-    out = images.astype(np.float32)
+    out = np.asarray(images, np.float32)
     for i in params.order:
         out = ops[i](out)
-    return out.astype(np.float32)
+    return out if out is not images else out.copy()
 
 
 def draw_augmentation(
@@ -275,12 +330,15 @@ def _first_time(key) -> bool:
     return True
 
 
-def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[dict[str, Any], int]:
+def load_sample(
+    source: Any, position: int, *, skip_unreadable: bool, load_options: dict | None = None
+) -> tuple[dict[str, Any], int]:
     """Loads the sample at ``position``; returns (sample, number of unreadable samples replaced).
 
     An unreadable sample (``load`` returns None or raises OSError) is an error unless
     ``skip_unreadable``, in which case the next positions of the source are tried in turn, so that
     batches keep their size and the stream stays deterministic and independent of worker count.
+    ``load_options`` are keyword arguments of ``source.load``.
     """
     n = len(source)
     for attempt in range(_MAX_SUBSTITUTIONS if skip_unreadable else 1):
@@ -288,7 +346,7 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
         record = pos
         try:
             record = source[pos]  # building the record reads calibration and pinned ground truth
-            sample = source.load(record)
+            sample = source.load(record, **(load_options or {}))
             error = None
         except (OSError, errors.DataError) as e:  # missing or truncated file
             if not skip_unreadable:
@@ -316,7 +374,16 @@ def load_sample(source: Any, position: int, *, skip_unreadable: bool) -> tuple[d
 
 @dataclasses.dataclass(frozen=True)
 class LoadAndResize(grain.transforms.Map):
-    """position -> sample with uint8 frames resized to the loss and pose resolutions."""
+    """position -> sample with uint8 frames resized to the loss and pose resolutions.
+
+    ``pose_images`` is present only when the pose size differs from the image size: at the same
+    size it would be the same resize of the same frames, i.e. ``images`` again (``finalize_sample``
+    then takes the pose inputs from ``images``).
+
+    ``half_size_jpeg``: a source with ``decodes_reduced`` (``KittiRawSource``) is asked for frames
+    that will be shrunk to the larger of the two sizes, and decodes JPEGs at half size when both
+    sizes are at most half its native size (``PipelineOptions.half_size_jpeg``).
+    """
 
     source: Any
     height: int
@@ -326,23 +393,31 @@ class LoadAndResize(grain.transforms.Map):
     keep_gt_native: bool = False
     skip_unreadable: bool = False
     drop_unreadable: bool = False
+    half_size_jpeg: bool = False
+
+    def _load_options(self) -> dict | None:
+        if not (self.half_size_jpeg and getattr(self.source, "decodes_reduced", False)):
+            return None
+        return {"shrink_to": (max(self.height, self.pose_height), max(self.width, self.pose_width))}
 
     def map(self, position: int) -> dict[str, Any]:
         frame_ids = tuple(self.source.frame_ids)
         if self.drop_unreadable:
-            sample, why = load_or_why(self.source, int(position))
+            sample, why = load_or_why(self.source, int(position), self._load_options())
             if sample is None:  # evaluation leaves it out (and counts it) rather than substituting
                 return {"unreadable": np.array(why), "index": np.int64(position)}
             num_replaced = 0
         else:
             sample, num_replaced = load_sample(
-                self.source, int(position), skip_unreadable=self.skip_unreadable
+                self.source,
+                int(position),
+                skip_unreadable=self.skip_unreadable,
+                load_options=self._load_options(),
             )
         _check_sample(sample, len(frame_ids), position)
         native = np.asarray(sample["images"])
         out = {
             "images": resize_frames(native, self.height, self.width),
-            "pose_images": resize_frames(native, self.pose_height, self.pose_width),
             "K": pixel_intrinsics(sample["K_norm"], self.height, self.width),
             "side_sign": np.float32(sample["side_sign"]),
             "index": np.int64(sample.get("index", position)),
@@ -361,15 +436,19 @@ class LoadAndResize(grain.transforms.Map):
             out["num_unreadable"] = np.int32(num_replaced)
         if "s" in frame_ids:
             out["has_stereo"] = True
+        if (self.pose_height, self.pose_width) != (self.height, self.width):
+            out["pose_images"] = resize_frames(native, self.pose_height, self.pose_width)
         return out
 
 
-def load_or_why(source: Any, position: int) -> tuple[dict[str, Any] | None, str]:
+def load_or_why(
+    source: Any, position: int, load_options: dict | None = None
+) -> tuple[dict[str, Any] | None, str]:
     """``(sample, "")``, or ``(None, why)`` when the sample at ``position`` cannot be read."""
     record = position
     try:
         record = source[position]
-        sample = source.load(record)
+        sample = source.load(record, **(load_options or {}))
     except (OSError, ValueError) as error:
         return None, str(error)
     if sample is None:
@@ -379,21 +458,36 @@ def load_or_why(source: Any, position: int) -> tuple[dict[str, Any] | None, str]
     return sample, ""
 
 
+def unit_frames(frames: np.ndarray, flip: bool) -> np.ndarray:
+    """uint8 [F,H,W,3] -> float32 [F,H,W,3] in [0,1], mirrored left-right when ``flip``.
+
+    The mirror is taken of the uint8 frames (``cv2.flip``, a quarter of the bytes of a float copy
+    and about 10x faster than numpy's reversed-stride copy), and the conversion is one pass whose
+    values are exactly ``frames.astype(float32) / 255``.
+    """
+    if flip:
+        mirrored = np.empty_like(frames)
+        for frame, dst in zip(frames, mirrored):
+            cv2.flip(frame, 1, dst=dst)
+        frames = mirrored
+    return np.divide(frames, np.float32(255.0), dtype=np.float32)
+
+
 def finalize_sample(
     element: dict[str, Any], flip: bool, jitter: JitterParams | None
 ) -> dict[str, Any]:
     """Applies one augmentation decision to a resized sample and builds its batch entry.
 
     The flip mirrors every frame, the ground truth and the geometry (K, stereo sign, poses), and
-    applies to both ``images`` and the network inputs; the colour jitter only to the inputs.
+    applies to both ``images`` and the network inputs; the colour jitter only to the inputs. Without
+    ``pose_images`` in ``element`` (pose size = image size) the pose inputs are ``images_aug``
+    itself, jittered once. Arrays of the entry may be shared between keys (``images_aug`` is
+    ``images`` when not jittered): ``stack_batch`` copies them into the batch.
     """
-    images = element["images"].astype(np.float32) / np.float32(255.0)
-    pose_images = element["pose_images"].astype(np.float32) / np.float32(255.0)
+    images = unit_frames(element["images"], flip)
     K = element["K"]
     out: dict[str, Any] = {}
     if flip:
-        images = np.ascontiguousarray(images[:, :, ::-1])
-        pose_images = np.ascontiguousarray(pose_images[:, :, ::-1])
         K = mirror_intrinsics(K, images.shape[2])
     for key in ("depth_gt", "textureless"):
         if key in element:
@@ -401,10 +495,14 @@ def finalize_sample(
     if "poses_gt" in element:
         out["poses_gt"] = mirror_poses(element["poses_gt"]) if flip else element["poses_gt"]
     out["images"] = images
-    out["images_aug"] = color_jitter(images, jitter) if jitter is not None else images.copy()
-    out["pose_images_aug"] = (
-        color_jitter(pose_images, jitter) if jitter is not None else pose_images
-    )
+    out["images_aug"] = color_jitter(images, jitter) if jitter is not None else images
+    if "pose_images" in element:
+        pose_images = unit_frames(element["pose_images"], flip)
+        out["pose_images_aug"] = (
+            color_jitter(pose_images, jitter) if jitter is not None else pose_images
+        )
+    else:
+        out["pose_images_aug"] = out["images_aug"]
     out["K"] = K.astype(np.float32)
     flip_sign = -1.0 if flip else 1.0
     if element.get("has_stereo", False):
@@ -437,10 +535,21 @@ class NoAugment(grain.transforms.Map):
 
 
 def stack_batch(samples: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
-    """Stacks per-sample dicts into a batch dict, naming the key whose shapes disagree."""
+    """Stacks per-sample dicts into a batch dict, naming the key whose shapes disagree.
+
+    Keys whose per-sample arrays are the very same arrays in every sample (``pose_images_aug`` is
+    ``images_aug`` when the pose size is the image size; ``images_aug`` is ``images`` in a batch
+    without jitter) share one stacked array: the frames of a batch are tens of MB, and each copy
+    saved is a pass over them here and in a worker's transfer. Batches are read-only.
+    """
     batch = {}
+    stacked: dict[tuple[int, ...], np.ndarray] = {}  # ids of the per-sample arrays -> their stack
     for key in samples[0]:
         values = [s[key] for s in samples]
+        ids = tuple(id(v) for v in values)
+        if ids in stacked:  # the samples hold them, so the ids cannot have been reused
+            batch[key] = stacked[ids]
+            continue
         shapes = {np.shape(v) for v in values}
         if len(shapes) > 1:
             raise ValueError(
@@ -448,6 +557,8 @@ def stack_batch(samples: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
                 "ground truth (keep_gt_native=True) of a source with mixed image sizes needs batch_size=1."
             )
         batch[key] = np.stack(values)
+        if all(isinstance(v, np.ndarray) and v.ndim for v in values):
+            stacked[ids] = batch[key]
     return batch
 
 
@@ -483,6 +594,11 @@ class PipelineOptions:
         batch ``{"unreadable": [why], "index": [position]}`` instead of an error or a substitute.
       num_workers: grain worker processes (0 = threads of this process only).
       read_threads, prefetch_batches: threads and batch buffer of each reading process.
+      half_size_jpeg: decode JPEG frames at half size when both sizes are at most half the
+        source's (a KITTI raw source; ``LoadAndResize``). Faster (at 96x320 from KITTI's 375x1242
+        about half the CPU of decoding and resizing), and not the same pixels: off by default.
+      opencv_threads: ``cv2.setNumThreads`` of every reading process (``make_dataset`` sets it in
+        this process too, for all of its OpenCV calls): see ``OPENCV_THREADS``.
     """
 
     height: int
@@ -505,6 +621,8 @@ class PipelineOptions:
     num_workers: int = 0
     read_threads: int = 2
     prefetch_batches: int = 4
+    half_size_jpeg: bool = False
+    opencv_threads: int = OPENCV_THREADS
 
     @classmethod
     def from_data(cls, data: Any, *, batch_size: int, **fields: Any) -> PipelineOptions:
@@ -590,16 +708,17 @@ def make_map_dataset(source: Any, options: PipelineOptions) -> grain.MapDataset:
             keep_gt_native=o.keep_gt_native,
             skip_unreadable=o.skip_unreadable,
             drop_unreadable=o.drop_unreadable,
+            half_size_jpeg=o.half_size_jpeg,
         )
     )
     ds = ds.random_map(Augment(o.flip_prob, o.jitter_prob)) if o.augment else ds.map(NoAugment())
     return ds.batch(o.batch_size, drop_remainder=True, batch_fn=stack_batch)
 
 
-def _worker_init(worker_index: int, worker_count: int) -> None:
-    """Grain worker start-up: one OpenCV thread per worker process, so workers do not oversubscribe."""
+def _worker_init(worker_index: int, worker_count: int, *, opencv_threads: int) -> None:
+    """Grain worker start-up: OpenCV's threads of the worker process (``OPENCV_THREADS``)."""
     del worker_index, worker_count
-    cv2.setNumThreads(1)
+    cv2.setNumThreads(opencv_threads)
 
 
 def make_dataset(source: Any, options: PipelineOptions) -> grain.IterDataset:
@@ -609,6 +728,7 @@ def make_dataset(source: Any, options: PipelineOptions) -> grain.IterDataset:
     Returns a ``grain.IterDataset``; ``iter(ds)`` has ``get_state()``/``set_state(state)``, and a
     restored iterator yields exactly the batches that followed the saved state.
     """
+    cv2.setNumThreads(options.opencv_threads)  # the read threads of this process
     it_ds = make_map_dataset(source, options).to_iter_dataset(
         grain.ReadOptions(
             num_threads=options.read_threads,
@@ -621,6 +741,6 @@ def make_dataset(source: Any, options: PipelineOptions) -> grain.IterDataset:
                 num_workers=options.num_workers,
                 per_worker_buffer_size=max(1, options.prefetch_batches // options.num_workers),
             ),
-            worker_init_fn=_worker_init,
+            worker_init_fn=functools.partial(_worker_init, opencv_threads=options.opencv_threads),
         )
     return it_ds

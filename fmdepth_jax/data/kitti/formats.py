@@ -417,8 +417,16 @@ def read_odometry_poses(path: PathLike) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 
-def read_rgb(path: PathLike) -> np.ndarray:
+JPEG_SUFFIXES = (".jpg", ".jpeg")
+
+
+def read_rgb(path: PathLike, *, half_size_jpeg: bool = False) -> np.ndarray:
     """Decode an 8-bit image file -> uint8 [H,W,3] RGB (grayscale replicated to 3 channels).
+
+    ``half_size_jpeg``: a JPEG is decoded at half its size, [ceil(H/2),ceil(W/2),3], by libjpeg's
+    scaled inverse DCT (``cv2.IMREAD_REDUCED_COLOR_2``: about half the CPU of a full decode, and
+    pixels that differ from area-averaging the full decode; docs/performance.md measures by how
+    much). Other formats are decoded at their full size whatever it says.
 
     Raises FileNotFoundError for a missing file and KittiDataError when OpenCV cannot decode it
     (cv2.imread returns None for truncated or corrupt files)."""
@@ -427,7 +435,8 @@ def read_rgb(path: PathLike) -> np.ndarray:
         raise FileNotFoundError(
             f"image {path} does not exist (check data_root, the split and image_ext; see docs/data.md)"
         )
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    half = half_size_jpeg and path.suffix.lower() in JPEG_SUFFIXES
+    image = cv2.imread(str(path), cv2.IMREAD_REDUCED_COLOR_2 if half else cv2.IMREAD_UNCHANGED)
     if image is None:
         raise KittiDataError(
             f"image {path} cannot be decoded (truncated or corrupt file); re-download or re-extract it"
@@ -436,6 +445,7 @@ def read_rgb(path: PathLike) -> np.ndarray:
         raise KittiDataError(f"image {path} has dtype {image.dtype}, expected an 8-bit image")
     if image.ndim == 2:
         return np.repeat(image[:, :, None], 3, axis=2)
-    if image.shape[2] == 4:
-        image = image[:, :, :3]
-    return np.ascontiguousarray(image[:, :, ::-1])
+    # cvtColor reorders the channels (and drops alpha) about 20x faster than numpy's copy through a
+    # reversed stride, which cost almost as much as decoding a KITTI JPEG.
+    code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    return cv2.cvtColor(image, code)

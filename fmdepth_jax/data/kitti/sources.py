@@ -12,6 +12,7 @@ import numpy as np
 
 from fmdepth_jax.config_base import KITTI_NORMALIZED_K
 from fmdepth_jax.data.kitti.formats import (
+    JPEG_SUFFIXES,
     RAW_SIDE_TO_CAMERA,
     KittiCalibration,
     KittiDataError,
@@ -69,8 +70,8 @@ def _check_frame_ids(frame_ids: Sequence) -> tuple:
     return frame_ids
 
 
-def _stack_images(paths: Sequence[str]) -> np.ndarray:
-    images = [read_rgb(p) for p in paths]
+def _stack_images(paths: Sequence[str], *, half_size_jpeg: bool = False) -> np.ndarray:
+    images = [read_rgb(p, half_size_jpeg=half_size_jpeg) for p in paths]
     shapes = {im.shape for im in images}
     if len(shapes) != 1:
         raise KittiDataError(
@@ -93,11 +94,12 @@ class _SkippingSource:
         self.num_skipped = 0  # per process: each grain worker counts its own
         self.last_skip_message: str | None = None
 
-    def load(self, record: dict) -> dict | None:
+    def load(self, record: dict, **options) -> dict | None:
         """record -> sample dict (see the data contract), or None when skip_unreadable and a file of
-        the sample is missing or unreadable (the pipeline filters None; see docs/data.md)."""
+        the sample is missing or unreadable (the pipeline filters None; see docs/data.md).
+        ``options`` go to the source's ``_load`` (``KittiRawSource``: ``shrink_to``)."""
         try:
-            return self._load(record)
+            return self._load(record, **options)
         except (KittiDataError, OSError) as err:
             if not self.skip_unreadable:
                 raise
@@ -146,6 +148,9 @@ class KittiRawSource(_SkippingSource):
       stereo transform for 's') when the OXTS packets and IMU calibration exist.
     skip_unreadable: load() returns None for samples with missing/unreadable files and counts them
       in ``num_skipped`` (per process) instead of raising.
+    ``load(record, shrink_to=(h, w))``: the frames will be shrunk to at most (h, w); when that is
+    at most half the calibrated size, JPEG frames come decoded at half size (every other key of the
+    sample stays at the native size).
     """
 
     def __init__(
@@ -307,9 +312,38 @@ class KittiRawSource(_SkippingSource):
             out.append(record["stereo_T"] if f == "s" else rel[fr])
         return np.stack(out).astype(np.float32)
 
-    def _load(self, record: dict) -> dict:
-        images = _stack_images(record["image_paths"])
-        height, width = images.shape[1:3]
+    #: ``load(record, shrink_to=(h, w))`` may decode JPEGs at half size (``_decode``).
+    decodes_reduced = True
+
+    def _decode(self, record: dict, shrink_to: tuple[int, int] | None) -> tuple[np.ndarray, tuple]:
+        """-> (uint8 [F,h,w,3] frames, native (height, width)).
+
+        With ``shrink_to`` (the largest size the frames will be resized to) at most half the
+        calibrated image size on both sides, and every frame a JPEG, they are decoded at half size:
+        the resize that follows stays a shrink, and the native size (for the intrinsics and the
+        depth) is the calibration's. Frames whose half-size decode is not half that size (a
+        calibration that does not fit them) are decoded again in full, as are PNGs.
+        """
+        paths = record["image_paths"]
+        size = record.get("calib_size")
+        if (
+            shrink_to is not None
+            and size is not None
+            and all(str(p).lower().endswith(JPEG_SUFFIXES) for p in paths)
+        ):
+            width, height = size
+            if 2 * shrink_to[0] <= height and 2 * shrink_to[1] <= width:
+                try:
+                    images = _stack_images(paths, half_size_jpeg=True)
+                except KittiDataError:  # frames of two sizes: the full decode says which
+                    images = None
+                if images is not None and images.shape[1:3] == (-(-height // 2), -(-width // 2)):
+                    return images, (height, width)
+        images = _stack_images(paths)
+        return images, images.shape[1:3]
+
+    def _load(self, record: dict, shrink_to: tuple[int, int] | None = None) -> dict:
+        images, (height, width) = self._decode(record, shrink_to)
         sample = {
             "images": images,
             "K_norm": _k_norm(record, width, height, self.intrinsics),
