@@ -85,13 +85,14 @@ def run_config(config_name: str, setting: str, seed: int, steps: int | None):
 def paired_difference(values: list[float], baseline: list[float], level: float = 0.95) -> dict:
     """Mean of ``values[i] - baseline[i]`` with its ``level`` Student-t interval over the pairs.
 
-    With one pair the interval is unbounded (NaN): one seed cannot say how large the spread is.
+    With one pair there is no interval (``low`` and ``high`` None): one seed cannot say how large
+    the spread is.
     """
     diffs = np.asarray(values, np.float64) - np.asarray(baseline, np.float64)
     n = diffs.size
     mean = float(diffs.mean())
     if n < 2:
-        return {"mean": round(mean, 4), "low": math.nan, "high": math.nan, "n": n}
+        return {"mean": round(mean, 4), "low": None, "high": None, "n": n}
     half = scipy_stats.t.ppf(0.5 + level / 2, n - 1) * diffs.std(ddof=1) / math.sqrt(n)
     return {
         "mean": round(mean, 4),

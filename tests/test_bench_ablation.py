@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 
 from suite_env import ROOT, load_script
@@ -29,7 +27,7 @@ def test_paired_difference_by_hand(ablation):
     assert 0 < d["low"] < d["high"]
     # One pair: no interval.
     d = ablation.paired_difference([0.3], [0.2])
-    assert d["n"] == 1 and math.isnan(d["low"]) and math.isnan(d["high"])
+    assert d["n"] == 1 and d["low"] is None and d["high"] is None
 
 
 def _run(setting, seed, overall, textureless):
