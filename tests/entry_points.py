@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -80,3 +81,20 @@ def assert_one_line_error(proc, *fragments: str, status: int = 1) -> str:
     for fragment in fragments:
         assert fragment in lines[0], (fragment, lines[0])
     return lines[0]
+
+
+def copy_of(run_dir: pathlib.Path, tmp_path: pathlib.Path, name: str = "run") -> pathlib.Path:
+    """A copy of a run folder under ``tmp_path / name``, for a test to damage."""
+    target = tmp_path / name
+    shutil.copytree(run_dir, target)
+    return target
+
+
+def truncate_newest_checkpoint(workdir: pathlib.Path) -> pathlib.Path:
+    """Cuts the largest data file of the newest step to 1000 bytes (a copy that stopped short)."""
+    step_dir = workdir / "checkpoints" / "4"
+    biggest = max(
+        (p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size
+    )
+    biggest.write_bytes(biggest.read_bytes()[:1000])
+    return step_dir

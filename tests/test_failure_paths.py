@@ -20,7 +20,16 @@ import cv2
 import numpy as np
 import pytest
 
-from entry_points import KITTI_TINY, ROOT, SHORT, TINY, run, snapshot
+from entry_points import (
+    KITTI_TINY,
+    ROOT,
+    SHORT,
+    TINY,
+    copy_of,
+    run,
+    snapshot,
+    truncate_newest_checkpoint,
+)
 from fmdepth_jax.train import checkpointing
 
 DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
@@ -54,22 +63,6 @@ def finished_run(tmp_path_factory) -> pathlib.Path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert checkpointing.Checkpointer(workdir / "checkpoints", read_only=True).all_steps() == [2, 4]
     return workdir
-
-
-def copy_of(run_dir: pathlib.Path, tmp_path: pathlib.Path) -> pathlib.Path:
-    target = tmp_path / "run"
-    shutil.copytree(run_dir, target)
-    return target
-
-
-def truncate_newest_checkpoint(workdir: pathlib.Path) -> pathlib.Path:
-    """Cuts the largest data file of the newest step to 1000 bytes (a copy that stopped short)."""
-    step_dir = workdir / "checkpoints" / "4"
-    biggest = max(
-        (p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size
-    )
-    biggest.write_bytes(biggest.read_bytes()[:1000])
-    return step_dir
 
 
 # ----------------------------------------------------------------------------------------------

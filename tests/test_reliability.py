@@ -33,10 +33,12 @@ from entry_points import (
     TINY,
     VIDEO_TINY,
     assert_one_line_error,
+    copy_of,
     error_lines,
     run,
     snapshot,
     start,
+    truncate_newest_checkpoint,
 )
 from fmdepth_jax import config_base, system, weights
 from fmdepth_jax.runtime import errors, files, lock, logs
@@ -56,12 +58,6 @@ def finished_run(tmp_path_factory) -> pathlib.Path:
     proc = run("train.py", TINY, f"--workdir={workdir}", *SHORT)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return workdir
-
-
-def copy_of(run_dir: pathlib.Path, tmp_path: pathlib.Path, name: str = "run") -> pathlib.Path:
-    target = tmp_path / name
-    shutil.copytree(run_dir, target)
-    return target
 
 
 def tiny_variables() -> dict:
@@ -443,16 +439,6 @@ def test_a_checkpoint_written_on_two_devices_is_read_on_one(tmp_path):
     assert "could not be read" not in proc.stderr, proc.stderr
     scored = json.loads((workdir / "results.json").read_text())["checkpoint"]
     assert scored["step"] == 4 and scored["folder"] == str(workdir / "checkpoints"), scored
-
-
-def truncate_newest_checkpoint(workdir: pathlib.Path) -> pathlib.Path:
-    """Cuts the largest data file of the newest step to 1000 bytes (a copy that stopped short)."""
-    step_dir = workdir / "checkpoints" / "4"
-    biggest = max(
-        (p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size
-    )
-    biggest.write_bytes(biggest.read_bytes()[:1000])
-    return step_dir
 
 
 @pytest.mark.slow
