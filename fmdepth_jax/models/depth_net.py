@@ -27,11 +27,16 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from fmdepth_jax.models.ops import conv as conv_ops
+from fmdepth_jax.models.ops import upsample
 from fmdepth_jax.models.resnet import (
     ResNetEncoder,
     check_images,
     conv,
     max_pool_torch,
+    reflect_pad,
+    torch_default_bias_init,
+    torch_default_kernel_init,
     upsample_nearest2x,
 )
 
@@ -62,6 +67,58 @@ class CRPBlock(nn.Module):
         return x
 
 
+class ConvOverUpsampled(nn.Module):
+    """The decoder's reflection-padded 3x3 convolution of a channel concatenation in which some
+    parts are the nearest-2x upsampling of a half-resolution map, computed without upsampling them.
+
+    ``parts`` is the concatenation in channel order, each ``(map, upsampled)``: ``upsampled`` maps
+    are [B,h,w,C] and enter as ``nearest2x(map)``; the others are [B,2h,2w,C]. The parameters are
+    those of ``conv(concatenate(...), features, 3)`` (``kernel`` [3,3,sum C,features], ``bias``,
+    torch's initialisation), so checkpoints and converted weights are unchanged. The upsampled
+    parts go through ``models.ops.upsample.conv3x3_of_nearest2x`` (16/36 of the products, no
+    upsampled map), the others through one convolution. Under ``conv.xla_convolutions()`` the
+    concatenation is formed and convolved as written (the reference form).
+    Shapes: -> [B,2h,2w,features].
+    """
+
+    features: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, parts: Sequence[tuple[jax.Array, bool]]) -> jax.Array:
+        channels = [m.shape[-1] for m, _ in parts]
+        cin = sum(channels)
+        kernel = self.param(
+            "kernel", torch_default_kernel_init(), (3, 3, cin, self.features), jnp.float32
+        )
+        bias = self.param("bias", torch_default_bias_init(cin * 9), (self.features,), jnp.float32)
+        kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
+        parts = [(m.astype(self.dtype), up) for m, up in parts]
+        if not conv_ops.fast_paths_enabled():
+            x = jnp.concatenate([upsample_nearest2x(m) if up else m for m, up in parts], axis=-1)
+            return _conv3x3_valid(reflect_pad(x), kernel) + bias
+        starts = [sum(channels[:i]) for i in range(len(parts))]
+        out = None
+        full = [
+            (m, kernel[:, :, s : s + m.shape[-1]]) for (m, up), s in zip(parts, starts) if not up
+        ]
+        if full:
+            x = jnp.concatenate([m for m, _ in full], axis=-1)
+            k = jnp.concatenate([k for _, k in full], axis=2)
+            out = _conv3x3_valid(reflect_pad(x), k)
+        for (m, up), s in zip(parts, starts):
+            if up:
+                term = upsample.conv3x3_of_nearest2x(m, kernel[:, :, s : s + m.shape[-1]])
+                out = term if out is None else out + term
+        return out + bias
+
+
+def _conv3x3_valid(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    return conv_ops.conv_general_dilated(
+        x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
 class FeatDepthDecoder(nn.Module):
     """FeatDepth cascaded-refinement decoder (docs/method.md §3.2).
 
@@ -70,7 +127,8 @@ class FeatDepthDecoder(nn.Module):
     Per stage s (4 = coarsest): reduce (1x1, no bias) -> [concat upsampled previous stage and its
     disparity] -> iconv 3x3 + leaky-ReLU -> CRP x4 -> merge 3x3 + leaky-ReLU -> nearest x2 ->
     disparity = sigmoid(3x3 conv). The disparity is predicted after the upsampling, so stage s
-    outputs at twice the resolution of its encoder feature.
+    outputs at twice the resolution of its encoder feature. The upsampled map is never formed: the
+    disparity convolution and the next stage's iconv read it through ``ConvOverUpsampled``.
     """
 
     bottleneck: int = 256
@@ -89,13 +147,18 @@ class FeatDepthDecoder(nn.Module):
         for s in (4, 3, 2, 1):
             reduce_ch = 2 * width if s == 4 else width  # 512 for stage 4 at the reference width
             x = conv(encoded[s], reduce_ch, 1, name=f"reduce{s}", dtype=self.dtype, use_bias=False)
-            if s != 4:
-                x = jnp.concatenate([x, x_prev, disp_prev.astype(x.dtype)], axis=-1)  # 2*width + 1
-            x = nn.leaky_relu(conv(x, width, 3, name=f"iconv{s}", dtype=self.dtype), 0.01)
+            if s == 4:
+                x = conv(x, width, 3, name=f"iconv{s}", dtype=self.dtype)
+            else:
+                # iconv of concat[reduced, nearest2x(previous stage), its disparity]: 2*width + 1
+                parts = [(x, False), (x_prev, True), (disp_prev.astype(x.dtype), False)]
+                x = ConvOverUpsampled(width, self.dtype, name=f"iconv{s}")(parts)
+            x = nn.leaky_relu(x, 0.01)
             x = CRPBlock(width, 4, self.dtype, name=f"crp{s}")(x)
             x = nn.leaky_relu(conv(x, width, 3, name=f"merge{s}", dtype=self.dtype), 0.01)
-            x = upsample_nearest2x(x)
-            logits = conv(x, 1, 3, name=f"disp{s}", dtype=self.dtype)
+            # disparity = sigmoid(conv3x3(nearest2x(x))); x stays at this stage's resolution and
+            # the next stage's iconv reads its upsampling the same way
+            logits = ConvOverUpsampled(1, self.dtype, name=f"disp{s}")([(x, True)])
             disp = jax.nn.sigmoid(logits.astype(jnp.float32))
             disps[s] = disp
             x_prev, disp_prev = x, disp
@@ -118,10 +181,10 @@ class Monodepth2Decoder(nn.Module):
         disps = {}
         for i in (4, 3, 2, 1, 0):
             x = nn.elu(conv(x, self.num_ch_dec[i], 3, name=f"upconv_{i}_0", dtype=self.dtype))
-            x = upsample_nearest2x(x)
-            if i > 0:
-                x = jnp.concatenate([x, features[i - 1].astype(x.dtype)], axis=-1)
-            x = nn.elu(conv(x, self.num_ch_dec[i], 3, name=f"upconv_{i}_1", dtype=self.dtype))
+            # upconv_i_1 of concat[nearest2x(x), skip], without forming the upsampled map
+            parts = [(x, True)] + ([(features[i - 1].astype(x.dtype), False)] if i > 0 else [])
+            x = ConvOverUpsampled(self.num_ch_dec[i], self.dtype, name=f"upconv_{i}_1")(parts)
+            x = nn.elu(x)
             if i < 4:
                 logits = conv(x, 1, 3, name=f"dispconv_{i}", dtype=self.dtype)
                 disps[i] = jax.nn.sigmoid(logits.astype(jnp.float32))

@@ -29,7 +29,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fmdepth_jax.models.ops import norm, pooling
+from fmdepth_jax.models.ops import norm, pooling, upsample
 from fmdepth_jax.models.ops.conv import conv_general_dilated
 
 Dtype = Any
@@ -124,8 +124,9 @@ def reflect_pad(x: jax.Array, pad: int = 1) -> jax.Array:
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:
-    """F.interpolate(x, scale_factor=2, mode='nearest') on NHWC: [B,h,w,C] -> [B,2h,2w,C]."""
-    return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+    """F.interpolate(x, scale_factor=2, mode='nearest') on NHWC: [B,h,w,C] -> [B,2h,2w,C]
+    (``models.ops.upsample``: its gradient as one elementwise pass)."""
+    return upsample.nearest2x(x)
 
 
 def conv(

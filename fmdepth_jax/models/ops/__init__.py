@@ -1,1 +1,1 @@
-"""The networks' building blocks: convolution, max pooling and BatchNorm."""
+"""The networks' building blocks: convolution, max pooling, nearest upsampling and BatchNorm."""

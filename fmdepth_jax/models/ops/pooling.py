@@ -13,7 +13,8 @@ configuration's train step they took ~3 s of ~11 s (profile of ``bench/train_ste
 [2,48,160,256] map (scratch microbenchmark, 2-core CPU): forward 93 -> 6 ms, forward + gradient
 424 -> 73 ms. Each 1-D filter is a chain of ``window`` strided slices compared in order; it keeps
 the winning offset (int8) as the residual, and its ``custom_vjp`` routes every output gradient
-back to that offset with ``window`` interior-padded pads, all elementwise.
+back to that offset: at stride 1 through ``window`` shifted slices of the once-padded gradient, at
+larger strides with ``window`` interior-padded pads, all elementwise.
 
 Autodiff: reverse mode of first order (``custom_vjp``; vmap and scan work through it). Forward mode
 and second derivatives: trace inside ``with conv.xla_convolutions():``, under which ``max_pool``
@@ -78,6 +79,8 @@ def _max_filter_fwd(x, axis, window, stride, padding):
 
 def _max_filter_bwd(axis, window, stride, padding, residuals, g):
     offset, n = residuals
+    if stride == 1:
+        return (_scatter_to_offsets_stride1(g, offset, axis, window, padding, n),)
     n_out = g.shape[axis]
     zero = jnp.zeros((), g.dtype)
     dx = None
@@ -91,6 +94,30 @@ def _max_filter_bwd(axis, window, stride, padding, residuals, g):
         placed = lax.slice_in_dim(placed, padding, padding + n, axis=axis)
         dx = placed if dx is None else dx + placed
     return (dx,)
+
+
+def _scatter_to_offsets_stride1(g, offset, axis, window, padding, n):
+    """The stride-1 gradient: input p gets g[o] from every output o = p + padding - i whose winning
+    offset is i. The gradient and the offsets are padded once and read through ``window`` shifted
+    slices, so the sum is one elementwise pass; a pad per offset (the strided form) put ``window``
+    full-size pads in front of it: 89-94 ms against 49-52 ms for a [2,48,160,256] 5x5 pool's
+    forward and gradient (one process, a loaded 2-core host), the same sums in the same order."""
+    reach = window - 1
+    pads = [(0, 0)] * g.ndim
+    pads[axis] = (reach, reach)
+    g_padded = jnp.pad(g, pads)
+    offset_padded = jnp.pad(offset, pads, constant_values=-1)
+    zero = jnp.zeros((), g.dtype)
+    dx = None
+    for i in range(window):
+        start = reach + padding - i
+        term = jnp.where(
+            lax.slice_in_dim(offset_padded, start, start + n, axis=axis) == i,
+            lax.slice_in_dim(g_padded, start, start + n, axis=axis),
+            zero,
+        )
+        dx = term if dx is None else dx + term
+    return dx
 
 
 max_filter_1d.defvjp(_max_filter_fwd, _max_filter_bwd)
