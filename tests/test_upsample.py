@@ -82,7 +82,7 @@ def test_conv_of_upsampled_rejects_mismatched_kernels():
 def test_decoder_convolution_over_upsampled_parts_equals_conv_of_the_concatenation():
     import flax.linen as nn
 
-    from fmdepth_jax.models.depth_net import ConvOverUpsampled
+    from fmdepth_jax.models.resnet import ConvOverUpsampled
     from fmdepth_jax.models.resnet import conv as decoder_conv
 
     class Literal(nn.Module):  # the decoders' former form: concatenate, then conv

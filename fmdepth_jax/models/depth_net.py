@@ -27,17 +27,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fmdepth_jax.models.ops import conv as conv_ops
-from fmdepth_jax.models.ops import upsample
 from fmdepth_jax.models.resnet import (
+    ConvOverUpsampled,
     ResNetEncoder,
     check_images,
     conv,
     max_pool_torch,
-    reflect_pad,
-    torch_default_bias_init,
-    torch_default_kernel_init,
-    upsample_nearest2x,
 )
 
 Dtype = Any
@@ -65,58 +60,6 @@ class CRPBlock(nn.Module):
             )
             x = x + top
         return x
-
-
-class ConvOverUpsampled(nn.Module):
-    """The decoder's reflection-padded 3x3 convolution of a channel concatenation in which some
-    parts are the nearest-2x upsampling of a half-resolution map, computed without upsampling them.
-
-    ``parts`` is the concatenation in channel order, each ``(map, upsampled)``: ``upsampled`` maps
-    are [B,h,w,C] and enter as ``nearest2x(map)``; the others are [B,2h,2w,C]. The parameters are
-    those of ``conv(concatenate(...), features, 3)`` (``kernel`` [3,3,sum C,features], ``bias``,
-    torch's initialisation), so checkpoints and converted weights are unchanged. The upsampled
-    parts go through ``models.ops.upsample.conv3x3_of_nearest2x`` (16/36 of the products, no
-    upsampled map), the others through one convolution. Under ``conv.xla_convolutions()`` the
-    concatenation is formed and convolved as written (the reference form).
-    Shapes: -> [B,2h,2w,features].
-    """
-
-    features: int
-    dtype: Dtype = jnp.float32
-
-    @nn.compact
-    def __call__(self, parts: Sequence[tuple[jax.Array, bool]]) -> jax.Array:
-        channels = [m.shape[-1] for m, _ in parts]
-        cin = sum(channels)
-        kernel = self.param(
-            "kernel", torch_default_kernel_init(), (3, 3, cin, self.features), jnp.float32
-        )
-        bias = self.param("bias", torch_default_bias_init(cin * 9), (self.features,), jnp.float32)
-        kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
-        parts = [(m.astype(self.dtype), up) for m, up in parts]
-        if not conv_ops.fast_paths_enabled():
-            x = jnp.concatenate([upsample_nearest2x(m) if up else m for m, up in parts], axis=-1)
-            return _conv3x3_valid(reflect_pad(x), kernel) + bias
-        starts = [sum(channels[:i]) for i in range(len(parts))]
-        out = None
-        full = [
-            (m, kernel[:, :, s : s + m.shape[-1]]) for (m, up), s in zip(parts, starts) if not up
-        ]
-        if full:
-            x = jnp.concatenate([m for m, _ in full], axis=-1)
-            k = jnp.concatenate([k for _, k in full], axis=2)
-            out = _conv3x3_valid(reflect_pad(x), k)
-        for (m, up), s in zip(parts, starts):
-            if up:
-                term = upsample.conv3x3_of_nearest2x(m, kernel[:, :, s : s + m.shape[-1]])
-                out = term if out is None else out + term
-        return out + bias
-
-
-def _conv3x3_valid(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    return conv_ops.conv_general_dilated(
-        x, kernel, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
 
 
 class FeatDepthDecoder(nn.Module):

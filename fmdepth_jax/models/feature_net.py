@@ -20,7 +20,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from fmdepth_jax.models.resnet import ResNetEncoder, check_images, conv, upsample_nearest2x
+from fmdepth_jax.models.resnet import ConvOverUpsampled, ResNetEncoder, check_images, conv
 
 Dtype = Any
 
@@ -44,8 +44,8 @@ class AutoencoderDecoder(nn.Module):
         for k in (5, 4, 3, 2, 1):
             ch = self.num_ch_dec[k - 1]
             x = nn.elu(conv(x, ch, 3, name=f"upconv{k}", dtype=self.dtype))
-            x = upsample_nearest2x(x)
-            x = nn.elu(conv(x, ch, 3, name=f"iconv{k}", dtype=self.dtype))
+            # iconv of nearest2x(x), without forming the upsampled map
+            x = nn.elu(ConvOverUpsampled(ch, self.dtype, name=f"iconv{k}")([(x, True)]))
             if k <= 4:
                 logits = conv(x, self.num_output_channels, 3, name=f"disp{k}", dtype=self.dtype)
                 recon[k] = jax.nn.sigmoid(logits.astype(jnp.float32))
