@@ -104,7 +104,8 @@ def paired_difference(values: list[float], baseline: list[float], level: float =
 
 
 def summarise(runs: list[dict]) -> dict:
-    """{setting: {"seeds", "<row>_<metric>": {"mean", "std", "n"}, "vs_ph_smooth": {...}}}."""
+    """{setting: {"seeds", "wall_seconds", "<row>_<metric>": {"mean", "std", "n"},
+    "vs_ph_smooth": {...}}}."""
     summary: dict[str, dict] = {}
     by_setting = {s: {r["seed"]: r for r in runs if r["setting"] == s} for s in SETTINGS}
     base = by_setting.get(BASELINE, {})
@@ -113,6 +114,12 @@ def summarise(runs: list[dict]) -> dict:
             continue
         seeds = sorted(rows_by_seed)
         out: dict = {"seeds": seeds}
+        seconds = [rows_by_seed[s]["seconds"] for s in seeds if "seconds" in rows_by_seed[s]]
+        if seconds:  # each run's wall time as recorded (training, evaluation and compiles)
+            out["wall_seconds"] = {
+                "total": round(sum(seconds), 1),
+                "median_per_run": round(statistics.median(seconds), 1),
+            }
         for row in ROWS:
             for metric in METRICS:
                 values = [rows_by_seed[s][row][metric] for s in seeds if row in rows_by_seed[s]]

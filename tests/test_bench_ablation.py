@@ -30,10 +30,11 @@ def test_paired_difference_by_hand(ablation):
     assert d["n"] == 1 and d["low"] is None and d["high"] is None
 
 
-def _run(setting, seed, overall, textureless):
+def _run(setting, seed, overall, textureless, seconds=600.0):
     return {
         "setting": setting,
         "seed": seed,
+        "seconds": seconds,
         "overall": {"abs_rel": overall, "a1": 0.8},
         "textureless": {"abs_rel": textureless, "a1": 0.7},
     }
@@ -46,7 +47,7 @@ def test_summary_pairs_by_seed_and_says_what_is_established(ablation):
     runs = [
         _run("ph_smooth", 0, 0.20, 0.30),
         _run("ph_smooth", 1, 0.25, 0.32),
-        _run("ph_smooth", 2, 0.22, 0.31),
+        _run("ph_smooth", 2, 0.22, 0.31, seconds=900.0),
         _run("full", 2, 0.21, 0.31),
         _run("full", 0, 0.19, 0.29),
         _run("full", 1, 0.24, 0.33),
@@ -55,6 +56,7 @@ def test_summary_pairs_by_seed_and_says_what_is_established(ablation):
     summary = ablation.summarise(runs)
     assert summary["ph_smooth"]["overall_abs_rel"]["mean"] == pytest.approx(0.2233, abs=1e-4)
     assert summary["full"]["seeds"] == [0, 1, 2, 3]
+    assert summary["ph_smooth"]["wall_seconds"] == {"total": 2100.0, "median_per_run": 600.0}
     overall = summary["full"]["vs_ph_smooth"]["overall_abs_rel"]
     assert overall["n"] == 3 and overall["mean"] == pytest.approx(-0.01, abs=1e-6)
     assert overall["established"] is True
