@@ -120,3 +120,30 @@ def test_decoder_convolution_over_upsampled_parts_equals_conv_of_the_concatenati
     with conv.xla_convolutions():  # the reference form
         plain = Ours().apply(want_vars, parts)
     np.testing.assert_allclose(plain, Literal().apply(want_vars, parts), rtol=1e-6, atol=1e-6)
+
+
+def test_plain_convolutions_trace_no_custom_rules_and_the_same_values():
+    """The ONNX export's form: lax's convolution and jnp.repeat, no custom_vjp / custom_vmap
+    around them, equal to the default form."""
+    from fmdepth_jax.models.resnet import ConvOverUpsampled
+
+    rng = np.random.default_rng(11)
+    high = jnp.asarray(rng.normal(size=(2, 6, 8, 3)), jnp.float32)
+    low = jnp.asarray(rng.normal(size=(2, 3, 4, 4)), jnp.float32)
+    parts = [(high, False), (low, True)]
+    module = ConvOverUpsampled(5)
+    variables = module.init(jax.random.PRNGKey(0), parts)
+
+    def forward(h, lo):
+        return module.apply(variables, [(h, False), (lo, True)])
+
+    # a fresh function per trace: jax caches traces by function, and the switch acts at trace time
+    assert "custom_vmap_call" in str(jax.make_jaxpr(lambda *a: forward(*a))(high, low))
+    with conv.plain_convolutions():
+        jaxpr = str(jax.make_jaxpr(lambda *a: forward(*a))(high, low))
+        plain = forward(high, low)
+        upsampled = upsample.nearest2x(low)
+    assert "custom_vmap_call" not in jaxpr and "custom_vjp_call" not in jaxpr
+    np.testing.assert_allclose(plain, forward(high, low), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(upsampled, np.repeat(np.repeat(low, 2, 1), 2, 2))
+    assert conv.fast_convolutions_enabled()  # the switch is restored on leaving the block

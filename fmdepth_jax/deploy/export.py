@@ -47,6 +47,7 @@ from jax import export as jax_export
 from jax import lax
 
 from fmdepth_jax import config_base, geometry, system, weights
+from fmdepth_jax.models.ops import conv
 from fmdepth_jax.runtime import compiler, errors, files
 
 FORMATS = {".onnx": "onnx", ".jaxexport": "jaxexport"}
@@ -413,14 +414,17 @@ def onnx_model(pred: Predictor, batch: int | None):
     logging.getLogger("onnx_ir").setLevel(logging.ERROR)
     dims = ["B" if batch is None else batch, pred.height, pred.width, 3]
     try:
-        model = jax2onnx.to_onnx(
-            pred.tuple_fn(),
-            [tuple(dims)] * len(pred.inputs),
-            model_name="fmdepth",
-            opset=ONNX_OPSET,
-            input_names=list(pred.inputs),
-            output_names=list(pred.outputs),
-        )
+        # jax2onnx converts flax's nn.Conv itself, not the custom_vjp / custom_vmap convolutions of
+        # ``models.ops.conv`` that the decoders' ConvOverUpsampled calls: those trace lax's here.
+        with conv.plain_convolutions():
+            model = jax2onnx.to_onnx(
+                pred.tuple_fn(),
+                [tuple(dims)] * len(pred.inputs),
+                model_name="fmdepth",
+                opset=ONNX_OPSET,
+                input_names=list(pred.inputs),
+                output_names=list(pred.outputs),
+            )
     except Exception as error:  # an op jax2onnx has no rule for: the other format still works
         raise ExportError(
             f"jax2onnx cannot convert this model ({errors.first_line(error)}); export to a "

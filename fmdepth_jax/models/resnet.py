@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from fmdepth_jax.models.ops import norm, pooling, upsample
-from fmdepth_jax.models.ops.conv import conv_general_dilated, fast_paths_enabled
+from fmdepth_jax.models.ops.conv import conv_general_dilated, fast_convolutions_enabled
 
 Dtype = Any
 
@@ -178,8 +178,9 @@ class ConvOverUpsampled(nn.Module):
     those of ``conv(concatenate(...), features, 3)`` (``kernel`` [3,3,sum C,features], ``bias``,
     torch's initialisation), so checkpoints and converted weights are unchanged. The upsampled
     parts go through ``models.ops.upsample.conv3x3_of_nearest2x`` (16/36 of the products, no
-    upsampled map), the others through one convolution. Under ``conv.xla_convolutions()`` the
-    concatenation is formed and convolved as written (the reference form).
+    upsampled map), the others through one convolution. Under ``conv.xla_convolutions()`` or
+    ``conv.plain_convolutions()`` the concatenation is formed and convolved as written (the
+    reference form).
     Shapes: -> [B,2h,2w,features].
     """
 
@@ -196,7 +197,7 @@ class ConvOverUpsampled(nn.Module):
         bias = self.param("bias", torch_default_bias_init(cin * 9), (self.features,), jnp.float32)
         kernel, bias = kernel.astype(self.dtype), bias.astype(self.dtype)
         parts = [(m.astype(self.dtype), up) for m, up in parts]
-        if not fast_paths_enabled():
+        if not fast_convolutions_enabled():
             x = jnp.concatenate([upsample_nearest2x(m) if up else m for m, up in parts], axis=-1)
             return _conv3x3_valid(reflect_pad(x), kernel) + bias
         starts = [sum(channels[:i]) for i in range(len(parts))]

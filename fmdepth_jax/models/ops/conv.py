@@ -49,6 +49,7 @@ from jax import lax
 _LAYOUT = ("NHWC", "HWIO", "NHWC")
 
 _use_fast_paths = True
+_use_fast_convolutions = True
 
 
 def fast_paths_enabled() -> bool:
@@ -68,6 +69,27 @@ def xla_convolutions():
         yield
     finally:
         _use_fast_paths = previous
+
+
+@contextlib.contextmanager
+def plain_convolutions():
+    """Within the block, ``conv_general_dilated`` traces ``lax.conv_general_dilated`` itself (no
+    ``custom_vjp`` or ``custom_vmap``), and the decoders' convolutions of upsampled maps and the
+    nearest upsampling trace their literal forms (``fast_convolutions_enabled``), while pooling and
+    normalisation keep their paths: a form that an exporter knowing lax's operations but not those
+    wrappers can convert (the ONNX export)."""
+    global _use_fast_convolutions
+    previous, _use_fast_convolutions = _use_fast_convolutions, False
+    try:
+        yield
+    finally:
+        _use_fast_convolutions = previous
+
+
+def fast_convolutions_enabled() -> bool:
+    """False inside ``xla_convolutions()`` or ``plain_convolutions()`` (read at trace time, also by
+    ``models.ops.upsample`` and ``models.resnet.ConvOverUpsampled``)."""
+    return _use_fast_paths and _use_fast_convolutions
 
 
 def _pads(
@@ -109,7 +131,7 @@ def conv_general_dilated(
     dilation or groups and return [N,Ho,Wo,Cout]; anything else is passed to lax unchanged.
     """
     plain = (
-        _use_fast_paths
+        fast_convolutions_enabled()
         and lhs.ndim == 4
         and _is_plain_nhwc(lhs, rhs, dimension_numbers)
         and all(d == 1 for d in (lhs_dilation or (1, 1)))

@@ -48,7 +48,7 @@ def nearest2x(x: jax.Array) -> jax.Array:
     """Nearest-neighbour 2x upsampling: [B,h,w,C] -> [B,2h,2w,C], out[2i+a, 2j+b] = x[i, j]."""
     if x.ndim != 4:
         raise ValueError(f"nearest2x expects an NHWC map [B,h,w,C], got shape {tuple(x.shape)}")
-    if not conv.fast_paths_enabled():
+    if not conv.fast_convolutions_enabled():
         return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
     return _nearest2x(x)
 
