@@ -1,7 +1,8 @@
-"""The train objective through the networks' fast paths (models/ops: convolutions, max pooling,
-BatchNorm, nearest upsampling, each with its own gradient) against the same objective traced with
-plain XLA ops (``conv.xla_convolutions()``: lax convolutions, reduce-window pools, flax's BatchNorm,
-``jnp.repeat``): value and every parameter's gradient agree to float32 round-off."""
+"""The three networks through their fast paths (models/ops: convolutions, max pooling, BatchNorm,
+nearest upsampling, each with its own gradient) against the same networks traced with plain XLA ops
+(``conv.xla_convolutions()``: lax convolutions, reduce-window pools, flax's BatchNorm,
+``jnp.repeat``): a smooth function of their training-mode outputs and every parameter's gradient
+agree to float32 round-off."""
 
 import jax
 import jax.numpy as jnp
@@ -30,23 +31,44 @@ def _batch(config, size=2):
 
 
 @pytest.mark.slow  # two compiles of the whole objective's gradient: ~45-90 s
-def test_objective_and_gradients_equal_plain_xla_ops():
+def test_networks_and_gradients_equal_plain_xla_ops():
     config = tiny_config(**{"data.height": 64, "data.width": 96})
     config.data.pose_height, config.data.pose_width = 64, 96
     nets = system.build_networks(config)
     params, stats = system.init_variables(nets, jax.random.PRNGKey(0), 64, 96, 64, 96)
     batch = _batch(config)
 
-    def objective(params):
-        total, (terms, _) = system.batch_objective(
-            nets, params, stats, batch, jax.random.PRNGKey(1), train=True
-        )
-        return total, terms
+    def compiled_gradient():
+        # a new function per trace: jax caches a trace per function, and the switch acts when
+        # tracing (the same function jitted twice would compare the fast paths with themselves)
+        def objective(params):
+            # a smooth function of the three networks' training-mode outputs: the train
+            # objective's per-pixel minima and masks would turn 1-ulp differences of the
+            # disparities into different selections
+            images = batch["images"][:, 0]
+            pair = jnp.concatenate([batch["pose_images_aug"][:, 0]] * 2, axis=-1)
+            rngs = {"dropout": jax.random.PRNGKey(1)}
+            terms = {}
+            for name, module, x in (
+                ("depth", nets.depth, images),
+                ("feature", nets.feature, images),
+                ("pose", nets.pose, pair),
+            ):
+                out, _ = system._apply(module, params[name], stats[name], x, train=True, rngs=rngs)
+                terms[name] = sum(jnp.mean(jnp.square(o)) for o in jax.tree.leaves(out))
+            return sum(terms.values()), terms
 
-    grad = jax.value_and_grad(objective, has_aux=True)
-    (fast_total, fast_terms), fast_grads = jax.jit(grad)(params)
+        jaxpr = str(jax.make_jaxpr(objective)(params))
+        step = jax.jit(jax.value_and_grad(objective, has_aux=True)).lower(params).compile()
+        return step, jaxpr  # compiled here, so traced under the caller's switch
+
+    fast_step, fast_jaxpr = compiled_gradient()
     with conv.xla_convolutions():
-        (xla_total, xla_terms), xla_grads = jax.jit(grad)(params)
+        xla_step, xla_jaxpr = compiled_gradient()
+    # the two programs are the two forms: only the fast paths' convolutions carry custom_vmap
+    assert "custom_vmap_call" in fast_jaxpr and "custom_vmap_call" not in xla_jaxpr
+    (fast_total, fast_terms), fast_grads = fast_step(params)
+    (xla_total, xla_terms), xla_grads = xla_step(params)
 
     np.testing.assert_allclose(fast_total, xla_total, rtol=1e-5)
     for name in xla_terms:
