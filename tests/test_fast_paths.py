@@ -1,5 +1,5 @@
-"""The three networks through their fast paths (models/ops: convolutions, max pooling, BatchNorm,
-nearest upsampling, each with its own gradient) against the same networks traced with plain XLA ops
+"""The three networks through their fast paths (models/ops: convolutions, Winograd's 3x3
+convolutions, max pooling, BatchNorm, nearest upsampling, each with its own gradient) against the same networks traced with plain XLA ops
 (``conv.xla_convolutions()``: lax convolutions, reduce-window pools, flax's BatchNorm,
 ``jnp.repeat``): a smooth function of their training-mode outputs and every parameter's gradient
 agree to float32 round-off."""
@@ -31,7 +31,10 @@ def _batch(config, size=2):
 
 
 @pytest.mark.slow  # two compiles of the whole objective's gradient: ~45-90 s
-def test_networks_and_gradients_equal_plain_xla_ops():
+def test_networks_and_gradients_equal_plain_xla_ops(monkeypatch):
+    # every 3x3 stride-1 convolution by Winograd's F(4x4): at this size the rule would pick none
+    monkeypatch.setattr(conv, "WINOGRAD_MIN_OUTPUTS", 1)
+    monkeypatch.setattr(conv, "WINOGRAD_MIN_CHANNELS", 1)
     config = tiny_config(**{"data.height": 64, "data.width": 96})
     config.data.pose_height, config.data.pose_width = 64, 96
     nets = system.build_networks(config)
@@ -65,8 +68,10 @@ def test_networks_and_gradients_equal_plain_xla_ops():
     fast_step, fast_jaxpr = compiled_gradient()
     with conv.xla_convolutions():
         xla_step, xla_jaxpr = compiled_gradient()
-    # the two programs are the two forms: only the fast paths' convolutions carry custom_vmap
+    # the two programs are the two forms: only the fast paths' convolutions carry custom_vmap, and
+    # only the fast form has Winograd's (their tiles behind an optimization barrier)
     assert "custom_vmap_call" in fast_jaxpr and "custom_vmap_call" not in xla_jaxpr
+    assert "optimization_barrier" in fast_jaxpr and "optimization_barrier" not in xla_jaxpr
     (fast_total, fast_terms), fast_grads = fast_step(params)
     (xla_total, xla_terms), xla_grads = xla_step(params)
 

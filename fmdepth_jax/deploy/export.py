@@ -482,11 +482,15 @@ def run_onnx(path: str | os.PathLike, inputs: Mapping[str, np.ndarray]) -> dict[
 # jax.export
 # ------------------------------------------------------------------------------------------------
 def exported(pred: Predictor, batch: int | None, platforms: Sequence[str] = PLATFORMS):
-    """The ``jax.export.Exported`` of ``pred``: weights as constants, outputs a dict by name."""
+    """The ``jax.export.Exported`` of ``pred``: weights as constants, outputs a dict by name.
+
+    Its convolutions are XLA's (``conv.direct_3x3``): the artefact serves every platform it names,
+    whose compilers choose their own algorithms, and a symbolic batch has no size to choose by."""
     try:
-        return jax_export.export(jax.jit(pred.fn), platforms=tuple(platforms))(
-            *input_specs(pred, batch)
-        )
+        with conv.direct_3x3():
+            return jax_export.export(jax.jit(pred.fn), platforms=tuple(platforms))(
+                *input_specs(pred, batch)
+            )
     except Exception as error:  # e.g. a platform this jax cannot lower for
         raise ExportError(
             f"jax.export cannot lower this model for {', '.join(platforms)} "

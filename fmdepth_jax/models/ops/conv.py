@@ -11,7 +11,10 @@ calls (its ``conv_general_dilated`` attribute); it computes the same convolution
   rule below (``channel_matmul``): per-sample kernels give separate matmuls on CPU, where XLA's
   batched matmul was up to 1.7x slower (4 samples, 32x96x64->64, forward and gradients: 15.3 ms
   batched, 7.5 ms with the rule).
-- Larger kernels are XLA's forward, input-gradient and kernel-gradient convolutions behind a
+- 3x3 stride-1 kernels over large maps on CPU are Winograd's F(4x4, 3x3) (``models.ops.winograd``:
+  36 products per 16 outputs and channel pair instead of 144, for the forward and both gradients),
+  where it measured faster (``winograd_block``); ``direct_3x3()`` turns it off.
+- Other kernels are XLA's forward, input-gradient and kernel-gradient convolutions behind a
   ``custom_vjp``, so that each of the three carries the batching rule below. (An im2col matmul
   for the kernel gradient was tried and removed: it only beat XLA's kernel gradient while XLA:CPU
   ran convolutions through YNNPACK, which ``fmdepth_jax.runtime.compiler`` now turns off; without it XLA's
@@ -46,10 +49,21 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from fmdepth_jax.models.ops import winograd
+
 _LAYOUT = ("NHWC", "HWIO", "NHWC")
 
 _use_fast_paths = True
 _use_fast_convolutions = True
+_use_winograd = True
+
+# Winograd F(4x4, 3x3) where a 3x3 stride-1 convolution has at least this many outputs per channel
+# (N*H*W) and both channel counts reach WINOGRAD_MIN_CHANNELS. Forward + both gradients, ms, direct
+# against F(4x4) (docs/performance.md): [2,48,160,256->256] 386 / 177, [2,24,80,128->128] 31 / 14,
+# [2,24,80,256->256] 102 / 83; below: [2,12,40,256->256] 28 / 47, [2,6,20,512->512] 30 / 139 (the
+# kernel's transform and small products outweigh the saving).
+WINOGRAD_MIN_OUTPUTS = 3840
+WINOGRAD_MIN_CHANNELS = 16
 
 
 def fast_paths_enabled() -> bool:
@@ -84,6 +98,36 @@ def plain_convolutions():
         yield
     finally:
         _use_fast_convolutions = previous
+
+
+@contextlib.contextmanager
+def direct_3x3():
+    """Within the block, 3x3 convolutions trace XLA's convolution instead of Winograd's
+    (``winograd_block`` gives None): the baseline of that choice's benchmarks and tests."""
+    global _use_winograd
+    previous, _use_winograd = _use_winograd, False
+    try:
+        yield
+    finally:
+        _use_winograd = previous
+
+
+def winograd_block(x_shape, w_shape, strides, pads) -> int | None:
+    """The Winograd block size m for a convolution of an NHWC input of ``x_shape`` with an HWIO
+    kernel of ``w_shape``, or None for XLA's convolution: 3x3 stride-1 kernels with at least
+    ``WINOGRAD_MIN_OUTPUTS`` outputs per channel and ``WINOGRAD_MIN_CHANNELS`` channels in and out,
+    traced for a CPU (elsewhere the libraries choose their own algorithms)."""
+    if not (_use_winograd and tuple(w_shape[:2]) == (3, 3) and tuple(strides) == (1, 1)):
+        return None
+    if not all(isinstance(d, int) for d in x_shape):  # symbolic (jax.export): no size to judge
+        return None
+    out_h = x_shape[1] + sum(pads[0]) - 2
+    out_w = x_shape[2] + sum(pads[1]) - 2
+    if min(out_h, out_w) < 1 or x_shape[0] * out_h * out_w < WINOGRAD_MIN_OUTPUTS:
+        return None
+    if min(w_shape[2], w_shape[3]) < WINOGRAD_MIN_CHANNELS or jax.default_backend() != "cpu":
+        return None
+    return 4
 
 
 def fast_convolutions_enabled() -> bool:
@@ -182,9 +226,12 @@ def channel_matmul(x, w2, precision=None):
 # per-sample-kernel batching rule.
 # ------------------------------------------------------------------------------------------------
 def _apply(spec, x, w):
-    """The bilinear op of ``spec``: ("matmul", None, None, precision) or ("conv", strides, pads,
-    precision) (NHWC x HWIO)."""
+    """The bilinear op of ``spec``: ("matmul", None, None, precision), ("conv", strides, pads,
+    precision) or ("winograd", m, pads, precision) (NHWC x HWIO)."""
     kind, strides, pads, precision = spec
+    if kind == "winograd":
+        block_size = strides  # the spec's second field
+        return winograd.conv3x3(_zero_pad(x, pads), w, block_size)
     if kind == "matmul":
         # Over rows of a 2-D view: contracting the 4-D x over N,H,W (its kernel gradient) made
         # XLA:CPU copy x into a channel-major transpose before the product.
@@ -194,6 +241,28 @@ def _apply(spec, x, w):
     return lax.conv_general_dilated(
         x, w, strides, pads, dimension_numbers=_LAYOUT, precision=precision
     )
+
+
+def _zero_pad(x, pads):
+    if all(p == (0, 0) for p in pads):
+        return x
+    return jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+
+
+def _winograd_gradients(spec, x, w):
+    """(input_grad(dy, w), kernel_grad(x, dy)) of a ("winograd", m, pads, _) spec, in Winograd's
+    form themselves (``models.ops.winograd``); x and w give the shapes."""
+    _, m, pads, _ = spec
+    (top, bottom), (left, right) = pads
+
+    def input_grad(dy1, w1):
+        padded = winograd.input_gradient(dy1, w1, m)
+        return padded[:, top : padded.shape[1] - bottom, left : padded.shape[2] - right]
+
+    def kernel_grad(x1, dy1):
+        return winograd.kernel_gradient(_zero_pad(x1, pads), dy1, m)
+
+    return input_grad, kernel_grad
 
 
 def _per_sample(op, axis_size: int, in_batched: Sequence[bool], *args):
@@ -234,7 +303,11 @@ def _with_rule(op, fold_first: bool):
 
 def spatial_conv(x, w, strides: tuple[int, int], pads, precision=None):
     """kh x kw convolution (NHWC, HWIO; module docstring): x [N,H,W,Cin], w [kh,kw,Cin,Cout]."""
-    return _per_sample_bilinear(x, w, ("conv", tuple(strides), tuple(map(tuple, pads)), precision))
+    pads = tuple(map(tuple, pads))
+    m = winograd_block(x.shape, w.shape, strides, pads)
+    if m is not None:
+        return _per_sample_bilinear(x, w, ("winograd", m, pads, precision))
+    return _per_sample_bilinear(x, w, ("conv", tuple(strides), pads, precision))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
@@ -248,6 +321,11 @@ def _bilinear_fwd(x, w, spec):
 
 def _bilinear_bwd(spec, residuals, dy):
     x, w = residuals  # per sample, as the rules see them
+    if spec[0] == "winograd":
+        input_grad, kernel_grad = _winograd_gradients(spec, x, w)
+        dx = _with_rule(input_grad, fold_first=True)(dy, w)
+        dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
+        return dx, dw
 
     def input_grad(dy1, w1):  # dy1 [N,Ho,Wo,Cout] -> [N,H,W,Cin]
         struct = jax.ShapeDtypeStruct((dy1.shape[0],) + x.shape[1:], x.dtype)
