@@ -42,7 +42,7 @@ from entry_points import (
 )
 from fmdepth_jax import config_base, system, weights
 from fmdepth_jax.runtime import errors, files, lock, logs
-from fmdepth_jax.train import checkpointing, training
+from fmdepth_jax.train import checkpointing, experiment, training
 from fmdepth_jax.weights import convert
 
 DRIVE = "2011_09_26/2011_09_26_drive_0023_sync"
@@ -861,6 +861,19 @@ def test_a_metrics_log_with_bytes_that_are_not_utf8_loses_only_that_line(tmp_pat
     log.write_bytes(b'{"step": 2, "a": 1}\n{"step": 3, "b": \xff}\n{"step": 4, "a": 2}\n')
     assert logs.drop_records_after(log, 4) == 1
     assert log.read_text().splitlines() == ['{"step": 2, "a": 1}', '{"step": 4, "a": 2}']
+
+
+def test_a_finished_run_returns_the_evaluation_its_results_json_holds(tmp_path, capsys):
+    """A re-run of a finished run (nothing to train) gives its recorded results as ``"eval"``, as a
+    run that just evaluated does (bench/ablation.py scores runs whose record it lost by them)."""
+    config = config_base.load_config("configs/synthetic.py:tiny")
+    config.eval.at_end = True
+    recorded = {"depth": {"model (median scaling)": {"abs_rel": 0.25}}, "checkpoint": {"step": 4}}
+    (tmp_path / "results.json").write_text(json.dumps(recorded))
+    finished = {"finished_before": True, "step": 4, "stopped_by": None}
+    result = experiment._evaluate_at_end(config, tmp_path, dict(finished))
+    assert result["eval"] == recorded
+    assert "Its evaluation is in" in capsys.readouterr().out
 
 
 @pytest.mark.slow

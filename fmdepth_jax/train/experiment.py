@@ -28,7 +28,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     ``config.eval.at_end`` and the run was not stopped by a signal.
 
     Re-running a finished run trains nothing; it evaluates only when ``results.json`` is missing,
-    unreadable or of another step (a run stopped during its final evaluation). The run folder's
+    unreadable or of another step (a run stopped during its final evaluation), and otherwise
+    returns the results that ``results.json`` holds as ``"eval"``. The run folder's
     lock is held from the start of training to the end of the evaluation."""
     with lock.kept(workdir):
         result = training.train(config, workdir)
@@ -39,29 +40,31 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     return result
 
 
-def _results_problem(results_file: pathlib.Path, step: int) -> str | None:
-    """What keeps ``results.json`` from being the evaluation of the final ``step``, or None
-    (results of older versions, which record no checkpoint, are taken as they are)."""
+def _recorded_results(results_file: pathlib.Path, step: int) -> tuple[dict | None, str | None]:
+    """(the results in ``results_file``, None) when they are the evaluation of the final ``step``
+    (results of older versions, which record no checkpoint, are taken as they are), else (None,
+    what keeps them from being it)."""
     if not results_file.is_file():
-        return "is missing"
+        return None, "is missing"
     try:
         results = json.loads(results_file.read_text())
     except (OSError, ValueError) as error:
-        return f"is unreadable ({type(error).__name__})"
+        return None, f"is unreadable ({type(error).__name__})"
     if not isinstance(results, dict):
-        return "is not a JSON object"
+        return None, "is not a JSON object"
     scored = results.get("checkpoint")
     if isinstance(scored, dict) and scored.get("step") not in (None, step):
-        return f"holds the results of step {scored.get('step')}, not of the final step {step}"
-    return None
+        return None, f"holds the results of step {scored.get('step')}, not of the final step {step}"
+    return results, None
 
 
 def _evaluate_at_end(config: ml_collections.ConfigDict, workdir, result: dict) -> dict:
     results_file = pathlib.Path(workdir) / "results.json"
     if result["finished_before"] and config.eval.at_end:
-        problem = _results_problem(results_file, result["step"])
+        recorded, problem = _recorded_results(results_file, result["step"])
         if problem is None:
             print(f"Its evaluation is in {results_file}.", flush=True)
+            result["eval"] = recorded  # what evaluating it again would give
             return result
         print(f"{results_file} {problem}: evaluating the final checkpoint.", flush=True)
     if config.eval.at_end and not result["stopped_by"] and _nothing_held_out(config):
