@@ -202,6 +202,17 @@ def synthetic_rows(result: dict) -> dict:
     return {row: {m: depth[names[row]][m] for m in METRICS} for row in ROWS}
 
 
+def run_record(
+    config_name: str, setting: str, seed: int, steps: int, rows: dict, result: dict, seconds: float
+) -> dict:
+    """The runs.jsonl line of one run; its wall time only when it trained now (a run trained
+    before, whose record was lost, is scored from its results and its time is not known)."""
+    record = {"config": config_name, "setting": setting, "seed": seed, "steps": steps}
+    if not result.get("finished_before"):
+        record["seconds"] = round(seconds, 1)
+    return {**record, **rows}
+
+
 def parse_args():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", required=True, help="folder for the runs and runs.jsonl")
@@ -269,14 +280,7 @@ def main() -> None:
             with contextlib.redirect_stdout(sys.stderr):
                 scorer = scorer or DriveScorer(config)
                 rows = scorer(config, run_dir)
-        record = {
-            "config": args.config,
-            "setting": setting,
-            "seed": seed,
-            "steps": steps,
-            "seconds": round(time.time() - t, 1),
-            **rows,
-        }
+        record = run_record(args.config, setting, seed, steps, rows, result, time.time() - t)
         with log.open("a") as f:
             f.write(json.dumps(record) + "\n")
         done.append(record)

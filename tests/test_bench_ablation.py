@@ -66,3 +66,16 @@ def test_summary_pairs_by_seed_and_says_what_is_established(ablation):
     lines = ablation.verdicts(summary)
     assert any("overall" in line and "lower, established" in line for line in lines)
     assert any("textureless" in line and "not established" in line for line in lines)
+
+
+def test_a_run_trained_before_records_no_wall_time(ablation):
+    rows = {"overall": {"abs_rel": 0.2, "a1": 0.8}, "textureless": {"abs_rel": 0.3, "a1": 0.7}}
+    fresh = ablation.run_record(
+        "synthetic", "rec", 1, 1500, rows, {"finished_before": False}, 612.34
+    )
+    assert fresh["seconds"] == 612.3 and fresh["overall"] == rows["overall"]
+    again = ablation.run_record("synthetic", "rec", 1, 1500, rows, {"finished_before": True}, 2.0)
+    assert "seconds" not in again and again["textureless"] == rows["textureless"]
+    # the summary's wall time then counts the runs that trained: 612.3 s, not 614.3 s
+    summary = ablation.summarise([fresh, dict(again, seed=2)])
+    assert summary["rec"]["wall_seconds"]["total"] == pytest.approx(612.3)
