@@ -19,6 +19,7 @@ swept range, so the width is a lower bound).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import sys
@@ -169,7 +170,9 @@ def main() -> None:
     total, start = sum(len(v) for v in runs.values()), time.time()
     for setting, folders in runs.items():
         for folder in folders:
-            widths.setdefault(setting, []).append(basin_widths(folder, pairs, grids))
+            # the loader's report of what it filled goes with the progress: stdout is the JSON line
+            with contextlib.redirect_stdout(sys.stderr):
+                widths.setdefault(setting, []).append(basin_widths(folder, pairs, grids))
             done = sum(len(v) for v in widths.values())
             eta = (time.time() - start) / done * (total - done)
             print(
