@@ -249,9 +249,9 @@ def _zero_pad(x, pads):
     return jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
 
 
-def _winograd_gradients(spec, x, w):
+def _winograd_gradients(spec):
     """(input_grad(dy, w), kernel_grad(x, dy)) of a ("winograd", m, pads, _) spec, in Winograd's
-    form themselves (``models.ops.winograd``); x and w give the shapes."""
+    form themselves (``models.ops.winograd``)."""
     _, m, pads, _ = spec
     (top, bottom), (left, right) = pads
 
@@ -319,13 +319,9 @@ def _bilinear_fwd(x, w, spec):
     return _per_sample_bilinear(x, w, spec), (x, w)
 
 
-def _bilinear_bwd(spec, residuals, dy):
-    x, w = residuals  # per sample, as the rules see them
-    if spec[0] == "winograd":
-        input_grad, kernel_grad = _winograd_gradients(spec, x, w)
-        dx = _with_rule(input_grad, fold_first=True)(dy, w)
-        dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
-        return dx, dw
+def _transposed_gradients(spec, x, w):
+    """(input_grad(dy, w), kernel_grad(x, dy)) of a "matmul" or "conv" spec: the transposes of
+    ``_apply`` in each argument; x and w give the shapes."""
 
     def input_grad(dy1, w1):  # dy1 [N,Ho,Wo,Cout] -> [N,H,W,Cin]
         struct = jax.ShapeDtypeStruct((dy1.shape[0],) + x.shape[1:], x.dtype)
@@ -335,6 +331,15 @@ def _bilinear_bwd(spec, residuals, dy):
         struct = jax.ShapeDtypeStruct(w.shape, w.dtype)
         return jax.linear_transpose(lambda ww: _apply(spec, x1, ww), struct)(dy1)[0]
 
+    return input_grad, kernel_grad
+
+
+def _bilinear_bwd(spec, residuals, dy):
+    x, w = residuals  # per sample, as the rules see them
+    if spec[0] == "winograd":
+        input_grad, kernel_grad = _winograd_gradients(spec)
+    else:
+        input_grad, kernel_grad = _transposed_gradients(spec, x, w)
     dx = _with_rule(input_grad, fold_first=True)(dy, w)
     dw = _with_rule(kernel_grad, fold_first=False)(x, dy)
     return dx, dw

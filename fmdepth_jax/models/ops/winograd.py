@@ -9,13 +9,13 @@ block is ``A^T [(G g G^T) * (B^T d B)] A``: per tile and channel pair (m+2)^2 pr
 9 m^2, as (m+2)^2 matrix products over channels [tiles, Cin] x [Cin, Cout] (Lavin and Gray, "Fast
 Algorithms for Convolutional Neural Networks", 2016). F(2x2) needs 16/36 of the direct
 convolution's products, F(4x4) 36/144. The transforms are additions over the maps, memory-bound
-passes that the products must outweigh: `docs/performance.md` gives the measurements that choose
-where each is used (``tile_size``).
+passes that the products must outweigh: ``models.ops.conv.winograd_block`` chooses where F(4x4) is
+used, from the measurements in `docs/performance.md`.
 
 Both gradients keep the products in that form: the input gradient of a 'VALID' 3x3 stride-1
 convolution is the 'VALID' convolution of the output gradient, padded by 2, with the kernel flipped
-and its channels swapped, and the kernel gradient is ``G^T [V^T (A dY A^T)] G`` with the input's transformed tiles V
-recomputed from the input (storing them would hold (m+2)^2/m^2 copies of it).
+and its channels swapped, and the kernel gradient is ``G^T [V^T (A dY A^T)] G`` with the input's
+transformed tiles V recomputed from the input (storing them would hold (m+2)^2/m^2 copies of it).
 
 The results equal the direct convolution's to float32 round-off: the transforms' coefficients
 (0, ±1, ±2, ±4, ±5, their inverses) are exact in float32, and the sums run in another order. In
