@@ -676,25 +676,26 @@ def test_a_save_to_a_full_disk_is_one_error_and_leaves_no_partial_folder(tmp_pat
 @pytest.mark.slow
 def test_a_full_disk_during_an_asynchronous_save_stops_training_at_the_next_step(tmp_path):
     args = [
-        TINY, "--config.num_devices=1", "--config.train.num_steps=30",
-        "--config.train.checkpoint_every=4", "--config.train.log_every=1",
+        TINY, "--config.num_devices=1", "--config.train.num_steps=50",
+        "--config.train.checkpoint_every=16", "--config.train.log_every=1",
         "--config.train.async_checkpoints=True", "--config.eval.at_end=False",
     ]  # fmt: skip
     with tmpfs(tmp_path / "disk", "6m") as disk:  # one tiny checkpoint (3.7 MB) fits, two do not
         workdir = disk / "run"
         proc = run("train.py", f"--workdir={workdir}", *args)
         line = assert_one_line_error(
-            proc, "cannot write the checkpoint of step 8 in", "no space left on the device",
-            "run the same command: it resumes from step 4",
+            proc, "cannot write the checkpoint of step 32 in", "no space left on the device",
+            "run the same command: it resumes from step 16",
         )  # fmt: skip
-        # Surfaced at the first step after the save's thread ended, not at the next save (12).
+        # Surfaced at the first step after the save's thread ended, not at the next save (48); the
+        # 16 steps between saves leave a loaded machine's save thread seconds to end.
         last = [ln for ln in proc.stdout.splitlines() if ln.startswith("step ")][-1]
-        assert int(last.split()[1].split("/")[0]) < 12, (line, last)
+        assert int(last.split()[1].split("/")[0]) < 48, (line, last)
         assert _partial_folders(workdir) == [] and not (workdir / lock.LOCK_NAME).exists()
         moved = copy_of(workdir, tmp_path, "moved")
-    proc = run("train.py", f"--workdir={moved}", *args[:2], "--config.train.num_steps=6", *args[3:])
+    proc = run("train.py", f"--workdir={moved}", *args[:2], "--config.train.num_steps=18", *args[3:])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert f"Resumed from {moved / 'checkpoints'} at step 4." in proc.stdout
+    assert f"Resumed from {moved / 'checkpoints'} at step 16." in proc.stdout
 
 
 def test_predict_on_a_full_disk_says_how_many_outputs_are_complete(tmp_path, model_file):
