@@ -693,7 +693,9 @@ def test_a_full_disk_during_an_asynchronous_save_stops_training_at_the_next_step
         assert int(last.split()[1].split("/")[0]) < 48, (line, last)
         assert _partial_folders(workdir) == [] and not (workdir / lock.LOCK_NAME).exists()
         moved = copy_of(workdir, tmp_path, "moved")
-    proc = run("train.py", f"--workdir={moved}", *args[:2], "--config.train.num_steps=18", *args[3:])
+    proc = run(
+        "train.py", f"--workdir={moved}", *args[:2], "--config.train.num_steps=18", *args[3:]
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert f"Resumed from {moved / 'checkpoints'} at step 16." in proc.stdout
 
