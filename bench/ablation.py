@@ -47,6 +47,7 @@ import numpy as np  # noqa: E402
 from scipy import stats as scipy_stats  # noqa: E402
 
 from fmdepth_jax import config_base, weights  # noqa: E402
+from fmdepth_jax.analysis import viz  # noqa: E402
 from fmdepth_jax.evaluation import depth as depth_eval  # noqa: E402
 from fmdepth_jax.evaluation import run as eval_run  # noqa: E402
 from fmdepth_jax.train import experiment  # noqa: E402
@@ -179,14 +180,34 @@ class DriveScorer:
         self.low_texture_points = int(sum((v & m & crop).sum() for v, m in zip(valid, self.masks)))
         self.points = int(sum((v & crop).sum() for v in valid))
 
-    def __call__(self, config, workdir: Path) -> dict:
+    def predict(self, config, workdir: Path) -> np.ndarray:
+        """Depth [N,h,w] of the run's final checkpoint on the scored frames."""
         step = config.train.num_steps
         _, nets, params, stats, _ = weights.load_for_inference(
             workdir / "checkpoints" / str(step), config
         )
-        preds = eval_run.predict_test_depths(
+        return eval_run.predict_test_depths(
             nets, params, stats, self.images, config.eval.batch_size
         )
+
+    def error_maps(self, preds: np.ndarray) -> np.ndarray:
+        """abs_rel error [N,H,W] at each scored lidar point (median scaling, Garg crop), NaN
+        elsewhere: the overall row's protocol, point by point."""
+        return np.stack(
+            [
+                depth_eval.relative_error_map(
+                    gt,
+                    depth_eval.disparity_to_depth(
+                        depth_eval.resize_disparity_to_gt(1.0 / pred, gt.shape)
+                    ),
+                    max_depth=eval_run.MAX_EVAL_DEPTH,
+                )
+                for gt, pred in zip(self.gts, preds)
+            ]
+        )
+
+    def __call__(self, config, workdir: Path) -> dict:
+        preds = self.predict(config, workdir)
         results = eval_run.depth_results(
             self.gts, preds, textureless=self.masks, crop="garg", stereo_scale=None
         )
@@ -194,6 +215,36 @@ class DriveScorer:
             "overall": {m: results["median"][m] for m in METRICS},
             "textureless": {m: results["median_textureless"][m] for m in METRICS},
         }
+
+
+def draw_lidar_errors(
+    scorer: DriveScorer, config_name: str, settings: list[str], seed: int, steps: int | None,
+    workdir: Path, frames: int = 3,
+) -> Path:  # fmt: skip
+    """``<workdir>/lidar_errors_seed<seed>.png``: each setting's abs_rel at the lidar points of the
+    ``frames`` scored frames spread evenly over the drive (the first, the last, evenly between: not
+    chosen by any prediction), the low-texture pixels tinted and outlined."""
+    crop = depth_eval.garg_crop_mask(*scorer.gts[0].shape)
+    scored = [crop & (gt > 1e-3) & (gt < eval_run.MAX_EVAL_DEPTH) for gt in scorer.gts]
+    low = [int((mask & points).sum()) for mask, points in zip(scorer.masks, scored)]
+    chosen = sorted(set(np.linspace(0, len(scorer.gts) - 1, frames).round().astype(int).tolist()))
+    errors = {}
+    for setting in settings:
+        config = run_config(config_name, setting, seed, steps)
+        maps = scorer.error_maps(scorer.predict(config, workdir / f"{setting}_seed{seed}"))
+        errors[f"{setting}, seed {seed}"] = maps[chosen]
+    rows = [
+        f"scored frame {i + 1} of {len(scorer.gts)}: {low[i]} of its {int(scored[i].sum())} lidar "
+        "points low-texture"
+        for i in chosen
+    ]
+    return viz.point_error_figure(
+        scorer.images[chosen],
+        np.stack([scorer.masks[i] for i in chosen]),
+        errors,
+        workdir / f"lidar_errors_seed{seed}.png",
+        row_titles=rows,
+    )
 
 
 def synthetic_rows(result: dict) -> dict:
@@ -298,6 +349,20 @@ def main() -> None:
             "lidar_points": scorer.low_texture_points,
             "of_lidar_points": scorer.points,
         }
+        paired = [
+            seed
+            for seed in args.seeds
+            if all(
+                (workdir / f"{s}_seed{seed}" / "checkpoints" / str(steps)).is_dir()
+                for s in args.settings
+            )
+        ]  # the first seed whose every run's checkpoint is still here
+        if paired:
+            with contextlib.redirect_stdout(sys.stderr):
+                figure = draw_lidar_errors(
+                    scorer, args.config, args.settings, paired[0], args.steps, workdir
+                )
+            print(f"[ablation] the settings' errors at the lidar points: {figure}", file=sys.stderr)
     print(json.dumps({**out, "summary": summary}), flush=True)
 
 

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-from suite_env import ROOT, load_script
+from fmdepth_jax.evaluation import run as eval_run
+from suite_env import ROOT, load_script, missing
 
 
 @pytest.fixture(scope="module")
@@ -79,3 +81,20 @@ def test_a_run_trained_before_records_no_wall_time(ablation):
     # the summary's wall time then counts the runs that trained: 612.3 s, not 614.3 s
     summary = ablation.summarise([fresh, dict(again, seed=2)])
     assert summary["rec"]["wall_seconds"]["total"] == pytest.approx(612.3)
+
+
+def test_the_drive_error_maps_average_to_the_scored_abs_rel(ablation, shared_data, monkeypatch):
+    """The picture's per-point errors are the overall row's protocol, point by point: each frame's
+    mean error, averaged over the frames, is depth_results' median-scaled abs_rel."""
+    if not (shared_data / "kitti_raw_0005").is_dir():
+        missing(f"{shared_data / 'kitti_raw_0005'} is absent", "add the drive to the data folder")
+    monkeypatch.setenv("FMDEPTH_SHARED_DATA", str(shared_data))
+    scorer = ablation.DriveScorer(ablation.run_config("kitti_drive", "ph_smooth", 0, None))
+    rng = np.random.default_rng(0)
+    rows = np.linspace(2.0, 40.0, scorer.images.shape[1])[None, :, None]  # far at the top
+    preds = (rows * rng.uniform(0.7, 1.3, scorer.images.shape[:3])).astype(np.float32)
+    maps = scorer.error_maps(preds)
+    assert maps.shape == (len(scorer.gts), *scorer.gts[0].shape)
+    expected = eval_run.depth_results(scorer.gts, preds, crop="garg")["median"]["abs_rel"]
+    assert np.mean([np.nanmean(m) for m in maps]) == pytest.approx(expected, rel=1e-6)
+    assert sum(int(np.isfinite(m).sum()) for m in maps) == scorer.points

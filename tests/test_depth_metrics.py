@@ -12,6 +12,7 @@ from fmdepth_jax.evaluation import (
     evaluate_depth,
     format_depth_table,
     garg_crop_mask,
+    relative_error_map,
     resize_disparity_to_gt,
 )
 
@@ -143,6 +144,30 @@ def test_garg_crop_excludes_outside_pixels():
     assert m["abs_rel"] == 0.0
     uncropped = depth_metrics(gt, pred, median_scaling=False, crop=None)
     assert uncropped["abs_rel"] > 1.0
+
+
+def test_relative_error_map_by_hand():
+    # The hand-worked pair: |g-p|/g at the five valid pixels, NaN at the invalid one.
+    errors = relative_error_map(HAND_GT, HAND_PRED, median_scaling=False, crop=None)
+    expected = np.array([[0.0, 0.5, 0.5], [0.0, 0.8, np.nan]], np.float32)
+    np.testing.assert_allclose(errors, expected, atol=1e-7)
+    # Median scaling: gt 10 everywhere, pred 5 with one pixel at 20 -> ratio 2, that pixel 40 -> 3.
+    pred = np.full((3, 3), 5.0, np.float32)
+    pred[1, 1] = 20.0
+    errors = relative_error_map(np.full((3, 3), 10.0, np.float32), pred, crop=None)
+    assert errors[1, 1] == pytest.approx(3.0) and np.count_nonzero(errors) == 1
+
+
+def test_relative_error_map_averages_to_the_images_abs_rel_with_its_crop():
+    rng = np.random.default_rng(4)
+    gt = np.where(rng.random((375, 1242)) < 0.1, rng.uniform(1, 90, (375, 1242)), 0.0)
+    pred = rng.uniform(0.5, 40, (375, 1242)).astype(np.float32)
+    errors = relative_error_map(gt, pred)
+    assert np.nanmean(errors) == pytest.approx(depth_metrics(gt, pred)["abs_rel"], rel=1e-6)
+    scored = np.isfinite(errors)
+    assert not scored[~garg_crop_mask(375, 1242)].any() and not scored[gt >= 80].any()
+    with pytest.raises(ValueError, match=r"relative_error_map needs gt and pred .*\(2, 3\)"):
+        relative_error_map(HAND_GT, pred)
 
 
 def test_shape_mismatch_names_both_shapes():

@@ -108,6 +108,27 @@ def test_trajectory_and_landscape_plots(tmp_path):
         viz.landscape_plot(xs, {"bad": xs[:3]}, tmp_path / "x.png")
 
 
+def test_point_error_figure_is_written_at_the_stated_size_and_names_bad_inputs(tmp_path):
+    images = np.random.default_rng(3).random((2, 24, 80, 3)).astype(np.float32)
+    masks = np.zeros((2, 75, 250), bool)
+    masks[:, 40:60, 100:150] = True
+    errors = np.full((2, 75, 250), np.nan, np.float32)
+    errors[:, 50:70:2, ::3] = np.linspace(0, 1, 84)
+    path = viz.point_error_figure(
+        images, masks, {"a": errors, "b": errors / 2}, tmp_path / "e.png", row_titles=["x", "y"],
+        cell_width=2.5, dpi=80,
+    )  # fmt: skip
+    png = _read_png(path)
+    # 3 columns of 2.5 in; 2 rows of 2.5 * 75/250 + 0.35 in, 0.6 in for the titles: at 80 dpi.
+    assert png.shape == (round((2 * (0.75 + 0.35) + 0.6) * 80), 600, 3) and png.std() > 10
+    with pytest.raises(ValueError, match=r"errors\['b'\] has shape \(2, 75, 249\)"):
+        viz.point_error_figure(images, masks, {"b": errors[..., 1:]}, tmp_path / "x.png")
+    with pytest.raises(ValueError, match="masks must be"):
+        viz.point_error_figure(images, masks[:1], {"a": errors}, tmp_path / "x.png")
+    with pytest.raises(ValueError, match="3 row titles for 2"):
+        viz.point_error_figure(images, masks, {"a": errors}, tmp_path / "x.png", row_titles="xyz")
+
+
 # Entries 0, 128 and 255 of the 256 of the published magma colour map (matplotlib's table).
 MAGMA_0 = (0.001462, 0.000466, 0.013866)
 MAGMA_128 = (0.716387, 0.214982, 0.475290)

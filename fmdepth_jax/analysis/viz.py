@@ -320,3 +320,89 @@ def landscape_plot(
     ax.set_xlabel(xlabel)
     ax.set_ylabel(f"{ylabel} (normalised)" if normalise else ylabel)
     return _finish_line_plot(fig, ax, title, path, dpi, bottom=0.14, top=0.9)
+
+
+# ----------------------------------------------------------------------------------------------
+# Depth errors at sparse ground truth
+# ----------------------------------------------------------------------------------------------
+def point_error_figure(
+    images: np.ndarray,
+    masks: np.ndarray,
+    errors: Mapping[str, np.ndarray],
+    path: str | pathlib.Path,
+    *,
+    row_titles: Sequence[str] = (),
+    vmax: float = 0.5,
+    cell_width: float = 4.0,
+    dpi: int = 100,
+) -> pathlib.Path:
+    """Where predictions err: one row per frame, the image with its masked pixels tinted, then for
+    each named prediction its error at every ground-truth point, drawn over the greyed image.
+
+    Args:
+      images: [N,h,w,3] in [0,1] (any resolution: drawn stretched over the error maps' extent).
+      masks: [N,H,W] bool at the error maps' resolution (e.g. the low-texture pixels), tinted cyan
+        in the first column and outlined in the others.
+      errors: column title -> [N,H,W] per-pixel error (e.g. `relative_error_map`), NaN where there
+        is no point; coloured from 0 to ``vmax`` (larger errors take the end colour).
+      path: PNG to write; ``cell_width`` inches per column, rows at the maps' aspect ratio.
+    """
+    from matplotlib.figure import Figure
+
+    images = np.asarray(images, np.float32)
+    masks = np.asarray(masks, bool)
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"point_error_figure: images must be [N,h,w,3], got {images.shape}")
+    if not errors:
+        raise ValueError("point_error_figure: errors is empty; pass {title: [N,H,W] errors}")
+    n = images.shape[0]
+    if masks.ndim != 3 or masks.shape[0] != n:
+        raise ValueError(
+            f"point_error_figure: masks must be [N,H,W] with N = {n} images, got {masks.shape}"
+        )
+    for title, maps in errors.items():
+        if np.shape(maps) != masks.shape:
+            raise ValueError(
+                f"point_error_figure: errors[{title!r}] has shape {np.shape(maps)}; the masks "
+                f"have {masks.shape} (one [H,W] map per image, at the masks' resolution)"
+            )
+    if row_titles and len(row_titles) != n:
+        raise ValueError(f"point_error_figure: {len(row_titles)} row titles for {n} images")
+    height, width = masks.shape[1:]
+    extent = (0, width, height, 0)
+    columns = 1 + len(errors)
+    cell_height = cell_width * height / width
+    fig = Figure(figsize=(cell_width * columns, (cell_height + 0.35) * n + 0.6))
+    axes = fig.subplots(n, columns, squeeze=False)
+    tint = np.zeros((height, width, 4), np.float32)
+    points = None
+    for row in range(n):
+        tint[..., :] = 0.0
+        tint[masks[row]] = (0.0, 0.9, 0.9, 0.55)
+        grey = np.repeat(images[row].mean(axis=-1, keepdims=True), 3, axis=-1) * 0.6
+        axes[row, 0].imshow(images[row], extent=extent)
+        axes[row, 0].imshow(tint, extent=extent)
+        for col, (title, maps) in enumerate(errors.items(), start=1):
+            ax = axes[row, col]
+            ax.imshow(grey, extent=extent)
+            ax.contour(masks[row].astype(np.float32), levels=[0.5], colors="cyan", linewidths=0.6)
+            v, u = np.nonzero(np.isfinite(maps[row]))
+            points = ax.scatter(
+                u + 0.5, v + 0.5, c=maps[row][v, u], s=1.5, cmap="inferno", vmin=0.0,
+                vmax=vmax, linewidths=0,
+            )  # fmt: skip
+            mean = float(np.nanmean(maps[row])) if v.size else float("nan")
+            ax.set_title(f"{title}: {mean:.3f}" if row else f"{title}\nframe mean {mean:.3f}",
+                         fontsize=8)  # fmt: skip
+        if row_titles:
+            axes[row, 0].set_title(row_titles[row], fontsize=8)
+        for ax in axes[row]:
+            ax.set_xlim(0, width)
+            ax.set_ylim(height, 0)
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.subplots_adjust(left=0.01, right=0.93, top=1 - 0.45 / fig.get_figheight(), bottom=0.01,
+                        wspace=0.02, hspace=0.25)  # fmt: skip
+    bar = fig.add_axes((0.945, 0.1, 0.012, 0.8))
+    fig.colorbar(points, cax=bar, label=f"error (0 to {vmax:g}+)")
+    return _save(fig, path, dpi)

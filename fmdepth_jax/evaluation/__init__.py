@@ -9,6 +9,7 @@ from fmdepth_jax.evaluation.depth import (
     evaluate_depth,
     format_depth_table,
     garg_crop_mask,
+    relative_error_map,
     resize_disparity_to_gt,
 )
 from fmdepth_jax.evaluation.odometry import (
@@ -37,6 +38,7 @@ __all__ = [
     "evaluate_depth",
     "format_depth_table",
     "garg_crop_mask",
+    "relative_error_map",
     "resize_disparity_to_gt",
     "KITTI_LENGTHS",
     "KITTI_STEP_SIZE",

@@ -81,39 +81,23 @@ def compute_depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     }
 
 
-def depth_metrics(
+def _scaled_valid_depths(
     gt: np.ndarray,
     pred: np.ndarray,
-    *,
-    median_scaling: bool = True,
-    scale: float | None = None,
-    crop: str | None = "garg",
-    min_depth: float = 1e-3,
-    max_depth: float = 80.0,
-) -> dict[str, float]:
-    """Eigen-split metrics of a predicted depth map against its ground truth (docs/method.md §8.1).
-
-    Args:
-      gt: [H,W] ground-truth depth in metres, 0 (or anything outside (min_depth, max_depth)) = invalid.
-      pred: [H,W] predicted depth at the SAME size as gt; resizing is the caller's job
-        (`resize_disparity_to_gt` + `disparity_to_depth`).
-      median_scaling: monocular protocol, multiply pred by median(gt)/median(pred) over the valid
-        pixels. Ignored when `scale` is given.
-      scale: fixed factor instead of median scaling (36 for stereo-trained MS models on KITTI,
-        the config's `eval.stereo_scale`). Takes precedence over `median_scaling`.
-      crop: "garg" (Eigen protocol) or None.
-      min_depth, max_depth: valid pixels satisfy min_depth < gt < max_depth (strict); the scaled
-        prediction is clamped to [min_depth, max_depth].
-
-    Returns:
-      dict with abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3 and `ratio`, the factor that was applied
-      to pred (median ratio, fixed scale, or 1.0), plus `num_valid` pixels.
-    """
+    median_scaling: bool,
+    scale: float | None,
+    crop: str | None,
+    min_depth: float,
+    max_depth: float,
+    caller: str = "depth_metrics",
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The protocol of `depth_metrics` up to the errors: (valid [H,W] bool, gt [V] and the scaled,
+    clamped pred [V] float64 at the valid pixels, the ratio applied)."""
     gt = np.asarray(gt)
     pred = np.asarray(pred)
     if gt.ndim != 2 or gt.shape != pred.shape:
         raise ValueError(
-            f"depth_metrics needs gt and pred of the same [H,W] shape, got gt {gt.shape} and pred "
+            f"{caller} needs gt and pred of the same [H,W] shape, got gt {gt.shape} and pred "
             f"{pred.shape}; resize the predicted disparity to the ground-truth size first "
             "(resize_disparity_to_gt) and pass single images, not batches"
         )
@@ -150,10 +134,67 @@ def depth_metrics(
     # Scale first, then clamp (the order of the reference evaluation).
     pred_valid = np.clip(pred_valid * ratio, min_depth, max_depth)
 
+    return valid, gt_valid, pred_valid, ratio
+
+
+def depth_metrics(
+    gt: np.ndarray,
+    pred: np.ndarray,
+    *,
+    median_scaling: bool = True,
+    scale: float | None = None,
+    crop: str | None = "garg",
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+) -> dict[str, float]:
+    """Eigen-split metrics of a predicted depth map against its ground truth (docs/method.md §8.1).
+
+    Args:
+      gt: [H,W] ground-truth depth in metres, 0 (or anything outside (min_depth, max_depth)) = invalid.
+      pred: [H,W] predicted depth at the SAME size as gt; resizing is the caller's job
+        (`resize_disparity_to_gt` + `disparity_to_depth`).
+      median_scaling: monocular protocol, multiply pred by median(gt)/median(pred) over the valid
+        pixels. Ignored when `scale` is given.
+      scale: fixed factor instead of median scaling (36 for stereo-trained MS models on KITTI,
+        the config's `eval.stereo_scale`). Takes precedence over `median_scaling`.
+      crop: "garg" (Eigen protocol) or None.
+      min_depth, max_depth: valid pixels satisfy min_depth < gt < max_depth (strict); the scaled
+        prediction is clamped to [min_depth, max_depth].
+
+    Returns:
+      dict with abs_rel, sq_rel, rmse, rmse_log, a1, a2, a3 and `ratio`, the factor that was applied
+      to pred (median ratio, fixed scale, or 1.0), plus `num_valid` pixels.
+    """
+    valid, gt_valid, pred_valid, ratio = _scaled_valid_depths(
+        gt, pred, median_scaling, scale, crop, min_depth, max_depth
+    )
     metrics = compute_depth_errors(gt_valid, pred_valid)
     metrics["ratio"] = ratio
     metrics["num_valid"] = int(valid.sum())
     return metrics
+
+
+def relative_error_map(
+    gt: np.ndarray,
+    pred: np.ndarray,
+    *,
+    median_scaling: bool = True,
+    scale: float | None = None,
+    crop: str | None = "garg",
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+) -> np.ndarray:
+    """|pred - gt| / gt at each pixel that `depth_metrics` scores, NaN elsewhere: float32 [H,W].
+
+    The same validity, crop, scaling and clamping as `depth_metrics` (arguments as there), so the
+    map's nanmean is that image's abs_rel; for pictures of where a prediction errs.
+    """
+    valid, gt_valid, pred_valid, _ = _scaled_valid_depths(
+        gt, pred, median_scaling, scale, crop, min_depth, max_depth, "relative_error_map"
+    )
+    errors = np.full(valid.shape, np.nan, np.float32)
+    errors[valid] = np.abs(pred_valid - gt_valid) / gt_valid
+    return errors
 
 
 def resize_disparity_to_gt(disp: np.ndarray, gt_shape: Sequence[int]) -> np.ndarray:
