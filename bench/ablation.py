@@ -19,6 +19,9 @@ JSON line gives per setting the mean and standard deviation over seeds and, agai
 the mean paired difference with its 95 % confidence interval (Student's t over the seeds); a
 difference is *established* when its interval excludes zero.
 
+On a drive it also draws ``<workdir>/lidar_errors_seed<N>.png``: each setting's abs_rel at the
+lidar points of three scored frames, at the first seed whose runs' checkpoints are all there.
+
 Each finished run is appended to ``<workdir>/runs.jsonl``; re-running the command skips the runs
 already there, and a run interrupted midway resumes from its last checkpoint.
 
