@@ -178,10 +178,11 @@ class DriveScorer:
             depth_eval.low_texture_mask(image[None], gt.shape)[0]
             for image, gt in zip(self.images, self.gts)
         ]
-        valid = [(g > 1e-3) & (g < eval_run.MAX_EVAL_DEPTH) for g in self.gts]
         crop = depth_eval.garg_crop_mask(*self.gts[0].shape)
-        self.low_texture_points = int(sum((v & m & crop).sum() for v, m in zip(valid, self.masks)))
-        self.points = int(sum((v & crop).sum() for v in valid))
+        # The lidar points that the metrics score, per frame.
+        self.scored = [crop & (g > 1e-3) & (g < eval_run.MAX_EVAL_DEPTH) for g in self.gts]
+        self.low_texture_points = int(sum((s & m).sum() for s, m in zip(self.scored, self.masks)))
+        self.points = int(sum(s.sum() for s in self.scored))
 
     def predict(self, config, workdir: Path) -> np.ndarray:
         """Depth [N,h,w] of the run's final checkpoint on the scored frames."""
@@ -199,11 +200,7 @@ class DriveScorer:
         return np.stack(
             [
                 depth_eval.relative_error_map(
-                    gt,
-                    depth_eval.disparity_to_depth(
-                        depth_eval.resize_disparity_to_gt(1.0 / pred, gt.shape)
-                    ),
-                    max_depth=eval_run.MAX_EVAL_DEPTH,
+                    gt, eval_run.resize_depth(pred, gt.shape), max_depth=eval_run.MAX_EVAL_DEPTH
                 )
                 for gt, pred in zip(self.gts, preds)
             ]
@@ -227,9 +224,7 @@ def draw_lidar_errors(
     """``<workdir>/lidar_errors_seed<seed>.png``: each setting's abs_rel at the lidar points of the
     ``frames`` scored frames spread evenly over the drive (the first, the last, evenly between: not
     chosen by any prediction), the low-texture pixels tinted and outlined."""
-    crop = depth_eval.garg_crop_mask(*scorer.gts[0].shape)
-    scored = [crop & (gt > 1e-3) & (gt < eval_run.MAX_EVAL_DEPTH) for gt in scorer.gts]
-    low = [int((mask & points).sum()) for mask, points in zip(scorer.masks, scored)]
+    low = [int((mask & points).sum()) for mask, points in zip(scorer.masks, scorer.scored)]
     chosen = sorted(set(np.linspace(0, len(scorer.gts) - 1, frames).round().astype(int).tolist()))
     errors = {}
     for setting in settings:
@@ -237,8 +232,8 @@ def draw_lidar_errors(
         maps = scorer.error_maps(scorer.predict(config, workdir / f"{setting}_seed{seed}"))
         errors[f"{setting}, seed {seed}"] = maps[chosen]
     rows = [
-        f"scored frame {i + 1} of {len(scorer.gts)}: {low[i]} of its {int(scored[i].sum())} lidar "
-        "points low-texture"
+        f"scored frame {i + 1} of {len(scorer.gts)}: {low[i]} of its "
+        f"{int(scorer.scored[i].sum())} lidar points low-texture"
         for i in chosen
     ]
     return viz.point_error_figure(

@@ -351,8 +351,10 @@ def point_error_figure(
 
     images = np.asarray(images, np.float32)
     masks = np.asarray(masks, bool)
-    if images.ndim != 4 or images.shape[-1] != 3:
-        raise ValueError(f"point_error_figure: images must be [N,h,w,3], got {images.shape}")
+    if images.ndim != 4 or images.shape[-1] != 3 or not images.shape[0]:
+        raise ValueError(
+            f"point_error_figure: images must be [N,h,w,3] with N >= 1, got {images.shape}"
+        )
     if not errors:
         raise ValueError("point_error_figure: errors is empty; pass {title: [N,H,W] errors}")
     n = images.shape[0]

@@ -183,7 +183,7 @@ def predict_test_depths(
     return np.concatenate(out)
 
 
-def _resize_depth(depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def resize_depth(depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Resizes predicted depth by its disparity (bilinear, as the benchmark does)."""
     if depth.shape == tuple(shape):
         return depth
@@ -199,7 +199,7 @@ def depth_results(
     crop: str | None = None,
 ) -> dict[str, dict]:
     """Metrics under median scaling (and a fixed stereo scale when given), overall and textureless."""
-    preds = [_resize_depth(p, g.shape) for p, g in zip(preds, gts)]
+    preds = [resize_depth(p, g.shape) for p, g in zip(preds, gts)]
     results = {
         "median": depth_eval.evaluate_depth(
             list(gts), preds, median_scaling=True, crop=crop, max_depth=MAX_EVAL_DEPTH
@@ -648,7 +648,7 @@ def _write_pictures(
             continue
         gt = gts[i]
         valid = (gt > 1e-3) & (gt < MAX_EVAL_DEPTH)
-        pred = _resize_depth(preds[i], gt.shape)
+        pred = resize_depth(preds[i], gt.shape)
         if valid.any():
             pred = pred * np.median(gt[valid]) / np.median(pred[valid])
         gt_disp = np.where(valid, 1.0 / np.maximum(gt, 1e-3), 0.0)
